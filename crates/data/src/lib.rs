@@ -1,0 +1,1 @@
+//! terramesh-data (being written).

@@ -1,0 +1,1 @@
+//! terramesh-init (being written).

@@ -1,0 +1,1 @@
+//! terramesh-loss (being written).

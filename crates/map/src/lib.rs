@@ -1,0 +1,1 @@
+//! terramesh-map (being written).

@@ -1,0 +1,124 @@
+//! Typed errors of the mesh crate.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong when building, checking or reading a mesh, camera or pose.
+#[derive(Debug, thiserror::Error)]
+pub enum MeshError {
+    /// A grid needs at least two vertices per side.
+    #[error("a grid mesh needs n >= 2 vertices per side, got n = {0}")]
+    GridTooSmall(usize),
+    /// An image must have a positive size.
+    #[error("image size must be positive, got {width} x {height}")]
+    EmptyImage {
+        /// Image width in pixels.
+        width: u32,
+        /// Image height in pixels.
+        height: u32,
+    },
+    /// Focal lengths must be finite and positive, the principal point finite.
+    #[error("camera intrinsics must be finite with fx, fy > 0, got fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy}")]
+    BadIntrinsics {
+        /// Focal length along x (pixels).
+        fx: f64,
+        /// Focal length along y (pixels).
+        fy: f64,
+        /// Principal point x (pixels).
+        cx: f64,
+        /// Principal point y (pixels).
+        cy: f64,
+    },
+    /// A face refers to a vertex that does not exist.
+    #[error("face {face} refers to vertex {index}, but the mesh has {n_vertices} vertices")]
+    FaceIndexOutOfRange {
+        /// Face number.
+        face: usize,
+        /// The offending vertex index.
+        index: u32,
+        /// Number of vertices in the mesh.
+        n_vertices: usize,
+    },
+    /// A vertex has a NaN or infinite coordinate.
+    #[error("vertex {index} is not finite: {value:?}")]
+    NonFiniteVertex {
+        /// Vertex number.
+        index: usize,
+        /// Its coordinates.
+        value: [f64; 3],
+    },
+    /// An attribute array does not have one entry per vertex.
+    #[error("{what} has {got} entries but the mesh has {n_vertices} vertices")]
+    AttributeLength {
+        /// Which attribute.
+        what: &'static str,
+        /// Entries found.
+        got: usize,
+        /// Vertices in the mesh.
+        n_vertices: usize,
+    },
+    /// A depth array does not have one entry per grid vertex.
+    #[error("expected {expected} vertex depths, got {got}")]
+    DepthCount {
+        /// Vertices in the grid.
+        expected: usize,
+        /// Depths given.
+        got: usize,
+    },
+    /// A malformed line in a text file (Cams, OBJ, ASCII PLY).
+    #[error("{path}:{line}: {message}")]
+    Parse {
+        /// File (or `<memory>`).
+        path: PathBuf,
+        /// 1-based line number (0 when unknown).
+        line: usize,
+        /// What was wrong.
+        message: String,
+    },
+    /// A rotation that is not orthonormal with determinant +1.
+    #[error("matrix is not a rotation (orthonormality error {0:e})")]
+    NotARotation(f64),
+    /// A file extension this crate cannot write or read.
+    #[error("unsupported mesh file extension {0:?} (expected .obj, .ply or .glb)")]
+    UnsupportedExtension(String),
+    /// A texture whose pixel buffer does not match its size.
+    #[error("texture of {width} x {height} needs {expected} bytes, got {got}")]
+    TextureSize {
+        /// Width in pixels.
+        width: u32,
+        /// Height in pixels.
+        height: u32,
+        /// Bytes expected (width * height * 3).
+        expected: usize,
+        /// Bytes given.
+        got: usize,
+    },
+    /// The Cams format stores one focal length; fx and fy differ.
+    #[error("the Cams format stores a single focal length, but fx = {fx} and fy = {fy} differ")]
+    NonSquarePixels {
+        /// Focal length along x.
+        fx: f64,
+        /// Focal length along y.
+        fy: f64,
+    },
+    /// An IO failure, with the file it concerned.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+impl MeshError {
+    pub(crate) fn parse(path: &std::path::Path, line: usize, message: impl Into<String>) -> Self {
+        Self::Parse { path: path.to_path_buf(), line, message: message.into() }
+    }
+    pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        Self::Io { path: path.to_path_buf(), source }
+    }
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = MeshError> = std::result::Result<T, E>;

@@ -1,0 +1,1 @@
+//! terramesh-render (being written).

@@ -1,0 +1,5 @@
+//! The `terramesh` command-line tool.
+
+fn main() -> anyhow::Result<()> {
+    Ok(())
+}
