@@ -1,1 +1,0 @@
-//! terramesh-map (being written).

@@ -1,0 +1,102 @@
+//! Architecture rules of DESIGN.md, checked on the manifests and sources: dependencies point down, the
+//! heavy libraries (faer, tch) enter through one crate each, every library says what it is for.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// Normal (non-dev, non-build) dependency names of every crate under `crates/`, by folder name.
+fn dependencies() -> BTreeMap<String, Vec<String>> {
+    let mut out = BTreeMap::new();
+    for entry in std::fs::read_dir(root().join("crates")).unwrap() {
+        let dir = entry.unwrap().path();
+        let Ok(text) = std::fs::read_to_string(dir.join("Cargo.toml")) else { continue };
+        let mut section = String::new();
+        let mut deps = Vec::new();
+        for line in text.lines().map(str::trim) {
+            if line.starts_with('[') {
+                section = line.trim_matches(['[', ']']).to_string();
+                if let Some(name) = section.strip_prefix("dependencies.") {
+                    deps.push(name.to_string());
+                }
+                continue;
+            }
+            if section == "dependencies" || section.starts_with("target.") && section.ends_with(".dependencies") {
+                if let Some((name, _)) = line.split_once('=') {
+                    let name = name.trim().trim_end_matches(".workspace").to_string();
+                    if !name.is_empty() && !name.starts_with('#') {
+                        deps.push(name);
+                    }
+                }
+            }
+        }
+        out.insert(dir.file_name().unwrap().to_string_lossy().into_owned(), deps);
+    }
+    out
+}
+
+#[test]
+fn heavy_libraries_enter_through_one_crate_each() {
+    let deps = dependencies();
+    for k in ["mesh", "render", "loss", "init", "data", "refine", "terramesh"] {
+        assert!(deps.contains_key(k), "crate `{k}` of DESIGN.md is missing, found {:?}", deps.keys());
+    }
+    for (krate, list) in &deps {
+        for d in list {
+            if d == "faer" {
+                assert_eq!(krate, "init", "only `init` may name faer, but `{krate}` does");
+            }
+            if d == "tch" || d == "torch-sys" {
+                assert!(
+                    krate == "refine" || krate == "terramesh",
+                    "only `refine` and the binary may name {d}, but `{krate}` does"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn dependencies_point_down() {
+    // Allowed workspace dependencies per DESIGN.md's crate table.
+    let allowed: BTreeMap<&str, &[&str]> = BTreeMap::from([
+        ("mesh", &[][..]),
+        ("render", &["mesh"][..]),
+        ("loss", &["mesh", "render"][..]),
+        ("init", &["mesh", "render", "loss"][..]),
+        ("data", &["mesh", "render"][..]),
+        ("map", &["mesh", "render"][..]),
+        ("refine", &["mesh", "render", "loss", "init", "data"][..]),
+        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map"][..]),
+    ]);
+    for (krate, list) in dependencies() {
+        let ok = allowed.get(krate.as_str()).unwrap_or_else(|| panic!("crate `{krate}` is not in DESIGN.md's map"));
+        for d in list.iter().filter_map(|d| d.strip_prefix("terramesh-")) {
+            assert!(ok.contains(&d), "`{krate}` must not depend on `{d}` (allowed: {ok:?})");
+        }
+    }
+}
+
+#[test]
+fn every_library_opens_with_its_purpose() {
+    for entry in std::fs::read_dir(root().join("crates")).unwrap() {
+        let lib = entry.unwrap().path().join("src/lib.rs");
+        if let Ok(text) = std::fs::read_to_string(&lib) {
+            let first = text.lines().next().unwrap_or("");
+            assert!(first.starts_with("//!"), "{} must open with a `//!` paragraph", lib.display());
+            let para: usize = text.lines().take_while(|l| l.starts_with("//!")).map(str::len).sum();
+            assert!(para > 120, "{}: the opening paragraph should say what the crate is and is not for", lib.display());
+        }
+    }
+}
+
+#[test]
+fn xtask_never_links_libtorch() {
+    let text = std::fs::read_to_string(root().join("xtask/Cargo.toml")).unwrap();
+    for banned in ["tch", "torch-sys", "terramesh-refine", "terramesh\""] {
+        assert!(!text.contains(banned), "xtask must not depend on {banned}");
+    }
+}

@@ -1,0 +1,193 @@
+//! `cargo xtask setup`: the Python virtual environment (torch for libtorch, pycolmap for SfM), cached per
+//! user and keyed by the pinned versions, linked into the workspace as `.terramesh/`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{Context, Result, bail};
+
+use crate::{run_checked, workspace_root};
+
+/// libtorch version tch 0.26 is built against; its build script rejects any other.
+pub const TORCH_VERSION: &str = "2.13.0";
+/// COLMAP's Python bindings used for the structure-from-motion sparse depths.
+pub const PYCOLMAP_VERSION: &str = "4.2.1";
+
+pub const HELP: &str = "\
+cargo xtask setup [--force]
+
+Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against)
+and pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths) in
+  $TERRAMESH_CACHE/venv-torch2.13.0-pycolmap4.2.1   (TERRAMESH_CACHE default: $XDG_CACHE_HOME/terramesh
+                                                     or ~/.cache/terramesh)
+or uses $TERRAMESH_VENV when set, then links the workspace to it:
+  .terramesh/libtorch -> <venv>/.../site-packages/torch   (read by .cargo/config.toml as LIBTORCH)
+  .terramesh/python   -> <venv>/bin/python               (exported as TERRAMESH_PYTHON by xtask)
+The download is ~4.7 GB once per machine; a clean clone reuses the cached environment, and a second run
+takes seconds. --force reinstalls the packages into the environment.
+";
+
+/// What the rest of xtask needs from the environment.
+pub struct Env {
+    /// The environment's interpreter.
+    pub python: PathBuf,
+    /// The `torch` package folder (holds `include/` and `lib/`).
+    pub libtorch: PathBuf,
+}
+
+impl Env {
+    /// Exports the environment to a child command.
+    pub fn apply(&self, cmd: &mut Command) {
+        cmd.env("TERRAMESH_PYTHON", &self.python)
+            .env("LIBTORCH", &self.libtorch)
+            .env("LIBTORCH_CXX11_ABI", "1")
+            .env_remove("LIBTORCH_USE_PYTORCH");
+    }
+}
+
+const MARKER: &str = ".terramesh-setup-ok";
+
+fn marker_text() -> String {
+    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION}\n")
+}
+
+fn venv_dir() -> Result<PathBuf> {
+    if let Some(v) = std::env::var_os("TERRAMESH_VENV").filter(|v| !v.is_empty()) {
+        return Ok(PathBuf::from(v));
+    }
+    let cache = if let Some(c) = std::env::var_os("TERRAMESH_CACHE").filter(|v| !v.is_empty()) {
+        PathBuf::from(c)
+    } else if let Some(x) = std::env::var_os("XDG_CACHE_HOME").filter(|v| !v.is_empty()) {
+        PathBuf::from(x).join("terramesh")
+    } else if let Some(h) = std::env::var_os("HOME").filter(|v| !v.is_empty()) {
+        PathBuf::from(h).join(".cache/terramesh")
+    } else {
+        bail!("cannot find a cache folder: set TERRAMESH_CACHE (or HOME)");
+    };
+    Ok(cache.join(format!("venv-torch{TORCH_VERSION}-pycolmap{PYCOLMAP_VERSION}")))
+}
+
+fn venv_python(venv: &Path) -> PathBuf {
+    venv.join("bin/python")
+}
+
+/// Ensures the environment exists and is linked into the workspace; returns where things are.
+pub fn setup(args: &[String]) -> Result<Env> {
+    let force = args.iter().any(|a| a == "--force");
+    let venv = venv_dir()?;
+    let python = venv_python(&venv);
+    let ready = !force
+        && python.exists()
+        && std::fs::read_to_string(venv.join(MARKER)).is_ok_and(|m| m == marker_text());
+    if !ready {
+        install(&venv, &python)?;
+    }
+    let libtorch = locate_torch(&python, &venv)?;
+    link_workspace(&libtorch, &python)?;
+    Ok(Env { python, libtorch })
+}
+
+fn install(venv: &Path, python: &Path) -> Result<()> {
+    if !python.exists() {
+        let base = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+        check_base_python(&base)?;
+        eprintln!("xtask setup: creating the virtual environment {}", venv.display());
+        if let Some(parent) = venv.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+        }
+        run_checked(Command::new(&base).args(["-m", "venv"]).arg(venv), "creating the virtual environment").context(
+            "`python3 -m venv` failed; on Debian/Ubuntu install the venv module (`apt-get install python3-venv`) \
+             or point PYTHON at another interpreter (3.10 to 3.13)",
+        )?;
+    }
+    eprintln!(
+        "xtask setup: installing torch=={TORCH_VERSION} and pycolmap=={PYCOLMAP_VERSION} (~4.7 GB, once per machine)"
+    );
+    run_checked(
+        Command::new(python).args([
+            "-m",
+            "pip",
+            "install",
+            "--disable-pip-version-check",
+            "--no-input",
+            &format!("torch=={TORCH_VERSION}"),
+            &format!("pycolmap=={PYCOLMAP_VERSION}"),
+            "numpy",
+        ]),
+        "pip install",
+    )
+    .context(
+        "installing the Python packages failed: check that PyPI is reachable and that the disk has ~6 GB free; \
+         a partial environment is repaired by running `cargo xtask setup` again",
+    )?;
+    let check = Command::new(python)
+        .args(["-c", "import torch, pycolmap; print(torch.__version__.split('+')[0], pycolmap.__version__)"])
+        .output()
+        .context("cannot run the environment's python")?;
+    let got = String::from_utf8_lossy(&check.stdout).trim().to_string();
+    let want = format!("{TORCH_VERSION} {PYCOLMAP_VERSION}");
+    if !check.status.success() || got != want {
+        bail!(
+            "the environment {} does not import torch and pycolmap at the pinned versions (got `{got}`, want `{want}`): {}",
+            venv.display(),
+            String::from_utf8_lossy(&check.stderr).trim()
+        );
+    }
+    std::fs::write(venv.join(MARKER), marker_text()).context("cannot write the set-up marker")?;
+    eprintln!("xtask setup: environment ready");
+    Ok(())
+}
+
+fn check_base_python(base: &str) -> Result<()> {
+    let out = Command::new(base)
+        .args(["-c", "import sys; print(sys.version_info[0], sys.version_info[1])"])
+        .output()
+        .with_context(|| format!("cannot run `{base}`: install Python 3.10 to 3.13 or set PYTHON"))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: Vec<u32> = text.split_whitespace().filter_map(|t| t.parse().ok()).collect();
+    match v.as_slice() {
+        [3, minor] if (10..=13).contains(minor) => Ok(()),
+        _ => bail!("`{base}` is Python {}, but torch=={TORCH_VERSION} needs 3.10 to 3.13; set PYTHON", text.trim()),
+    }
+}
+
+fn locate_torch(python: &Path, venv: &Path) -> Result<PathBuf> {
+    // Look on disk first: importing torch costs a second or two on every xtask call.
+    let lib = venv.join("lib");
+    if let Ok(entries) = std::fs::read_dir(&lib) {
+        for e in entries.flatten() {
+            let candidate = e.path().join("site-packages/torch");
+            if candidate.join("lib").is_dir() && candidate.join("include").is_dir() {
+                return Ok(candidate);
+            }
+        }
+    }
+    let out = Command::new(python)
+        .args(["-c", "import os, torch; print(os.path.dirname(torch.__file__))"])
+        .output()
+        .context("cannot run the environment's python")?;
+    if !out.status.success() {
+        bail!(
+            "torch is not importable from {}: run `cargo xtask setup --force`\n{}",
+            python.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Ok(PathBuf::from(String::from_utf8_lossy(&out.stdout).trim()))
+}
+
+fn link_workspace(libtorch: &Path, python: &Path) -> Result<()> {
+    let dir = workspace_root().join(".terramesh");
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for (name, target) in [("libtorch", libtorch), ("python", python)] {
+        let link = dir.join(name);
+        if std::fs::read_link(&link).is_ok_and(|t| t == target) {
+            continue;
+        }
+        let tmp = dir.join(format!(".{name}.tmp"));
+        let _ = std::fs::remove_file(&tmp);
+        std::os::unix::fs::symlink(target, &tmp).with_context(|| format!("cannot link {}", tmp.display()))?;
+        std::fs::rename(&tmp, &link).with_context(|| format!("cannot replace {}", link.display()))?;
+    }
+    Ok(())
+}
