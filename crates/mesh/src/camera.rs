@@ -117,17 +117,22 @@ pub struct CamsFile {
 
 impl CamsFile {
     /// Parses the text of a Cams file; `path` is only used in error messages.
+    ///
+    /// Errors are [`MeshError::Parse`] with the 1-based line at fault (for a file that ends too early,
+    /// the line after its last one). A rotation block that is orthonormal only to the precision it was
+    /// printed with (error below 1e-3, e.g. six decimals) is projected onto the nearest rotation.
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let eof = text.lines().count() + 1;
         let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
         let mut expect_keyword = |kw: &str| -> Result<()> {
             match lines.next() {
                 Some((_, l)) if l.eq_ignore_ascii_case(kw) => Ok(()),
                 Some((n, l)) => Err(MeshError::parse(path, n, format!("expected `{kw}`, found `{l}`"))),
-                None => Err(MeshError::parse(path, 0, format!("missing `{kw}` section"))),
+                None => Err(MeshError::parse(path, eof, format!("missing `{kw}` section"))),
             }
         };
         expect_keyword("intrinsic")?;
-        let (n, line) = lines.next().ok_or_else(|| MeshError::parse(path, 0, "missing intrinsic values"))?;
+        let (n, line) = lines.next().ok_or_else(|| MeshError::parse(path, eof, "missing intrinsic values"))?;
         let v = parse_numbers(line, path, n)?;
         if v.len() != 5 {
             return Err(MeshError::parse(path, n, format!("expected `f cx cy width height`, found {} numbers", v.len())));
@@ -141,7 +146,7 @@ impl CamsFile {
         // Re-borrow the iterator after the closure's use.
         let mut rest: Vec<(usize, &str)> = lines.collect();
         if rest.is_empty() || !rest[0].1.eq_ignore_ascii_case("extrinsic") {
-            let (n, l) = rest.first().copied().unwrap_or((0, "end of file"));
+            let (n, l) = rest.first().copied().unwrap_or((eof, "end of file"));
             return Err(MeshError::parse(path, n, format!("expected `extrinsic`, found `{l}`")));
         }
         rest.remove(0);
@@ -149,7 +154,7 @@ impl CamsFile {
         for (r, row) in m.iter_mut().enumerate() {
             let (n, l) = *rest
                 .get(r)
-                .ok_or_else(|| MeshError::parse(path, 0, format!("extrinsic has {r} rows, expected 4")))?;
+                .ok_or_else(|| MeshError::parse(path, eof, format!("extrinsic has {r} rows, expected 4")))?;
             let vals = parse_numbers(l, path, n)?;
             if vals.len() != 4 {
                 return Err(MeshError::parse(path, n, format!("extrinsic row has {} numbers, expected 4", vals.len())));
@@ -162,8 +167,13 @@ impl CamsFile {
             return Err(MeshError::parse(path, n, "last extrinsic row must be `0 0 0 1`"));
         }
         let mat = DMat4::from_cols_array_2d(&m).transpose();
+        let r = DMat3::from_mat4(mat);
+        let ortho_err = (r.transpose() * r - DMat3::IDENTITY).to_cols_array().iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        // Rotations printed to full precision pass unchanged (so text round trips are exact); rotations
+        // printed with a few decimals are projected before the strict check in `Pose::new`.
+        let r = if ortho_err > 1e-10 && ortho_err < 1e-3 && r.determinant() > 0.0 { nearest_rotation(r) } else { r };
         let world_from_camera =
-            Pose::from_matrix(mat).map_err(|e| MeshError::parse(path, rest[0].0, e.to_string()))?;
+            Pose::new(r, mat.w_axis.truncate()).map_err(|e| MeshError::parse(path, rest[0].0, e.to_string()))?;
         Ok(Self { camera, world_from_camera })
     }
 
@@ -191,6 +201,15 @@ impl CamsFile {
     pub fn write(&self, path: &Path) -> Result<()> {
         crate::io::write_atomic(path, self.to_text()?.as_bytes())
     }
+}
+
+/// The rotation nearest to an almost-orthonormal `r` (polar decomposition by Newton iteration,
+/// R <- (R + R^-T) / 2, which converges quadratically from close starts).
+fn nearest_rotation(mut r: DMat3) -> DMat3 {
+    for _ in 0..8 {
+        r = (r + r.inverse().transpose()) * 0.5;
+    }
+    r
 }
 
 fn parse_numbers(line: &str, path: &Path, n: usize) -> Result<Vec<f64>> {

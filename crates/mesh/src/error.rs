@@ -100,6 +100,48 @@ pub enum MeshError {
         /// Focal length along y.
         fy: f64,
     },
+    /// A malformed binary file (binary PLY), with the byte offset where reading failed.
+    #[error("{path}: at byte {offset}: {message}")]
+    Binary {
+        /// File (or `<memory>`).
+        path: PathBuf,
+        /// Byte offset from the start of the file.
+        offset: usize,
+        /// What was wrong.
+        message: String,
+    },
+    /// A `.glb` file that is not valid glTF 2.0 or uses features this crate does not read.
+    #[error("{path}: {message}")]
+    Gltf {
+        /// File (or `<memory>`).
+        path: PathBuf,
+        /// What was wrong.
+        message: String,
+    },
+    /// A PNG texture that could not be encoded or decoded.
+    #[error("PNG texture: {0}")]
+    Png(String),
+    /// A texture was given for a mesh without texture coordinates, so it could not be mapped.
+    #[error("a texture needs per-vertex texture coordinates, but the mesh has none")]
+    TextureWithoutUvs,
+    /// glTF stores f32 positions; this vertex overflows f32.
+    #[error("vertex {index} = {value:?} is outside the f32 range that glTF stores")]
+    F32Overflow {
+        /// Vertex number.
+        index: usize,
+        /// Its coordinates.
+        value: [f64; 3],
+    },
+    /// A file that would exceed its format's size limit (4 GiB for `.glb`).
+    #[error("{what} needs {bytes} bytes, more than the format's limit of {limit}")]
+    TooLarge {
+        /// What is too large.
+        what: &'static str,
+        /// Bytes needed.
+        bytes: u64,
+        /// The format's limit.
+        limit: u64,
+    },
     /// An IO failure, with the file it concerned.
     #[error("{path}: {source}")]
     Io {
@@ -114,6 +156,12 @@ pub enum MeshError {
 impl MeshError {
     pub(crate) fn parse(path: &std::path::Path, line: usize, message: impl Into<String>) -> Self {
         Self::Parse { path: path.to_path_buf(), line, message: message.into() }
+    }
+    pub(crate) fn binary(path: &std::path::Path, offset: usize, message: impl Into<String>) -> Self {
+        Self::Binary { path: path.to_path_buf(), offset, message: message.into() }
+    }
+    pub(crate) fn gltf(path: &std::path::Path, message: impl Into<String>) -> Self {
+        Self::Gltf { path: path.to_path_buf(), message: message.into() }
     }
     pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
         Self::Io { path: path.to_path_buf(), source }

@@ -23,6 +23,8 @@ pub struct GridMesh {
     height: u32,
     du: f64,
     dv: f64,
+    span_u: f64,
+    span_v: f64,
     faces: Vec<[u32; 3]>,
     edges: Vec<[u32; 2]>,
     adj_ptr: Vec<usize>,
@@ -94,6 +96,8 @@ impl GridMesh {
             height,
             du: span_u / (n - 1) as f64,
             dv: span_v / (n - 1) as f64,
+            span_u,
+            span_v,
             faces,
             edges,
             adj_ptr,
@@ -147,10 +151,14 @@ impl GridMesh {
     }
 
     /// Pixel position (u, v) of vertex `i`.
+    ///
+    /// Computed as -2 + span * c / (n - 1) so that the last row and column land exactly on W + 1 and
+    /// H + 1, where [`GridMesh::locate`] still finds them.
     #[inline]
     pub fn vertex_uv(&self, i: usize) -> DVec2 {
         let (r, c) = (i / self.n, i % self.n);
-        DVec2::new(GRID_MARGIN_LOW + c as f64 * self.du, GRID_MARGIN_LOW + r as f64 * self.dv)
+        let cells = (self.n - 1) as f64;
+        DVec2::new(GRID_MARGIN_LOW + self.span_u * c as f64 / cells, GRID_MARGIN_LOW + self.span_v * r as f64 / cells)
     }
 
     /// Pixel positions of all vertices.
@@ -209,11 +217,13 @@ impl GridMesh {
 
     /// Which face contains pixel position `uv`, with barycentrics, in O(1); `None` outside the grid.
     ///
-    /// Points on the shared diagonal belong to the upper-left face [a, d, b].
+    /// The grid is the closed box [-2, W + 1] x [-2, H + 1]. Points on the shared diagonal belong to the
+    /// upper-left face [a, d, b]; points on other shared edges to the cell below or to the right.
     pub fn locate(&self, uv: DVec2) -> Option<GridLocation> {
-        let x = (uv.x - GRID_MARGIN_LOW) / self.du;
-        let y = (uv.y - GRID_MARGIN_LOW) / self.dv;
         let cells = (self.n - 1) as f64;
+        // Scaling by cells / span (not dividing by the rounded cell size) maps W + 1 exactly to n - 1.
+        let x = (uv.x - GRID_MARGIN_LOW) * cells / self.span_u;
+        let y = (uv.y - GRID_MARGIN_LOW) * cells / self.span_v;
         if !(x >= 0.0 && y >= 0.0 && x <= cells && y <= cells) {
             return None;
         }

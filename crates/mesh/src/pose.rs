@@ -27,7 +27,9 @@ impl Pose {
     pub fn new(rotation: DMat3, translation: DVec3) -> Result<Self> {
         let err = (rotation.transpose() * rotation - DMat3::IDENTITY).to_cols_array().iter().fold(0.0f64, |a, v| a.max(v.abs()));
         let det = rotation.determinant();
-        if !(err < 1e-6) || !((det - 1.0).abs() < 1e-6) || !translation.is_finite() {
+        // Written so that NaN entries fail the check.
+        let is_rotation = err < 1e-6 && (det - 1.0).abs() < 1e-6;
+        if !is_rotation || !translation.is_finite() {
             return Err(MeshError::NotARotation(err.max((det - 1.0).abs())));
         }
         Ok(Self { rotation, translation })

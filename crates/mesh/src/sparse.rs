@@ -17,6 +17,9 @@ pub struct CsrMatrix {
 
 impl CsrMatrix {
     /// Builds a matrix from (row, col, value) triplets; duplicates are summed.
+    ///
+    /// # Panics
+    /// If a triplet lies outside `nrows` x `ncols` (the triplets are built by code, never read from input).
     pub fn from_triplets(nrows: usize, ncols: usize, mut triplets: Vec<(u32, u32, f64)>) -> Self {
         triplets.sort_unstable_by_key(|&(r, c, _)| (r, c));
         let mut row_ptr = vec![0usize; nrows + 1];
@@ -52,12 +55,18 @@ impl CsrMatrix {
     }
 
     /// y = A x for a vector x of length `ncols`.
+    ///
+    /// # Panics
+    /// If `x.len() != ncols`.
     pub fn mul_vec(&self, x: &[f64]) -> Vec<f64> {
         assert_eq!(x.len(), self.ncols, "vector length must equal the column count");
         (0..self.nrows).map(|r| self.row(r).map(|(c, v)| v * x[c]).sum()).collect()
     }
 
     /// Y = A X for a matrix X given as one 3-vector per column index (e.g. vertex positions).
+    ///
+    /// # Panics
+    /// If `x.len() != ncols`.
     pub fn mul_vec3(&self, x: &[glam::DVec3]) -> Vec<glam::DVec3> {
         assert_eq!(x.len(), self.ncols, "vector length must equal the column count");
         (0..self.nrows).map(|r| self.row(r).map(|(c, v)| x[c] * v).sum()).collect()

@@ -47,15 +47,15 @@ impl TriMesh {
                 return Err(MeshError::FaceIndexOutOfRange { face, index, n_vertices: n });
             }
         }
-        if let Some(c) = &self.colors {
-            if c.len() != n {
-                return Err(MeshError::AttributeLength { what: "colors", got: c.len(), n_vertices: n });
-            }
+        if let Some(c) = &self.colors
+            && c.len() != n
+        {
+            return Err(MeshError::AttributeLength { what: "colors", got: c.len(), n_vertices: n });
         }
-        if let Some(t) = &self.uvs {
-            if t.len() != n {
-                return Err(MeshError::AttributeLength { what: "uvs", got: t.len(), n_vertices: n });
-            }
+        if let Some(t) = &self.uvs
+            && t.len() != n
+        {
+            return Err(MeshError::AttributeLength { what: "uvs", got: t.len(), n_vertices: n });
         }
         Ok(())
     }
@@ -117,15 +117,18 @@ impl TriMesh {
         TriMesh { vertices: a_from_b.transform_points(&self.vertices), ..self.clone() }
     }
 
-    /// Appends `other`, re-indexing its faces. Colours / UVs survive only if both meshes have them.
+    /// Appends `other`, re-indexing its faces. Colours / UVs survive only if both meshes have them
+    /// (a mesh without vertices counts as having any attribute).
     pub fn merge(&mut self, other: &TriMesh) {
         let offset = self.vertices.len() as u32;
         let had_vertices = !self.vertices.is_empty();
+        let other_empty = other.vertices.is_empty();
         self.colors = match (self.colors.take(), &other.colors) {
             (Some(mut a), Some(b)) => {
                 a.extend_from_slice(b);
                 Some(a)
             }
+            (Some(a), None) if other_empty => Some(a),
             (None, Some(b)) if !had_vertices => Some(b.clone()),
             _ => None,
         };
@@ -134,6 +137,7 @@ impl TriMesh {
                 a.extend_from_slice(b);
                 Some(a)
             }
+            (Some(a), None) if other_empty => Some(a),
             (None, Some(b)) if !had_vertices => Some(b.clone()),
             _ => None,
         };

@@ -1,5 +1,142 @@
-//! The `terramesh` command-line tool.
+//! The `terramesh` command-line tool: reconstruct a keyframe mesh from sparse depth, evaluate any mesh
+//! against ground-truth depth, and evaluate whole datasets (the paper's Table I).
 
-fn main() -> anyhow::Result<()> {
+mod cli_camera;
+mod evaluate;
+mod metrics;
+mod methods;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use terramesh_data::image_io::{read_depth_png, read_sparse_png};
+use terramesh_mesh::io::{MeshFormat, read_mesh, write_mesh};
+
+use crate::cli_camera::CameraArgs;
+use crate::methods::{InitArgs, Method, Reconstructor};
+
+/// Metric terrain meshes from aerial keyframes (Feng & Atanasov, ICRA 2021, made fast).
+#[derive(Parser)]
+#[command(name = "terramesh", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Build the mesh of one keyframe from its sparse depth PNG and write it as OBJ, PLY or GLB.
+    Reconstruct(ReconstructArgs),
+    /// Score a mesh (camera frame; any OBJ / PLY / GLB) against a ground-truth depth PNG: l2, l3, coverage.
+    Eval(EvalArgs),
+    /// Reconstruct and score every keyframe of a dataset split with several methods; print Table I.
+    Evaluate(evaluate::EvaluateArgs),
+}
+
+#[derive(clap::Args)]
+struct ReconstructArgs {
+    /// Sparse depth: a 16-bit grey PNG, metres = value / depth-scale, 0 = no measurement. Its size is the image size.
+    #[arg(long, value_name = "SPARSE.png")]
+    sparse: PathBuf,
+    /// Depth PNG scale: metres = value / scale (64 for WHU-like data, 100 for SensatUrban-like data).
+    #[arg(long, value_name = "S")]
+    depth_scale: f64,
+    #[command(flatten)]
+    camera: CameraArgs,
+    /// Reconstruction method: `init` (fast sparse-linear initialiser on a regular grid) or `sdtri`
+    /// (Delaunay triangulation of the sparse pixels, the paper's baseline).
+    #[arg(long, default_value = "init")]
+    method: Method,
+    #[command(flatten)]
+    init: InitArgs,
+    /// Output mesh in the camera frame; the extension picks the format (.obj, .ply, .glb).
+    #[arg(long, value_name = "MESH")]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// The mesh to score, in the camera frame of the depth image (.obj, .ply or .glb).
+    #[arg(long, value_name = "MESH")]
+    mesh: PathBuf,
+    /// Ground-truth depth: a 16-bit grey PNG, metres = value / depth-scale, 0 = invalid.
+    #[arg(long, value_name = "DEPTH.png")]
+    gt_depth: PathBuf,
+    /// Depth PNG scale: metres = value / scale.
+    #[arg(long, value_name = "S")]
+    depth_scale: f64,
+    #[command(flatten)]
+    camera: CameraArgs,
+    /// Print one JSON object with exactly the keys l2, l3 and coverage.
+    #[arg(long)]
+    json: bool,
+    /// Chamfer samples on each side of l3.
+    #[arg(long, default_value_t = terramesh_loss::DEFAULT_SAMPLES)]
+    samples: usize,
+    /// Seed of the l3 samples (fixed for evaluation so that numbers are comparable).
+    #[arg(long, default_value_t = metrics::EVAL_SEED)]
+    seed: u64,
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Reconstruct(a) => reconstruct(a),
+        Command::Eval(a) => eval(a),
+        Command::Evaluate(a) => evaluate::run(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn check_scale(scale: f64) -> Result<()> {
+    if !(scale.is_finite() && scale > 0.0) {
+        bail!("--depth-scale must be a finite number > 0, got {scale}");
+    }
+    Ok(())
+}
+
+fn reconstruct(a: ReconstructArgs) -> Result<()> {
+    check_scale(a.depth_scale)?;
+    // Refuse an unknown extension before doing any work, so nothing is half-written.
+    MeshFormat::from_path(&a.out)?;
+    let sparse = read_sparse_png(&a.sparse, a.depth_scale)?;
+    let camera = a.camera.resolve(sparse.width, sparse.height)?;
+    let measurements = methods::measurements(&sparse);
+    let mut reconstructor = Reconstructor::new(a.method, &a.init, camera)?;
+    let started = Instant::now();
+    let out = reconstructor.reconstruct(&measurements).with_context(|| format!("reconstructing {}", a.sparse.display()))?;
+    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+    write_mesh(&a.out, &out.mesh)?;
+    eprintln!(
+        "{}: {} vertices, {} faces from {} of {} measurements ({}) in {elapsed_ms:.2} ms -> {}",
+        a.method,
+        out.mesh.vertices.len(),
+        out.mesh.faces.len(),
+        out.used,
+        measurements.len(),
+        out.note,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    check_scale(a.depth_scale)?;
+    let mesh = read_mesh(&a.mesh)?;
+    let depth = read_depth_png(&a.gt_depth, a.depth_scale)?;
+    let camera = a.camera.resolve(depth.width, depth.height)?;
+    let target = metrics::Target::new(&depth.depth_m, &camera, a.samples, a.seed)
+        .with_context(|| format!("building the l3 target from {}", a.gt_depth.display()))?;
+    let m = target.score(&mesh).with_context(|| format!("scoring {}", a.mesh.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string(&m)?);
+    } else {
+        println!("l2 {:.6}\nl3 {:.6}\ncoverage {:.6}", m.l2, m.l3, m.coverage);
+    }
     Ok(())
 }

@@ -1,0 +1,263 @@
+//! `terramesh evaluate`: every keyframe of a split, every method, every sparse-depth variant, scored with
+//! the DESIGN.md metrics and summarised as the paper's Table I.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use terramesh_data::Dataset;
+use terramesh_mesh::Camera;
+use terramesh_mesh::io::write_mesh;
+
+use crate::methods::{InitArgs, Method, Reconstructor, measurements};
+use crate::metrics::{EVAL_SEED, Metrics, Target};
+
+/// Which sparse depths to evaluate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Noise {
+    /// `Pcds_N_gt`: ground-truth depth at the SfM feature pixels.
+    Clean,
+    /// `Pcds_N`: the structure-from-motion depths.
+    Noisy,
+    /// Both.
+    Both,
+}
+
+/// Options of `terramesh evaluate`.
+#[derive(clap::Args)]
+pub struct EvaluateArgs {
+    /// Dataset root in the TerrainMesh_Data layout (`split/seq/{Cams,Images,Depths,Pcds_N,Pcds_N_gt}`).
+    #[arg(long, value_name = "DIR")]
+    data: PathBuf,
+    /// Depth PNG scale (metres = value / scale); default: `depth_scale` of the dataset's manifest.json.
+    #[arg(long, value_name = "S")]
+    depth_scale: Option<f64>,
+    /// Split to evaluate.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Methods, comma separated (sdtri, init, init-ls, init-original, init-huber).
+    #[arg(long, value_delimiter = ',', default_value = "sdtri,init")]
+    methods: Vec<Method>,
+    /// Sparse-depth counts N (the `Pcds_N` folders), comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "1000")]
+    points: Vec<usize>,
+    /// Noiseless (`Pcds_N_gt`), noisy SfM (`Pcds_N`) or both.
+    #[arg(long, default_value = "both")]
+    noise: Noise,
+    #[command(flatten)]
+    init: InitArgs,
+    /// Write every reconstructed mesh (PLY, camera frame) under DIR/<method>/<N>[-noisy]/<seq>/NNNN.ply.
+    #[arg(long, value_name = "DIR")]
+    meshes: Option<PathBuf>,
+    /// Write the summary table (Markdown) to this file.
+    #[arg(long, value_name = "FILE")]
+    table: Option<PathBuf>,
+    /// Write every per-frame score (JSON) to this file.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+    /// Evaluate at most this many keyframes per sequence (0 = all).
+    #[arg(long, default_value_t = 0)]
+    max_frames: usize,
+}
+
+/// The score of one (frame, method, variant).
+#[derive(serde::Serialize)]
+struct FrameScore {
+    sequence: String,
+    frame: String,
+    method: String,
+    points: usize,
+    noisy: bool,
+    measurements: usize,
+    vertices: usize,
+    millis: f64,
+    #[serde(flatten)]
+    metrics: Metrics,
+}
+
+/// Reads `depth_scale` from `root/manifest.json`.
+fn manifest_depth_scale(root: &Path) -> Result<f64> {
+    let path = root.join("manifest.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("no --depth-scale given and cannot read {}", path.display()))?;
+    let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    json.get("depth_scale")
+        .and_then(serde_json::Value::as_f64)
+        .with_context(|| format!("{} has no numeric `depth_scale`; pass --depth-scale", path.display()))
+}
+
+/// Runs the evaluation.
+pub fn run(a: EvaluateArgs) -> Result<()> {
+    let scale = match a.depth_scale {
+        Some(s) => s,
+        None => manifest_depth_scale(&a.data)?,
+    };
+    crate::check_scale(scale)?;
+    let dataset = Dataset::open(&a.data, scale)?;
+    let sequences = dataset.sequences(&a.split)?;
+    if sequences.is_empty() {
+        bail!("split `{}` of {} has no sequences", a.split, a.data.display());
+    }
+    let variants: Vec<(usize, bool)> = a
+        .points
+        .iter()
+        .flat_map(|&n| match a.noise {
+            Noise::Clean => vec![(n, false)],
+            Noise::Noisy => vec![(n, true)],
+            Noise::Both => vec![(n, false), (n, true)],
+        })
+        .collect();
+    let mut frames = Vec::new();
+    for seq in &sequences {
+        let mut ids = seq.frame_ids()?;
+        if a.max_frames > 0 {
+            ids.truncate(a.max_frames);
+        }
+        frames.extend(ids.into_iter().map(|id| (seq, id)));
+    }
+    let bar = ProgressBar::new(frames.len() as u64).with_style(
+        ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} keyframes, {elapsed} (eta {eta})")?
+            .progress_chars("=> "),
+    );
+    bar.set_message("evaluate");
+    let mut reconstructors: Vec<Reconstructor> = Vec::new();
+    let mut scores = Vec::new();
+    let mut skipped: BTreeMap<String, usize> = BTreeMap::new();
+    for (seq, id) in &frames {
+        let cams = seq.read_cams(id)?;
+        let depth = seq.read_depth(id)?;
+        let camera = cams.camera;
+        let target = Target::new(&depth.depth_m, &camera, terramesh_loss::DEFAULT_SAMPLES, EVAL_SEED)
+            .with_context(|| format!("{}/{id}: building the l3 target", seq.name()))?;
+        if reconstructors.first().is_none_or(|r| r.camera() != &camera) {
+            reconstructors =
+                a.methods.iter().map(|&m| Reconstructor::new(m, &a.init, camera)).collect::<Result<_>>()?;
+        }
+        for &(n, noisy) in &variants {
+            let sparse = match seq.read_sparse(id, n, noisy) {
+                Ok(s) => s,
+                Err(e) => {
+                    *skipped.entry(format!("{} (N = {n}, noisy = {noisy}): {e}", seq.name())).or_default() += 1;
+                    continue;
+                }
+            };
+            let meas = measurements(&sparse);
+            for r in reconstructors.iter_mut() {
+                let started = Instant::now();
+                let out = r.reconstruct(&meas);
+                let millis = started.elapsed().as_secs_f64() * 1e3;
+                let out = match out {
+                    Ok(o) => o,
+                    Err(e) => {
+                        *skipped.entry(format!("{} failed: {e:#}", r.method())).or_default() += 1;
+                        continue;
+                    }
+                };
+                let metrics = match target.score(&out.mesh) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        *skipped.entry(format!("{} not scorable: {e:#}", r.method())).or_default() += 1;
+                        continue;
+                    }
+                };
+                if let Some(dir) = &a.meshes {
+                    let variant = if noisy { format!("{n}-noisy") } else { n.to_string() };
+                    let path = dir.join(r.method().to_string()).join(variant).join(seq.name()).join(format!("{id}.ply"));
+                    std::fs::create_dir_all(path.parent().expect("mesh path has a parent"))?;
+                    write_mesh(&path, &out.mesh)?;
+                }
+                scores.push(FrameScore {
+                    sequence: seq.name().to_string(),
+                    frame: id.clone(),
+                    method: r.method().to_string(),
+                    points: n,
+                    noisy,
+                    measurements: meas.len(),
+                    vertices: out.mesh.vertices.len(),
+                    millis,
+                    metrics,
+                });
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    for (why, count) in &skipped {
+        eprintln!("skipped {count} x {why}");
+    }
+    if scores.is_empty() {
+        bail!("nothing could be evaluated in split `{}` of {}", a.split, a.data.display());
+    }
+    let camera = reconstructors.first().map(|r| *r.camera());
+    let table = summary_table(&scores, &a, camera, frames.len());
+    print!("{table}");
+    if let Some(path) = &a.table {
+        terramesh_mesh::io::write_atomic(path, table.as_bytes())?;
+        eprintln!("table written to {}", path.display());
+    }
+    if let Some(path) = &a.json {
+        terramesh_mesh::io::write_atomic(path, serde_json::to_string_pretty(&scores)?.as_bytes())?;
+        eprintln!("per-frame scores written to {}", path.display());
+    }
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+/// Table I layout: one row per (metric, N, noise), one column per method; means over keyframes.
+fn summary_table(scores: &[FrameScore], a: &EvaluateArgs, camera: Option<Camera>, frames: usize) -> String {
+    let methods: Vec<String> = a.methods.iter().map(ToString::to_string).collect();
+    let mut groups: BTreeMap<(usize, bool, String), Vec<&FrameScore>> = BTreeMap::new();
+    for s in scores {
+        groups.entry((s.points, s.noisy, s.method.clone())).or_default().push(s);
+    }
+    let mut rows: Vec<(usize, bool)> = groups.keys().map(|(n, noisy, _)| (*n, *noisy)).collect();
+    rows.dedup();
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "Split `{}` of `{}`: {frames} keyframes{}; grid {} x {} for the initialiser. Means over keyframes (metres); time = median per keyframe.\n",
+        a.split,
+        a.data.display(),
+        camera.map(|c| format!(" of {} x {} px (f = {:.0} px)", c.width, c.height, c.fx)).unwrap_or_default(),
+        a.init.grid,
+        a.init.grid,
+    );
+    let header = |out: &mut String, first: &str| {
+        let _ = writeln!(out, "| {first} | sparse points | {} |", methods.join(" | "));
+        let _ = writeln!(out, "|---|---|{}", "---|".repeat(methods.len()));
+    };
+    type Pick = fn(&FrameScore) -> f64;
+    let blocks: [(&str, Pick, bool); 4] = [
+        ("l2", |s| s.metrics.l2, true),
+        ("l3", |s| s.metrics.l3, true),
+        ("coverage", |s| s.metrics.coverage, true),
+        ("time (ms)", |s| s.millis, false),
+    ];
+    header(&mut out, "metric");
+    for (name, pick, mean) in blocks {
+        for &(n, noisy) in &rows {
+            let cells: Vec<String> = methods
+                .iter()
+                .map(|m| match groups.get(&(n, noisy, m.clone())) {
+                    Some(g) if !g.is_empty() => {
+                        let v: Vec<f64> = g.iter().map(|s| pick(s)).collect();
+                        let x = if mean { v.iter().sum::<f64>() / v.len() as f64 } else { median(v) };
+                        format!("{x:.3}")
+                    }
+                    _ => "—".into(),
+                })
+                .collect();
+            let label = if noisy { format!("{n}+noise") } else { n.to_string() };
+            let _ = writeln!(out, "| {name} | {label} | {} |", cells.join(" | "));
+        }
+    }
+    out
+}

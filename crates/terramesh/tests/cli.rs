@@ -1,0 +1,193 @@
+//! The `terramesh` binary end to end: reconstruct and eval on a plane with known depth, and every bad
+//! input the CLI promises to reject with a one-line error, exit code 1 and no output file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use terramesh_data::image_io::write_u16_png;
+
+const W: u32 = 64;
+const H: u32 = 48;
+const SCALE: f64 = 100.0;
+const INTRINSICS: &str = "80,80,32,24";
+
+/// A tilted plane: inverse depth affine in the pixel coordinates, about 50 m away.
+fn plane_depth(u: f64, v: f64) -> f64 {
+    50.0 / (1.0 + 0.004 * (u - 32.0) - 0.003 * (v - 24.0))
+}
+
+fn quantise(d: f64) -> u16 {
+    (d * SCALE).round() as u16
+}
+
+struct Fixture {
+    dir: tempfile::TempDir,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        let f = Self { dir: tempfile::tempdir().unwrap() };
+        let dense: Vec<u16> = (0..W * H)
+            .map(|i| quantise(plane_depth((i % W) as f64 + 0.5, (i / W) as f64 + 0.5)))
+            .collect();
+        write_u16_png(&f.path("depth.png"), W, H, &dense).unwrap();
+        // Sparse: every 5th pixel of every 4th row, the rest 0.
+        let sparse: Vec<u16> =
+            (0..W * H).map(|i| if (i / W) % 4 == 1 && (i % W) % 5 == 2 { dense[i as usize] } else { 0 }).collect();
+        write_u16_png(&f.path("sparse.png"), W, H, &sparse).unwrap();
+        write_u16_png(&f.path("empty.png"), W, H, &vec![0u16; (W * H) as usize]).unwrap();
+        let grey8 = image::GrayImage::from_pixel(W, H, image::Luma([7u8]));
+        grey8.save(f.path("grey8.png")).unwrap();
+        std::fs::write(
+            f.path("cams.txt"),
+            "intrinsic\n80 32 24 64 48\n\nextrinsic\n1 0 0 0\n0 -1 0 0\n0 0 -1 100\n0 0 0 1\n",
+        )
+        .unwrap();
+        f
+    }
+
+    fn path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+}
+
+fn terramesh(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_terramesh")).args(args).output().unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn reconstruct(f: &Fixture, method: &str, out: &Path, camera: &[&str]) -> Output {
+    let sparse = f.path("sparse.png");
+    let mut args = vec!["reconstruct", "--sparse", s(&sparse), "--depth-scale", "100", "--method", method, "--out", s(out)];
+    args.extend_from_slice(camera);
+    terramesh(&args)
+}
+
+fn eval_json(f: &Fixture, mesh: &Path) -> serde_json::Map<String, serde_json::Value> {
+    let depth = f.path("depth.png");
+    let out = terramesh(&[
+        "eval", "--mesh", s(mesh), "--gt-depth", s(&depth), "--depth-scale", "100", "--intrinsics", INTRINSICS, "--json",
+    ]);
+    assert!(out.status.success(), "eval failed: {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v.as_object().unwrap().clone()
+}
+
+/// Asserts the one-line error contract: exit code 1, a single `error:` line mentioning `needle`.
+fn assert_rejected(out: &Output, needle: &str) {
+    assert_eq!(out.status.code(), Some(1), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected one error line, got {err:?}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    assert!(err.contains(needle), "error should mention {needle:?}: {err}");
+}
+
+#[test]
+fn init_reconstructs_a_plane_and_eval_scores_it() {
+    let f = Fixture::new();
+    for (method, ext) in [("init", "obj"), ("init", "ply"), ("sdtri", "glb"), ("init-ls", "obj")] {
+        let mesh = f.path(&format!("{method}.{ext}"));
+        let out = reconstruct(&f, method, &mesh, &["--intrinsics", INTRINSICS]);
+        assert!(out.status.success(), "{method}: {}", String::from_utf8_lossy(&out.stderr));
+        let m = eval_json(&f, &mesh);
+        let keys: Vec<&str> = m.keys().map(String::as_str).collect();
+        assert_eq!(keys, ["coverage", "l2", "l3"], "eval --json prints exactly l2, l3, coverage");
+        let (l2, l3, coverage) = (m["l2"].as_f64().unwrap(), m["l3"].as_f64().unwrap(), m["coverage"].as_f64().unwrap());
+        // A plane is reproduced to 1e-3 relative (50 m -> 5 cm): beyond the 1 cm depth quantisation, the
+        // uniform Laplacian's border rows do not vanish on affine functions and bend the mesh margin a
+        // little. l3 is then the sampling floor (10 000 samples over ~40 m x 30 m), well under a metre.
+        assert!(l2 < 0.05, "{method}: l2 = {l2}");
+        assert!(l3 > 0.0 && l3 < 0.5, "{method}: l3 = {l3}");
+        if method.starts_with("init") {
+            // The grid spans the whole image with a margin: every valid pixel is covered.
+            assert!((coverage - 1.0).abs() < 1e-12, "{method}: coverage = {coverage}");
+        } else {
+            // SD-tri covers only the convex hull of the sparse pixels.
+            assert!(coverage > 0.6 && coverage < 1.0, "sdtri: coverage = {coverage}");
+        }
+    }
+}
+
+#[test]
+fn camera_file_and_intrinsics_give_the_same_mesh() {
+    let f = Fixture::new();
+    let (a, b) = (f.path("a.obj"), f.path("b.obj"));
+    assert!(reconstruct(&f, "init", &a, &["--intrinsics", INTRINSICS]).status.success());
+    let cams = f.path("cams.txt");
+    assert!(reconstruct(&f, "init", &b, &["--camera", s(&cams)]).status.success());
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}
+
+#[test]
+fn eval_scores_a_mesh_written_by_another_tool() {
+    let f = Fixture::new();
+    // Two triangles of the plane z = 50 m covering the whole view, as a minimal foreign OBJ (quad face).
+    let corner = |u: f64, v: f64| format!("v {} {} 50\n", (u - 32.0) / 80.0 * 50.0, (v - 24.0) / 80.0 * 50.0);
+    let obj = format!("# exported elsewhere\n{}{}{}{}f 1 4 3 2\n", corner(-5.0, -5.0), corner(70.0, -5.0), corner(70.0, 55.0), corner(-5.0, 55.0));
+    let mesh = f.path("foreign.obj");
+    std::fs::write(&mesh, obj).unwrap();
+    let m = eval_json(&f, &mesh);
+    // Mean |50 - plane depth| over the image, computed here in closed form by summation.
+    let mut sum = 0.0;
+    for i in 0..W * H {
+        let d = quantise(plane_depth((i % W) as f64 + 0.5, (i / W) as f64 + 0.5)) as f64 / SCALE;
+        sum += (50.0 - d).abs();
+    }
+    let expect = sum / (W * H) as f64;
+    assert!((m["l2"].as_f64().unwrap() - expect).abs() < 1e-9, "l2 {} vs {expect}", m["l2"]);
+    assert_eq!(m["coverage"].as_f64().unwrap(), 1.0);
+}
+
+#[test]
+fn bad_inputs_fail_with_one_line_and_write_nothing() {
+    let f = Fixture::new();
+    let cam = ["--intrinsics", INTRINSICS];
+    let out = f.path("out.obj");
+    let missing = f.path("missing.png");
+    let missing_mesh = f.path("missing.obj");
+    let grey8 = f.path("grey8.png");
+    let empty = f.path("empty.png");
+    let sparse = f.path("sparse.png");
+    let base = |sparse: &Path, out: &Path| -> Vec<String> {
+        ["reconstruct", "--sparse", s(sparse), "--depth-scale", "100", "--out", s(out), "--intrinsics", INTRINSICS]
+            .map(String::from)
+            .to_vec()
+    };
+    let run = |args: Vec<String>| terramesh(&args.iter().map(String::as_str).collect::<Vec<_>>());
+
+    assert_rejected(&run(base(&missing, &out)), "missing.png");
+    assert_rejected(&run(base(&grey8, &out)), "grey8.png");
+    assert_rejected(&run(base(&empty, &out)), "measurement");
+    assert_rejected(&run(base(&sparse, &f.path("out.stl"))), "stl");
+    let mut bad_scale = base(&sparse, &out);
+    bad_scale[4] = "0".into();
+    assert_rejected(&run(bad_scale), "depth-scale");
+    let mut bad_intr = base(&sparse, &out);
+    bad_intr[8] = "80,80,32".into();
+    assert_rejected(&run(bad_intr), "four numbers");
+    let wrong_size = f.path("wrong.txt");
+    std::fs::write(&wrong_size, "intrinsic\n80 32 24 640 480\n\nextrinsic\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let out2 = reconstruct(&f, "init", &out, &["--camera", s(&wrong_size)]);
+    assert_rejected(&out2, "640 x 480");
+    assert!(!out.exists(), "no partial output file may be left");
+    assert!(!f.path("out.stl").exists());
+    let leftovers: Vec<_> = std::fs::read_dir(f.dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+
+    // eval: a depth PNG of 8 bits and a mesh that does not exist.
+    let depth = f.path("depth.png");
+    let e = terramesh(&["eval", "--mesh", s(&missing_mesh), "--gt-depth", s(&depth), "--depth-scale", "100", cam[0], cam[1]]);
+    assert_rejected(&e, "missing.obj");
+    let good = f.path("good.obj");
+    assert!(reconstruct(&f, "init", &good, &cam).status.success());
+    let e = terramesh(&["eval", "--mesh", s(&good), "--gt-depth", s(&grey8), "--depth-scale", "100", cam[0], cam[1]]);
+    assert_rejected(&e, "grey8.png");
+}
