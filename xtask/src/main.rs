@@ -100,7 +100,7 @@ const TEST_HELP: &str = "\
 cargo xtask test [-- <extra cargo test args>]
 
 Runs `cargo xtask setup` when needed (creates the Python environment on a new machine), then
-`cargo test --workspace` with the environment's interpreter in TERRAMESH_PYTHON (the dataset tests run
+`cargo test --workspace --release` with the environment's interpreter in TERRAMESH_PYTHON (the dataset tests run
 real COLMAP through it), then `cargo bench --workspace --no-run` so the benchmarks keep compiling.
 ";
 
@@ -108,7 +108,8 @@ fn test(args: &[String]) -> Result<()> {
     let env = setup::setup(&[])?;
     let extra: Vec<&String> = args.iter().skip_while(|a| *a != "--").skip(1).collect();
     let started = std::time::Instant::now();
-    run_checked(cargo(&env).args(["test", "--workspace", "--"]).args(extra), "cargo test")?;
+    // `--release` runs the tests under the bench profile, so the benchmark build below reuses every artifact.
+    run_checked(cargo(&env).args(["test", "--workspace", "--release", "--"]).args(extra), "cargo test")?;
     run_checked(cargo(&env).args(["bench", "--workspace", "--no-run"]), "cargo bench --no-run")?;
     eprintln!("xtask test: all tests passed and benchmarks compile ({:.0} s)", started.elapsed().as_secs_f64());
     Ok(())
