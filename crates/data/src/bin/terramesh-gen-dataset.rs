@@ -1,0 +1,286 @@
+//! `terramesh-gen-dataset`: generates a synthetic aerial dataset in the TerrainMesh_Data layout.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use anyhow::Context;
+use clap::{Parser, ValueEnum};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use terramesh_data::generate::{CameraSpec, GenConfig, Preset, Progress, SplitSpec, Stage};
+use terramesh_data::sfm::{Alignment, default_python};
+use terramesh_data::world::SceneKind;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PresetArg {
+    /// 2 sequences (train, test) of 3 x 3 keyframes at 256 x 256: tests and the demo, under a minute.
+    Tiny,
+    /// 8 sequences (5 / 1 / 2) of 6 x 5 keyframes at 256 x 256: training on a CPU.
+    Small,
+    /// The paper's 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512.
+    Paper,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum CameraArg {
+    /// WHU-like: f = 2560 px at 512 px, ~500 m depth, depth scale 64.
+    Whu,
+    /// SensatUrban-like: f = 512 px at 512 px, ~65 m depth, depth scale 100.
+    Sensat,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum AlignArg {
+    /// Umeyama similarity on the camera centres only.
+    Centres,
+    /// Centres, then rigid refinement of the points against the ground-truth depth.
+    CentresThenDepth,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum KindArg {
+    Urban,
+    Suburban,
+    Rural,
+}
+
+/// Generate a synthetic aerial dataset in the TerrainMesh_Data layout
+/// (split/seq/{Cams,Images,Depths,Pcds_N,Pcds_N_gt}/NNNN.*, plus dsm.png/dsm.json per sequence and
+/// manifest.json at the root).
+///
+/// Every sequence is a procedural world (urban, suburban or rural; terrain relief, buildings with flat,
+/// gabled and hipped roofs, trees, roads) flown in the paper's sweeping grid pattern (75 % row and 80 %
+/// column overlap, near-nadir with small attitude noise). Noisy sparse depth comes from COLMAP
+/// (pycolmap 4.2.1) run on each keyframe and its four grid neighbours, aligned to the reference poses
+/// (Umeyama on the camera centres, then by default a rigid refinement against the ground-truth depth,
+/// as the paper's pipeline refined its OpenSfM alignment); Pcds_N_gt holds the ground-truth depth at
+/// the same pixels. SfM needs a Python with pycolmap 4.2.1 (--python or $TERRAMESH_PYTHON). The same
+/// options and seed reproduce the same files byte for byte (all but timing.json); an interrupted run
+/// resumes where it stopped.
+#[derive(Debug, Parser)]
+#[command(name = "terramesh-gen-dataset", version, verbatim_doc_comment)]
+struct Args {
+    /// Output folder (created if needed; an existing generation there is resumed).
+    #[arg(long, short)]
+    out: PathBuf,
+    /// Size preset; the options below override its parts.
+    #[arg(long, value_enum, default_value = "tiny")]
+    preset: PresetArg,
+    /// Master seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Camera model (intrinsics, flying height, depth scale).
+    #[arg(long, value_enum)]
+    camera: Option<CameraArg>,
+    /// Image size in pixels (square); the focal length scales with it to keep the field of view.
+    #[arg(long)]
+    size: Option<u32>,
+    /// Flying height above the mean terrain, metres.
+    #[arg(long)]
+    altitude: Option<f64>,
+    /// 16-bit depth values per metre in the PNGs (64 WHU, 100 SensatUrban).
+    #[arg(long)]
+    depth_scale: Option<f64>,
+    /// Sequences in the train split.
+    #[arg(long)]
+    train: Option<usize>,
+    /// Sequences in the val split.
+    #[arg(long)]
+    val: Option<usize>,
+    /// Sequences in the test split.
+    #[arg(long)]
+    test: Option<usize>,
+    /// Scene kinds cycled over the sequences (comma-separated).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    kinds: Option<Vec<KindArg>>,
+    /// Keyframes per row of the sweep.
+    #[arg(long)]
+    per_row: Option<usize>,
+    /// Rows of the sweep (keyframes per column).
+    #[arg(long)]
+    rows: Option<usize>,
+    /// Sparse-depth sizes N (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    counts: Option<Vec<usize>>,
+    /// Supersampling factor for anti-aliased RGB (1-4).
+    #[arg(long)]
+    supersample: Option<u32>,
+    /// Also write Meshes/NNNN.ply (the visible ground-truth surface in the camera frame).
+    #[arg(long)]
+    meshes: bool,
+    /// Skip structure from motion: write only the noiseless Pcds_N_gt, at random pixels.
+    #[arg(long)]
+    no_sfm: bool,
+    /// Python interpreter with pycolmap 4.2.1 [default: $TERRAMESH_PYTHON, else python3].
+    #[arg(long)]
+    python: Option<String>,
+    /// Threads for SfM feature extraction and matching (-1 = all; the default 1 keeps the output
+    /// bit-identical from run to run).
+    #[arg(long)]
+    sfm_threads: Option<i32>,
+    /// SfM sees keyframes rendered this many times sharper (1-4; feature positions scale back).
+    #[arg(long)]
+    sfm_image_scale: Option<u32>,
+    /// How SfM reconstructions are aligned: camera centres only (Umeyama), or centres then a rigid
+    /// refinement against the ground-truth depth (as the paper's pipeline did with coloured ICP).
+    #[arg(long, value_enum)]
+    sfm_alignment: Option<AlignArg>,
+    /// Print the configuration as JSON and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+fn config(args: &Args) -> GenConfig {
+    let preset = match args.preset {
+        PresetArg::Tiny => Preset::Tiny,
+        PresetArg::Small => Preset::Small,
+        PresetArg::Paper => Preset::Paper,
+    };
+    let mut c = GenConfig::preset(preset);
+    if let Some(s) = args.seed {
+        c.seed = s;
+    }
+    if let Some(cam) = args.camera {
+        let size = c.camera.width;
+        c.camera = match cam {
+            CameraArg::Whu => CameraSpec::whu(),
+            CameraArg::Sensat => CameraSpec::sensat(),
+        }
+        .resized(size, size);
+    }
+    if let Some(size) = args.size {
+        c.camera = c.camera.resized(size, size);
+    }
+    if let Some(a) = args.altitude {
+        c.camera.altitude_m = a;
+    }
+    if let Some(s) = args.depth_scale {
+        c.camera.depth_scale = s;
+    }
+    for (name, n) in [("train", args.train), ("val", args.val), ("test", args.test)] {
+        if let Some(n) = n {
+            match c.splits.iter_mut().find(|s| s.name == name) {
+                Some(s) => s.sequences = n,
+                None => c.splits.push(SplitSpec { name: name.to_string(), sequences: n }),
+            }
+        }
+    }
+    let order = |s: &SplitSpec| ["train", "val", "test"].iter().position(|&k| k == s.name).unwrap_or(3);
+    c.splits.sort_by_key(order);
+    c.splits.retain(|s| s.sequences > 0);
+    if let Some(kinds) = &args.kinds {
+        c.scene_kinds = kinds
+            .iter()
+            .map(|k| match k {
+                KindArg::Urban => SceneKind::Urban,
+                KindArg::Suburban => SceneKind::Suburban,
+                KindArg::Rural => SceneKind::Rural,
+            })
+            .collect();
+    }
+    if let Some(n) = args.per_row {
+        c.trajectory.per_row = n;
+    }
+    if let Some(n) = args.rows {
+        c.trajectory.rows = n;
+    }
+    if let Some(counts) = &args.counts {
+        c.sparse_counts = counts.clone();
+    }
+    if let Some(s) = args.supersample {
+        c.render.supersample = s;
+    }
+    c.write_meshes = args.meshes;
+    c.sfm = if args.no_sfm {
+        None
+    } else {
+        let mut s = c.sfm.clone().unwrap_or_default();
+        s.python = args.python.clone().unwrap_or_else(default_python);
+        if let Some(t) = args.sfm_threads {
+            s.num_threads = t;
+        }
+        if let Some(k) = args.sfm_image_scale {
+            s.image_scale = k;
+        }
+        if let Some(a) = args.sfm_alignment {
+            s.alignment = match a {
+                AlignArg::Centres => Alignment::Centres,
+                AlignArg::CentresThenDepth => Alignment::CentresThenDepth,
+            };
+        }
+        Some(s)
+    };
+    c
+}
+
+/// indicatif bars: one per stage of the current sequence under an overall sequence counter.
+struct Bars {
+    multi: MultiProgress,
+    overall: ProgressBar,
+    current: Mutex<Option<ProgressBar>>,
+}
+
+impl Progress for Bars {
+    fn begin(&self, sequence: &str, stage: Stage, total: u64) {
+        let bar = self.multi.add(ProgressBar::new(total));
+        bar.set_style(
+            ProgressStyle::with_template("{prefix:>16} {msg:>6} [{bar:32}] {pos}/{len} {elapsed_precise} eta {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(sequence.to_string());
+        bar.set_message(stage.name());
+        if let Ok(mut c) = self.current.lock() {
+            *c = Some(bar);
+        }
+    }
+    fn advance(&self, n: u64) {
+        if let Some(b) = self.current.lock().ok().as_ref().and_then(|c| c.as_ref()) {
+            b.inc(n);
+        }
+    }
+    fn finish(&self) {
+        if let Some(b) = self.current.lock().ok().and_then(|mut c| c.take()) {
+            b.finish();
+        }
+    }
+    fn note(&self, message: &str) {
+        let _ = self.multi.println(message);
+    }
+    fn sequence_done(&self, _sequence: &str) {
+        self.overall.inc(1);
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let config = config(&args);
+    if args.print_config {
+        println!("{}", serde_json::to_string_pretty(&config)?);
+        return Ok(());
+    }
+    config.validate().context("invalid generator options")?;
+    let sequences = config.sequences();
+    let multi = MultiProgress::new();
+    let overall = multi.add(ProgressBar::new(sequences.len() as u64));
+    overall.set_style(ProgressStyle::with_template("{msg:>23} [{bar:32}] {pos}/{len} sequences").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    overall.set_message("dataset");
+    let bars = Bars { multi, overall: overall.clone(), current: Mutex::new(None) };
+    let start = std::time::Instant::now();
+    let report = terramesh_data::generate_dataset(&config, &args.out, &bars)
+        .with_context(|| format!("generating the dataset in {}", args.out.display()))?;
+    overall.finish();
+    println!("wrote {} sequences to {} in {:.1} s", report.manifest.sequences.len(), args.out.display(), start.elapsed().as_secs_f64());
+    for t in &report.timing {
+        println!(
+            "  {:<16} world {:>6.2} s  render {:>7.2} s ({} frames)  sparse {:>7.2} s ({} frames)  dsm {:>5.2} s",
+            t.name, t.world_s, t.render_s, t.rendered, t.sparse_s, t.sparse_written, t.dsm_s
+        );
+    }
+    for (n, s) in &report.manifest.noise_total {
+        println!(
+            "  N = {n:>5}: {} points, median |error| {:.3} m, mean |error| {:.3} m, median rel {:.4}, outliers (>5 %) {:.3}",
+            s.points, s.median_abs_error_m, s.mean_abs_error_m, s.median_rel_error, s.outlier_fraction
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,906 @@
+//! The dataset generator: for every sequence a procedural world, a sweeping grid trajectory, rendered
+//! keyframes (`Cams`, `Images`, `Depths`, optionally `Meshes`), the world's ground-truth DSM, and sparse
+//! depth (`Pcds_N` from structure from motion, `Pcds_N_gt` from the ground truth at the same pixels),
+//! with a manifest that records every parameter, the seed and the noise statistics.
+//!
+//! Long runs resume: every file is written atomically, each sequence keeps a record of what it wrote
+//! (`generation.json`, with a fingerprint of the parameters each frame depends on), and a re-run skips
+//! the frames whose files exist and whose fingerprint matches. Everything except `timing.json` is a
+//! deterministic function of the configuration.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use terramesh_mesh::glam::DVec2;
+use terramesh_mesh::{Camera, CamsFile, Pose};
+
+use crate::dsm::{Dsm, DsmMeta};
+use crate::layout::{SPARSE_COUNTS, Sequence, frame_id};
+use crate::noise::derive_seed;
+use crate::render::{RenderSettings, render_frame, view_rect};
+use crate::sfm::{SfmConfig, SfmEvent, SfmJob, SfmOutput};
+use crate::sparse::{Dropped, Measurement, NoiseStats, pair_up, random_pixels, select};
+use crate::trajectory::{Trajectory, TrajectorySpec};
+use crate::world::{Rect, SceneKind, World, WorldParams};
+use crate::{DataError, Result};
+
+/// Bumped whenever generated content changes for the same parameters (it is part of every
+/// fingerprint, so a re-run after such a change regenerates instead of mixing versions).
+pub const GENERATOR_VERSION: u32 = 1;
+
+/// Dataset sizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Tests and the demo: 2 sequences of 3 x 3 keyframes at 256 x 256 (under a minute with SfM).
+    Tiny,
+    /// CPU training: 8 sequences (5 / 1 / 2) of 6 x 5 keyframes at 256 x 256.
+    Small,
+    /// The paper: 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512, WHU-like camera.
+    Paper,
+}
+
+impl Preset {
+    /// Lower-case name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Preset::Tiny => "tiny",
+            Preset::Small => "small",
+            Preset::Paper => "paper",
+        }
+    }
+}
+
+/// Camera intrinsics, flying height and depth encoding.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraSpec {
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Focal length, pixels (square pixels, principal point at the image centre).
+    pub focal_px: f64,
+    /// Flying height above z = 0 (about the mean terrain), metres: the nominal depth.
+    pub altitude_m: f64,
+    /// 16-bit depth values per metre.
+    pub depth_scale: f64,
+}
+
+impl CameraSpec {
+    /// WHU-like: 512 x 512, f = 2560 px, ~500 m depth, depth scale 64 (1/64 m steps, at most 1024 m).
+    pub fn whu() -> Self {
+        Self { width: 512, height: 512, focal_px: 2560.0, altitude_m: 500.0, depth_scale: 64.0 }
+    }
+
+    /// SensatUrban-like: 512 x 512, f = 512 px, ~65 m depth, depth scale 100.
+    pub fn sensat() -> Self {
+        Self { width: 512, height: 512, focal_px: 512.0, altitude_m: 65.0, depth_scale: 100.0 }
+    }
+
+    /// The same field of view at another image size (focal length scaled with the width).
+    pub fn resized(&self, width: u32, height: u32) -> Self {
+        Self { width, height, focal_px: self.focal_px * width as f64 / self.width as f64, ..*self }
+    }
+
+    /// The pinhole camera.
+    pub fn camera(&self) -> Result<Camera> {
+        Camera::new(self.focal_px, self.focal_px, self.width as f64 / 2.0, self.height as f64 / 2.0, self.width, self.height)
+            .map_err(|e| DataError::mesh("<camera>", e))
+    }
+
+    /// Metres on the ground per pixel at the nominal depth.
+    pub fn ground_sampling_m(&self) -> f64 {
+        self.altitude_m / self.focal_px
+    }
+}
+
+/// A split and how many sequences it gets.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SplitSpec {
+    /// Folder name (`train`, `val`, `test`).
+    pub name: String,
+    /// Number of sequences.
+    pub sequences: usize,
+}
+
+/// Everything that determines a generated dataset.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GenConfig {
+    /// Master seed: every random choice derives from it.
+    pub seed: u64,
+    /// Splits in order; sequences are numbered across them.
+    pub splits: Vec<SplitSpec>,
+    /// Scene kinds, cycled over the sequences (sequence i gets kinds[i % len]).
+    pub scene_kinds: Vec<SceneKind>,
+    /// Camera and depth encoding.
+    pub camera: CameraSpec,
+    /// Trajectory shape and noise.
+    pub trajectory: TrajectorySpec,
+    /// Sparse-depth sizes N (`Pcds_N`, `Pcds_N_gt`).
+    pub sparse_counts: Vec<usize>,
+    /// Terrain grid spacing, metres.
+    pub terrain_spacing_m: f64,
+    /// Cell size of the ground-truth DSM, metres.
+    pub dsm_resolution_m: f64,
+    /// Rendering quality.
+    pub render: RenderSettings,
+    /// Structure from motion for the noisy sparse depth; `None` writes only the noiseless `Pcds_N_gt`
+    /// (at seeded random pixels, as no feature positions exist).
+    pub sfm: Option<SfmConfig>,
+    /// Also write `Meshes/NNNN.ply`: the ground-truth surface each keyframe sees, in its camera frame.
+    pub write_meshes: bool,
+}
+
+impl GenConfig {
+    /// A preset (WHU-like camera, structure from motion on).
+    pub fn preset(preset: Preset) -> Self {
+        let split = |name: &str, sequences| SplitSpec { name: name.to_string(), sequences };
+        let paper = TrajectorySpec::paper();
+        match preset {
+            Preset::Tiny => Self {
+                seed: 0,
+                splits: vec![split("train", 1), split("test", 1)],
+                scene_kinds: vec![SceneKind::Suburban, SceneKind::Urban],
+                camera: CameraSpec::whu().resized(256, 256),
+                trajectory: TrajectorySpec { per_row: 3, rows: 3, ..paper },
+                sparse_counts: SPARSE_COUNTS.to_vec(),
+                terrain_spacing_m: 1.0,
+                dsm_resolution_m: 0.5,
+                render: RenderSettings { supersample: 2, shadow_map_px: 1024, parallel: true },
+                sfm: Some(SfmConfig { image_scale: 2, ..SfmConfig::default() }),
+                write_meshes: false,
+            },
+            Preset::Small => Self {
+                seed: 0,
+                splits: vec![split("train", 5), split("val", 1), split("test", 2)],
+                scene_kinds: SceneKind::ALL.to_vec(),
+                camera: CameraSpec::whu().resized(256, 256),
+                trajectory: TrajectorySpec { per_row: 6, rows: 5, ..paper },
+                sparse_counts: SPARSE_COUNTS.to_vec(),
+                terrain_spacing_m: 1.0,
+                dsm_resolution_m: 0.5,
+                render: RenderSettings { supersample: 2, shadow_map_px: 1024, parallel: true },
+                sfm: Some(SfmConfig { image_scale: 2, ..SfmConfig::default() }),
+                write_meshes: false,
+            },
+            Preset::Paper => Self {
+                seed: 0,
+                splits: vec![split("train", 14), split("val", 2), split("test", 4)],
+                scene_kinds: SceneKind::ALL.to_vec(),
+                camera: CameraSpec::whu(),
+                trajectory: paper,
+                sparse_counts: SPARSE_COUNTS.to_vec(),
+                terrain_spacing_m: 1.0,
+                dsm_resolution_m: 0.25,
+                render: RenderSettings { supersample: 2, shadow_map_px: 2048, parallel: true },
+                sfm: Some(SfmConfig::default()),
+                write_meshes: false,
+            },
+        }
+    }
+
+    /// Checks every parameter.
+    pub fn validate(&self) -> Result<()> {
+        self.trajectory.validate()?;
+        self.render.validate()?;
+        self.camera.camera()?;
+        crate::image_io::check_scale(self.camera.depth_scale)?;
+        let c = &self.camera;
+        if !(c.altitude_m > 5.0 && c.altitude_m.is_finite()) {
+            return Err(DataError::bad_parameter("altitude_m", c.altitude_m, "must be finite and > 5 m"));
+        }
+        if (c.altitude_m + 40.0) * c.depth_scale > 65535.0 {
+            return Err(DataError::bad_parameter(
+                "altitude_m",
+                c.altitude_m,
+                "altitude + 40 m of relief must fit in 16 bits at the depth scale (65535 / scale metres)",
+            ));
+        }
+        if self.splits.is_empty() || self.splits.iter().all(|s| s.sequences == 0) {
+            return Err(DataError::bad_parameter("splits", format!("{:?}", self.splits), "need at least one sequence"));
+        }
+        for s in &self.splits {
+            if s.name.is_empty() || s.name.contains(['/', '\\']) || s.name.starts_with('.') {
+                return Err(DataError::bad_parameter("split name", &s.name, "must be a plain folder name"));
+            }
+        }
+        if self.scene_kinds.is_empty() {
+            return Err(DataError::bad_parameter("scene_kinds", "[]", "need at least one scene kind"));
+        }
+        if self.sparse_counts.is_empty() || self.sparse_counts.contains(&0) {
+            return Err(DataError::bad_parameter("sparse_counts", format!("{:?}", self.sparse_counts), "need one or more N > 0"));
+        }
+        if let Some(sfm) = &self.sfm {
+            if !(1..=4).contains(&sfm.image_scale) {
+                return Err(DataError::bad_parameter("sfm image_scale", sfm.image_scale, "must be 1, 2, 3 or 4"));
+            }
+            if sfm.max_alignment_rms_ratio.is_nan() || sfm.max_alignment_rms_ratio <= 0.0 || sfm.max_attempts == 0 {
+                return Err(DataError::bad_parameter("sfm", format!("{sfm:?}"), "needs max_alignment_rms_ratio > 0 and max_attempts >= 1"));
+            }
+        }
+        if !(self.terrain_spacing_m >= 0.1 && self.terrain_spacing_m <= 20.0) {
+            return Err(DataError::bad_parameter("terrain_spacing_m", self.terrain_spacing_m, "must be in [0.1, 20] m"));
+        }
+        if !(self.dsm_resolution_m >= 0.02 && self.dsm_resolution_m <= 50.0) {
+            return Err(DataError::bad_parameter("dsm_resolution_m", self.dsm_resolution_m, "must be in [0.02, 50] m"));
+        }
+        Ok(())
+    }
+
+    /// The sequences this configuration generates, in order.
+    pub fn sequences(&self) -> Vec<SequencePlan> {
+        let mut out = Vec::new();
+        for split in &self.splits {
+            for _ in 0..split.sequences {
+                let index = out.len();
+                let kind = self.scene_kinds[index % self.scene_kinds.len()];
+                out.push(SequencePlan {
+                    index,
+                    split: split.name.clone(),
+                    name: format!("{index:03}_{}", kind.name()),
+                    kind,
+                    world_seed: derive_seed(self.seed, 1000 + index as u64),
+                });
+            }
+        }
+        out
+    }
+
+    /// Tallest building allowed: well below the camera.
+    fn max_building_m(&self) -> f64 {
+        (0.4 * self.camera.altitude_m).min(60.0)
+    }
+}
+
+/// One sequence to generate.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SequencePlan {
+    /// Position across all splits.
+    pub index: usize,
+    /// Split folder.
+    pub split: String,
+    /// Sequence folder (`NNN_kind`).
+    pub name: String,
+    /// Scene kind.
+    pub kind: SceneKind,
+    /// Seed of its world, trajectory and sampling.
+    pub world_seed: u64,
+}
+
+/// What the generator reports while it works (all methods default to doing nothing).
+pub trait Progress: Sync {
+    /// A stage of a sequence begins with `total` steps.
+    fn begin(&self, _sequence: &str, _stage: Stage, _total: u64) {}
+    /// `n` more steps of the current stage are done.
+    fn advance(&self, _n: u64) {}
+    /// The current stage is done.
+    fn finish(&self) {}
+    /// Something worth telling (a skipped frame, an SfM failure).
+    fn note(&self, _message: &str) {}
+    /// A sequence is complete.
+    fn sequence_done(&self, _sequence: &str) {}
+}
+
+/// A progress sink that ignores everything.
+pub struct NoProgress;
+
+impl Progress for NoProgress {}
+
+/// Stages of a sequence.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// Rendering keyframes.
+    Render,
+    /// Structure from motion (feature extraction, matching, mapping).
+    Sfm,
+    /// Writing sparse depth.
+    Sparse,
+    /// Rasterizing the DSM.
+    Dsm,
+}
+
+impl Stage {
+    /// Short name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Stage::Render => "render",
+            Stage::Sfm => "sfm",
+            Stage::Sparse => "sparse",
+            Stage::Dsm => "dsm",
+        }
+    }
+}
+
+/// Outcome of structure from motion for one keyframe.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SfmRecord {
+    /// Whether it gave noisy sparse depth.
+    pub ok: bool,
+    /// Why not.
+    pub reason: Option<String>,
+    /// Attempts the script made.
+    pub attempts: u32,
+    /// Images registered (of the keyframe and its neighbours).
+    pub registered: usize,
+    /// Keyframe points triangulated.
+    pub triangulated: usize,
+    /// RMS of the aligned against the reference camera centres, metres.
+    pub centre_rms_m: Option<f64>,
+    /// Noise of all triangulated keyframe points after the centre similarity alone, against the
+    /// ground truth at their pixels (what [`crate::sfm::Alignment::Centres`] would have written).
+    pub centres_only_noise: Option<NoiseStats>,
+    /// The rigid correction of the depth refinement: translation (metres) and rotation (degrees).
+    pub refinement: Option<[f64; 2]>,
+}
+
+/// What was written for one frame.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FrameRecord {
+    /// Grid row.
+    pub row: usize,
+    /// Grid column.
+    pub col: usize,
+    /// Fingerprint of the parameters its rendering depends on.
+    pub render_fingerprint: String,
+    /// Fingerprint of the parameters its sparse depth depends on (`None` until written).
+    pub sparse_fingerprint: Option<String>,
+    /// Structure from motion outcome (`None` when SfM was skipped).
+    pub sfm: Option<SfmRecord>,
+    /// Points written per N.
+    pub counts: BTreeMap<usize, usize>,
+    /// Measurements dropped before subsampling.
+    pub dropped: Option<Dropped>,
+}
+
+/// A sequence's generation record (`generation.json`).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SequenceState {
+    /// Per frame id.
+    pub frames: BTreeMap<String, FrameRecord>,
+    /// Fingerprint of the written DSM.
+    pub dsm_fingerprint: Option<String>,
+}
+
+/// Sparse-depth summary of a sequence for one N.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SparseSummary {
+    /// Frames with N points.
+    pub frames_full: usize,
+    /// Frames with fewer than N (but some) points.
+    pub frames_short: usize,
+    /// Frames with no points (SfM failed).
+    pub frames_empty: usize,
+    /// Fewest points in a frame.
+    pub min_points: usize,
+    /// Mean points per frame.
+    pub mean_points: f64,
+    /// Noisy against noiseless depth over all frames (`None` without SfM).
+    pub noise: Option<NoiseStats>,
+}
+
+/// World facts worth recording.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WorldSummary {
+    /// Buildings (rooftop structures included).
+    pub buildings: usize,
+    /// Trees.
+    pub trees: usize,
+    /// Roads and tracks.
+    pub roads: usize,
+    /// Lowest terrain and highest point, metres.
+    pub z_range_m: [f64; 2],
+    /// Sun elevation, degrees.
+    pub sun_elevation_deg: f64,
+    /// Sun azimuth (counter-clockwise from east), degrees.
+    pub sun_azimuth_deg: f64,
+}
+
+/// A sequence's entry in the manifest.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SequenceManifest {
+    /// The plan it was generated from.
+    pub plan: SequencePlan,
+    /// Keyframes.
+    pub frames: usize,
+    /// Grid rows and keyframes per row.
+    pub grid: [usize; 2],
+    /// The world.
+    pub world: WorldSummary,
+    /// The DSM files (relative to the sequence folder).
+    pub dsm: DsmMeta,
+    /// Keyframes whose SfM succeeded.
+    pub sfm_succeeded: usize,
+    /// Keyframes whose SfM failed, with the reason (they have empty `Pcds_*` files).
+    pub sfm_failed: BTreeMap<String, String>,
+    /// Per N.
+    pub sparse: BTreeMap<usize, SparseSummary>,
+    /// Median over the keyframes of their median |error| after the centre similarity alone, metres
+    /// (see [`SfmRecord::centres_only_noise`]; `None` without SfM).
+    pub centres_only_median_abs_error_m: Option<f64>,
+}
+
+/// `manifest.json` at the dataset root.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Manifest {
+    /// Always `terramesh-dataset`.
+    pub format: String,
+    /// [`GENERATOR_VERSION`].
+    pub generator_version: u32,
+    /// The configuration (every generation parameter and the seed).
+    pub config: GenConfig,
+    /// pycolmap version used (`None` without SfM).
+    pub pycolmap_version: Option<String>,
+    /// Definition of the outlier fraction in the noise statistics.
+    pub outlier_rule: String,
+    /// The sequences generated so far.
+    pub sequences: Vec<SequenceManifest>,
+    /// Noise over all sequences per N (empty without SfM).
+    pub noise_total: BTreeMap<usize, NoiseStats>,
+}
+
+/// Wall-clock seconds per stage of a sequence (not deterministic; kept out of the manifest).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SequenceTiming {
+    /// Sequence name.
+    pub name: String,
+    /// Keyframes rendered in this run (the others were already there).
+    pub rendered: usize,
+    /// Keyframes whose sparse depth was written in this run.
+    pub sparse_written: usize,
+    /// World generation.
+    pub world_s: f64,
+    /// Rendering.
+    pub render_s: f64,
+    /// Structure from motion and sparse depth.
+    pub sparse_s: f64,
+    /// DSM.
+    pub dsm_s: f64,
+}
+
+/// What [`generate_dataset`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GenReport {
+    /// The manifest as written.
+    pub manifest: Manifest,
+    /// Per-sequence timings (also written to `timing.json`).
+    pub timing: Vec<SequenceTiming>,
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+fn fingerprint(value: &serde_json::Value) -> String {
+    format!("{:016x}", fnv1a(value.to_string().as_bytes()))
+}
+
+fn to_json<T: serde::Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| DataError::json(path, e))?;
+    crate::image_io::write_file(path, text.as_bytes())
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Option<T> {
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+/// Generates (or completes) the dataset of `config` in `out_dir`.
+pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progress) -> Result<GenReport> {
+    config.validate()?;
+    std::fs::create_dir_all(out_dir).map_err(|e| DataError::io(out_dir, e))?;
+    let pycolmap_version = match &config.sfm {
+        Some(sfm) => Some(crate::sfm::pycolmap_version(&sfm.python)?),
+        None => None,
+    };
+    let mut manifest = Manifest {
+        format: "terramesh-dataset".to_string(),
+        generator_version: GENERATOR_VERSION,
+        config: config.clone(),
+        pycolmap_version,
+        outlier_rule: format!("|noisy - gt| / gt > {}", crate::sparse::OUTLIER_REL_ERROR),
+        sequences: Vec::new(),
+        noise_total: BTreeMap::new(),
+    };
+    let mut timing = Vec::new();
+    let mut all_pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
+    for plan in config.sequences() {
+        let (entry, t, pairs) = generate_sequence(config, &plan, out_dir, progress)?;
+        manifest.sequences.push(entry);
+        timing.push(t);
+        progress.sequence_done(&plan.name);
+        for (n, p) in pairs {
+            all_pairs.entry(n).or_default().extend(p);
+        }
+        if config.sfm.is_some() {
+            manifest.noise_total =
+                all_pairs.iter().map(|(n, p)| (*n, NoiseStats::from_pairs(p.iter().copied()))).collect();
+        }
+        // Written after every sequence so an interrupted run still documents what exists.
+        write_json(&out_dir.join("manifest.json"), &manifest)?;
+        write_json(&out_dir.join("timing.json"), &timing)?;
+    }
+    // The SfM work folders are removed sequence by sequence; drop their (now empty) parents too.
+    let work = out_dir.join(".work");
+    if let Ok(entries) = std::fs::read_dir(&work) {
+        for e in entries.flatten() {
+            let _ = std::fs::remove_dir(e.path());
+        }
+        let _ = std::fs::remove_dir(&work);
+    }
+    Ok(GenReport { manifest, timing })
+}
+
+type SequenceOutcome = (SequenceManifest, SequenceTiming, BTreeMap<usize, Vec<(f64, f64)>>);
+
+fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, progress: &dyn Progress) -> Result<SequenceOutcome> {
+    let camera = config.camera.camera()?;
+    let scale = config.camera.depth_scale;
+    let seq = Sequence::create(out_dir, &plan.split, &plan.name, scale)?;
+    let state_path = seq.dir().join("generation.json");
+    let mut state: SequenceState = read_json(&state_path).unwrap_or_default();
+    let mut timing = SequenceTiming { name: plan.name.clone(), ..Default::default() };
+
+    let t = Instant::now();
+    let trajectory = Trajectory::sweep(&config.trajectory, &camera, DVec2::ZERO, config.camera.altitude_m, derive_seed(plan.world_seed, 1))?;
+    // The terrain never goes below -20 m (its relief amplitude is at most 16 m), so footprints on a
+    // plane further down hold every view, with room for tilted corner rays.
+    let extent = trajectory.ground_extent(&camera, -40.0)?.expand(20.0);
+    let world = World::generate(&WorldParams {
+        kind: plan.kind,
+        seed: plan.world_seed,
+        extent,
+        terrain_spacing_m: config.terrain_spacing_m,
+        max_building_m: config.max_building_m(),
+    })?;
+    timing.world_s = t.elapsed().as_secs_f64();
+
+    let base = serde_json::json!({
+        "generator_version": GENERATOR_VERSION,
+        "seed": config.seed,
+        "plan": to_json(plan),
+        "camera": to_json(&config.camera),
+        "trajectory": to_json(&config.trajectory),
+        "terrain_spacing_m": config.terrain_spacing_m,
+        "render": {"supersample": config.render.supersample, "shadow_map_px": config.render.shadow_map_px},
+        "write_meshes": config.write_meshes,
+    });
+    let ids: Vec<String> = trajectory.keyframes.iter().map(|k| frame_id(k.index)).collect();
+    let render_fp: Vec<String> =
+        ids.iter().map(|id| fingerprint(&serde_json::json!({"base": base, "frame": id}))).collect();
+
+    // Keyframes.
+    let t = Instant::now();
+    progress.begin(&plan.name, Stage::Render, ids.len() as u64);
+    for (k, key) in trajectory.keyframes.iter().enumerate() {
+        let id = &ids[k];
+        let mut files = vec![seq.cams_path(id), seq.image_path(id), seq.depth_path(id)];
+        if config.write_meshes {
+            files.push(seq.mesh_path(id, "ply"));
+        }
+        let done = state.frames.get(id).is_some_and(|r| r.render_fingerprint == render_fp[k]) && files.iter().all(|p| p.is_file());
+        if !done {
+            let frame = render_frame(&world, &camera, &key.world_from_camera, &config.render)?;
+            seq.write_cams(id, &CamsFile { camera, world_from_camera: key.world_from_camera })?;
+            seq.write_image(id, &frame.rgb)?;
+            seq.write_depth(id, &frame.depth)?;
+            if config.write_meshes {
+                let path = seq.mesh_path(id, "ply");
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+                }
+                terramesh_mesh::io::write_ply(&path, &frame.visible_mesh, terramesh_mesh::io::PlyFormat::BinaryLittleEndian)
+                    .map_err(|e| DataError::mesh(&path, e))?;
+            }
+            state.frames.insert(
+                id.clone(),
+                FrameRecord {
+                    row: key.row,
+                    col: key.col,
+                    render_fingerprint: render_fp[k].clone(),
+                    sparse_fingerprint: None,
+                    sfm: None,
+                    counts: BTreeMap::new(),
+                    dropped: None,
+                },
+            );
+            write_json(&state_path, &state)?;
+            timing.rendered += 1;
+        }
+        progress.advance(1);
+    }
+    progress.finish();
+    timing.render_s = t.elapsed().as_secs_f64();
+
+    // Sparse depth.
+    let t = Instant::now();
+    let neighbours: Vec<Vec<usize>> = (0..ids.len()).map(|k| trajectory.neighbours(k, 4)).collect();
+    let sfm_fp = config.sfm.as_ref().map(|s| {
+        let mut v = to_json(s);
+        if let Some(obj) = v.as_object_mut() {
+            // Which interpreter runs the script does not change what it computes.
+            obj.remove("python");
+        }
+        v
+    });
+    let sparse_fp: Vec<String> = (0..ids.len())
+        .map(|k| {
+            let deps: Vec<&String> = std::iter::once(k).chain(neighbours[k].iter().copied()).map(|j| &render_fp[j]).collect();
+            fingerprint(&serde_json::json!({"renders": deps, "sfm": sfm_fp, "counts": config.sparse_counts, "seed": config.seed}))
+        })
+        .collect();
+    let sparse_files = |id: &str| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = config.sparse_counts.iter().map(|&n| seq.sparse_path(id, n, false)).collect();
+        if config.sfm.is_some() {
+            v.extend(config.sparse_counts.iter().map(|&n| seq.sparse_path(id, n, true)));
+        }
+        v
+    };
+    let pending: Vec<usize> = (0..ids.len())
+        .filter(|&k| {
+            let r = state.frames.get(&ids[k]);
+            !(r.is_some_and(|r| r.sparse_fingerprint.as_deref() == Some(sparse_fp[k].as_str()))
+                && sparse_files(&ids[k]).iter().all(|p| p.is_file()))
+        })
+        .collect();
+    let poses: BTreeMap<String, Pose> =
+        trajectory.keyframes.iter().map(|k| (format!("{}.png", ids[k.index]), k.world_from_camera)).collect();
+    let mut writer = SparseWriter { config, seq: &seq, plan, ids: &ids, poses: &poses, state: &mut state, state_path: &state_path, sparse_fp: &sparse_fp };
+    if !pending.is_empty() {
+        match &config.sfm {
+            Some(sfm) => {
+                let work = out_dir.join(".work").join(&plan.split).join(&plan.name);
+                let jobs: Vec<SfmJob> = pending
+                    .iter()
+                    .map(|&k| SfmJob {
+                        id: ids[k].clone(),
+                        keyframe: format!("{}.png", ids[k]),
+                        images: std::iter::once(k).chain(neighbours[k].iter().copied()).map(|j| format!("{}.png", ids[j])).collect(),
+                        output: work.join(format!("{}.json", ids[k])),
+                    })
+                    .collect();
+                let k_img = sfm.image_scale;
+                let (image_dir, sfm_camera) = if k_img == 1 {
+                    (seq.dir().join(crate::layout::dirs::IMAGES), camera)
+                } else {
+                    // Sharper renderings of the keyframes the jobs need, for SfM only.
+                    let dir = work.join("images");
+                    let sharp = camera.scaled(k_img as f64).map_err(|e| DataError::mesh("<camera>", e))?;
+                    let mut needed: Vec<usize> = jobs.iter().flat_map(|j| j.images.iter()).filter_map(|n| ids.iter().position(|id| format!("{id}.png") == *n)).collect();
+                    needed.sort_unstable();
+                    needed.dedup();
+                    progress.begin(&plan.name, Stage::Render, needed.len() as u64);
+                    for k in needed {
+                        let path = dir.join(format!("{}.png", ids[k]));
+                        if !path.is_file() {
+                            let frame = render_frame(&world, &sharp, &trajectory.keyframes[k].world_from_camera, &config.render)?;
+                            crate::image_io::write_rgb_png(&path, &frame.rgb)?;
+                        }
+                        progress.advance(1);
+                    }
+                    progress.finish();
+                    (dir, sharp)
+                };
+                // Extraction and matching are two steps; each keyframe's mapping one more.
+                progress.begin(&plan.name, Stage::Sfm, jobs.len() as u64 + 2);
+                let outputs: BTreeMap<String, PathBuf> = jobs.iter().map(|j| (j.id.clone(), j.output.clone())).collect();
+                crate::sfm::run_jobs(sfm, &sfm_camera, &image_dir, &work, derive_seed(plan.world_seed, 2), &jobs, &mut |ev| {
+                    match ev {
+                        SfmEvent::Extracted { .. } | SfmEvent::Matched { .. } => progress.advance(1),
+                        SfmEvent::Job { id, .. } => {
+                            let k = ids.iter().position(|x| *x == id).ok_or_else(|| DataError::bad_parameter("sfm job id", &id, "unknown frame"))?;
+                            let mut out = SfmOutput::read(&outputs[&id])?;
+                            out.scale_image_positions(1.0 / k_img as f64);
+                            writer.write_sfm_frame(k, &out, sfm, progress)?;
+                            let _ = std::fs::remove_file(&outputs[&id]);
+                            timing.sparse_written += 1;
+                            progress.advance(1);
+                        }
+                    }
+                    Ok(())
+                })?;
+                progress.finish();
+                // Jobs the script never reported (it died between two jobs) stay pending for a re-run.
+                let _ = std::fs::remove_dir_all(&work);
+            }
+            None => {
+                progress.begin(&plan.name, Stage::Sparse, pending.len() as u64);
+                for &k in &pending {
+                    writer.write_gt_frame(k)?;
+                    timing.sparse_written += 1;
+                    progress.advance(1);
+                }
+                progress.finish();
+            }
+        }
+    }
+    timing.sparse_s = t.elapsed().as_secs_f64();
+
+    // Ground-truth DSM over everything the keyframes see.
+    let t = Instant::now();
+    let dsm_fp = fingerprint(&serde_json::json!({"base": base, "dsm_resolution_m": config.dsm_resolution_m}));
+    let mut area = Rect::EMPTY;
+    for key in &trajectory.keyframes {
+        area = area.union(view_rect(&world, &camera, &key.world_from_camera)?);
+    }
+    let res = config.dsm_resolution_m;
+    let area = Rect::new((area.min / res).floor() * res, (area.max / res).ceil() * res);
+    let dsm_meta_path = seq.dir().join("dsm.json");
+    let dsm_meta: Option<DsmMeta> = read_json(&dsm_meta_path);
+    let dsm_meta = match dsm_meta {
+        Some(m) if state.dsm_fingerprint.as_deref() == Some(dsm_fp.as_str()) && seq.dir().join(&m.png).is_file() => m,
+        _ => {
+            progress.begin(&plan.name, Stage::Dsm, 1);
+            let dsm = Dsm::from_mesh(&world.mesh().mesh, area, res)?;
+            let meta = dsm.write(seq.dir(), "dsm", scale)?;
+            state.dsm_fingerprint = Some(dsm_fp);
+            write_json(&state_path, &state)?;
+            progress.advance(1);
+            progress.finish();
+            meta
+        }
+    };
+    timing.dsm_s = t.elapsed().as_secs_f64();
+
+    // Summaries from the files as written (frames skipped by a resume count too).
+    let mut sparse = BTreeMap::new();
+    let mut pairs_by_n = BTreeMap::new();
+    for &n in &config.sparse_counts {
+        let mut s = SparseSummary { min_points: usize::MAX, ..Default::default() };
+        let mut pairs = Vec::new();
+        for id in &ids {
+            let gt = seq.read_sparse(id, n, false)?;
+            if config.sfm.is_some() {
+                let noisy = seq.read_sparse(id, n, true)?;
+                pairs.extend(pair_up(&noisy, &gt)?);
+            }
+            match gt.len() {
+                0 => s.frames_empty += 1,
+                c if c < n => s.frames_short += 1,
+                _ => s.frames_full += 1,
+            }
+            s.min_points = s.min_points.min(gt.len());
+            s.mean_points += gt.len() as f64 / ids.len() as f64;
+        }
+        if config.sfm.is_some() {
+            s.noise = Some(NoiseStats::from_pairs(pairs.iter().copied()));
+        }
+        sparse.insert(n, s);
+        pairs_by_n.insert(n, pairs);
+    }
+    let mut sfm_failed = BTreeMap::new();
+    let mut sfm_succeeded = 0;
+    for (id, r) in &state.frames {
+        match &r.sfm {
+            Some(s) if s.ok => sfm_succeeded += 1,
+            Some(s) => {
+                sfm_failed.insert(id.clone(), s.reason.clone().unwrap_or_default());
+            }
+            None => {}
+        }
+    }
+    let mut frame_medians: Vec<f64> = state
+        .frames
+        .values()
+        .filter_map(|r| r.sfm.as_ref()?.centres_only_noise.map(|n| n.median_abs_error_m))
+        .collect();
+    frame_medians.sort_by(f64::total_cmp);
+    let centres_only_median_abs_error_m = (!frame_medians.is_empty()).then(|| frame_medians[frame_medians.len() / 2]);
+    let to_sun = world.light.to_sun;
+    let entry = SequenceManifest {
+        plan: plan.clone(),
+        frames: ids.len(),
+        grid: [config.trajectory.rows, config.trajectory.per_row],
+        world: WorldSummary {
+            buildings: world.buildings.len(),
+            trees: world.trees.len(),
+            roads: world.roads.roads.len(),
+            z_range_m: world.z_range().into(),
+            sun_elevation_deg: to_sun.z.asin().to_degrees(),
+            sun_azimuth_deg: to_sun.y.atan2(to_sun.x).to_degrees(),
+        },
+        dsm: dsm_meta,
+        sfm_succeeded,
+        sfm_failed,
+        sparse,
+        centres_only_median_abs_error_m,
+    };
+    Ok((entry, timing, pairs_by_n))
+}
+
+/// Writes the sparse depth of one frame and records it.
+struct SparseWriter<'a> {
+    config: &'a GenConfig,
+    seq: &'a Sequence,
+    plan: &'a SequencePlan,
+    ids: &'a [String],
+    poses: &'a BTreeMap<String, Pose>,
+    state: &'a mut SequenceState,
+    state_path: &'a Path,
+    sparse_fp: &'a [String],
+}
+
+impl SparseWriter<'_> {
+    fn frame_seed(&self, k: usize) -> u64 {
+        derive_seed(self.plan.world_seed, 10_000 + k as u64)
+    }
+
+    fn gt_depth(&self, k: usize) -> Result<crate::image_io::DepthImage> {
+        // As stored: exactly what a reader of Depths/ gets.
+        self.seq.read_depth(&self.ids[k])
+    }
+
+    fn write_pairs(&mut self, k: usize, measurements: &[Measurement], noisy: bool, sfm: Option<SfmRecord>) -> Result<()> {
+        let id = self.ids[k].clone();
+        let gt = self.gt_depth(k)?;
+        let scale = self.config.camera.depth_scale;
+        let (pairs, dropped) = select(measurements, &gt, scale, &self.config.sparse_counts, self.frame_seed(k))?;
+        let mut counts = BTreeMap::new();
+        for p in &pairs {
+            if noisy {
+                self.seq.write_sparse(&id, p.n, true, &p.noisy)?;
+            }
+            self.seq.write_sparse(&id, p.n, false, &p.gt)?;
+            counts.insert(p.n, p.gt.len());
+        }
+        let record = self.state.frames.get_mut(&id).ok_or_else(|| DataError::bad_parameter("frame", &id, "rendered before its sparse depth"))?;
+        record.sparse_fingerprint = Some(self.sparse_fp[k].clone());
+        record.sfm = sfm;
+        record.counts = counts;
+        record.dropped = Some(dropped);
+        write_json(self.state_path, &*self.state)
+    }
+
+    fn write_gt_frame(&mut self, k: usize) -> Result<()> {
+        let gt = self.gt_depth(k)?;
+        let max_n = self.config.sparse_counts.iter().copied().max().unwrap_or(0);
+        let ms = random_pixels(&gt, max_n, self.frame_seed(k) ^ 0x5A);
+        self.write_pairs(k, &ms, false, None)
+    }
+
+    fn write_sfm_frame(&mut self, k: usize, out: &SfmOutput, sfm: &SfmConfig, progress: &dyn Progress) -> Result<()> {
+        let gt = self.gt_depth(k)?;
+        let camera = self.config.camera.camera()?;
+        let aligned = crate::sfm::align(out, self.poses, sfm, &camera, &gt);
+        let centres_only_noise = aligned.as_ref().ok().map(|a| {
+            NoiseStats::from_pairs(a.centres_only.iter().filter_map(|m| {
+                let (col, row) = (m.uv.x.floor(), m.uv.y.floor());
+                let inside = col >= 0.0 && row >= 0.0 && col < gt.width as f64 && row < gt.height as f64;
+                let g = if inside { gt.get(row as u32, col as u32) } else { 0.0 };
+                (g > 0.0).then_some((m.depth_m, g))
+            }))
+        });
+        let refinement = aligned.as_ref().ok().and_then(|a| a.refinement).map(|r| {
+            let angle = ((r.rotation.x_axis.x + r.rotation.y_axis.y + r.rotation.z_axis.z - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+            [r.translation.length(), angle.to_degrees()]
+        });
+        let record = SfmRecord {
+            ok: aligned.is_ok(),
+            reason: aligned.as_ref().err().cloned(),
+            attempts: out.attempts,
+            registered: out.registered.len(),
+            triangulated: out.points.len(),
+            centre_rms_m: aligned.as_ref().ok().map(|a| a.centre_rms_m),
+            centres_only_noise,
+            refinement,
+        };
+        match aligned {
+            Ok(a) => self.write_pairs(k, &a.measurements, true, Some(record)),
+            Err(reason) => {
+                // Reported, not faked: the frame gets empty sparse depth files.
+                progress.note(&format!("{} frame {}: structure from motion failed: {reason}", self.plan.name, self.ids[k]));
+                self.write_pairs(k, &[], true, Some(record))
+            }
+        }
+    }
+}
+
+/// Reads `manifest.json` of a generated dataset.
+pub fn read_manifest(dataset_dir: &Path) -> Result<Manifest> {
+    let path = dataset_dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| DataError::json(&path, e))
+}

@@ -1,0 +1,407 @@
+//! Procedural aerial worlds, deterministic by seed: fractal terrain relief, roads and paths, buildings of
+//! varied footprint, height and roof shape with sharp vertical walls, irregular trees, procedural
+//! materials and a sun. The world's surface is a [`TriMesh`] (terrain grid + building boxes and roofs +
+//! canopy blobs), which is both what the camera renders and the ground truth every depth comes from.
+
+pub mod objects;
+pub mod roads;
+pub mod terrain;
+
+mod materials;
+mod scene;
+
+use rand_chacha::ChaCha8Rng;
+use rand_chacha::rand_core::SeedableRng;
+use terramesh_mesh::TriMesh;
+use terramesh_mesh::glam::{DVec2, DVec3};
+
+use self::materials::TextureSeeds;
+use self::objects::{Building, MeshBuilder, Tree};
+use self::roads::RoadNetwork;
+use self::scene::PatternSeeds;
+use self::terrain::Heightfield;
+use crate::noise;
+use crate::{DataError, Result};
+
+/// An axis-aligned rectangle in the ground plane (world x, y in metres).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Rect {
+    /// Smallest corner.
+    pub min: DVec2,
+    /// Largest corner.
+    pub max: DVec2,
+}
+
+impl Rect {
+    /// The empty rectangle (the identity of [`Rect::union`]).
+    pub const EMPTY: Rect = Rect { min: DVec2::splat(f64::INFINITY), max: DVec2::splat(f64::NEG_INFINITY) };
+
+    /// A rectangle from two corners.
+    pub fn new(a: DVec2, b: DVec2) -> Self {
+        Self { min: a.min(b), max: a.max(b) }
+    }
+
+    /// The smallest rectangle holding all `points`.
+    pub fn around(points: impl IntoIterator<Item = DVec2>) -> Self {
+        points.into_iter().fold(Self::EMPTY, |r, p| Rect { min: r.min.min(p), max: r.max.max(p) })
+    }
+
+    /// Whether `p` is inside (borders included).
+    pub fn contains(&self, p: DVec2) -> bool {
+        p.x >= self.min.x && p.y >= self.min.y && p.x <= self.max.x && p.y <= self.max.y
+    }
+
+    /// Whether `other` lies entirely inside.
+    pub fn contains_rect(&self, other: &Rect) -> bool {
+        self.contains(other.min) && self.contains(other.max)
+    }
+
+    /// Whether the two rectangles share any point.
+    pub fn intersects(&self, other: &Rect) -> bool {
+        self.min.x <= other.max.x && other.min.x <= self.max.x && self.min.y <= other.max.y && other.min.y <= self.max.y
+    }
+
+    /// Smallest rectangle holding both.
+    pub fn union(self, other: Rect) -> Rect {
+        Rect { min: self.min.min(other.min), max: self.max.max(other.max) }
+    }
+
+    /// Grown by `margin` on every side (shrunk when negative).
+    pub fn expand(&self, margin: f64) -> Rect {
+        Rect { min: self.min - margin, max: self.max + margin }
+    }
+
+    /// Centre point.
+    pub fn centre(&self) -> DVec2 {
+        0.5 * (self.min + self.max)
+    }
+
+    /// Area in m² (0 when empty).
+    pub fn area(&self) -> f64 {
+        let s = (self.max - self.min).max(DVec2::ZERO);
+        s.x * s.y
+    }
+}
+
+/// The character of a scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneKind {
+    /// Street grid, dense blocks of mostly flat-roofed buildings, street trees and parks.
+    Urban,
+    /// Houses with pitched roofs along residential streets, gardens and many trees.
+    Suburban,
+    /// Fields, hedgerows, woods, winding roads and tracks, a few farmsteads.
+    Rural,
+}
+
+impl SceneKind {
+    /// All kinds, in the order sequences cycle through them.
+    pub const ALL: [SceneKind; 3] = [SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural];
+
+    /// Lower-case name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            SceneKind::Urban => "urban",
+            SceneKind::Suburban => "suburban",
+            SceneKind::Rural => "rural",
+        }
+    }
+}
+
+/// Inputs of [`World::generate`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WorldParams {
+    /// Scene character.
+    pub kind: SceneKind,
+    /// Seed; the same parameters always give the same world.
+    pub seed: u64,
+    /// Ground area the world covers (metres).
+    pub extent: Rect,
+    /// Terrain grid spacing (metres).
+    pub terrain_spacing_m: f64,
+    /// Tallest building above its ground (metres); keeps roofs well below a low-flying camera.
+    pub max_building_m: f64,
+}
+
+/// Sun and sky.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lighting {
+    /// Unit vector from the ground toward the sun.
+    pub to_sun: DVec3,
+    /// Direct sun irradiance (linear RGB).
+    pub sun: [f64; 3],
+    /// Diffuse sky irradiance on an upward-facing surface (linear RGB).
+    pub sky: [f64; 3],
+}
+
+/// What a face of the world mesh is part of (the index is into [`World::buildings`] or
+/// [`World::trees`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Surface {
+    /// The ground.
+    Terrain,
+    /// A wall (or gable end) of a building.
+    Wall(u32),
+    /// A roof face of a building.
+    Roof(u32),
+    /// A tree canopy.
+    Canopy(u32),
+    /// A tree trunk.
+    Trunk(u32),
+}
+
+/// A piece of the world as a mesh, with what each face is and smooth vertex normals.
+#[derive(Clone, Debug)]
+pub struct WorldMesh {
+    /// World-frame triangles.
+    pub mesh: TriMesh,
+    /// One surface tag per face.
+    pub surfaces: Vec<Surface>,
+    /// Area-weighted unit vertex normals (buildings have unshared vertices, so theirs are flat).
+    pub normals: Vec<DVec3>,
+}
+
+struct ObjectMesh {
+    bounds: Rect,
+    vertices: Vec<DVec3>,
+    faces: Vec<[u32; 3]>,
+    surfaces: Vec<Surface>,
+}
+
+/// A generated world.
+pub struct World {
+    /// Scene character.
+    pub kind: SceneKind,
+    /// The seed it was generated from.
+    pub seed: u64,
+    /// Ground area covered.
+    pub extent: Rect,
+    /// Terrain relief.
+    pub terrain: Heightfield,
+    /// Roads and paths.
+    pub roads: RoadNetwork,
+    /// Buildings (rooftop structures are buildings standing on a roof).
+    pub buildings: Vec<Building>,
+    /// Trees.
+    pub trees: Vec<Tree>,
+    /// Sun and sky.
+    pub light: Lighting,
+    patterns: PatternSeeds,
+    texture_seeds: TextureSeeds,
+    objects: Vec<ObjectMesh>,
+    top_z: f64,
+}
+
+/// Most terrain vertices a world may have (about 380 MB of heights beyond this).
+const MAX_TERRAIN_VERTICES: f64 = 5.0e7;
+
+fn terrain_height(kind: SceneKind, seed: u64, p: DVec2) -> f64 {
+    let (amp, wavelength, micro) = match kind {
+        SceneKind::Urban => (3.0, 450.0, 0.12),
+        SceneKind::Suburban => (7.0, 350.0, 0.2),
+        SceneKind::Rural => (16.0, 280.0, 0.3),
+    };
+    amp * noise::fbm_gradient2(seed, p / wavelength, 4, 2.0, 0.5) + micro * noise::fbm2(seed ^ 0xF00D, p / 6.0, 3, 2.0, 0.5)
+}
+
+impl World {
+    /// Generates the world of `params`.
+    pub fn generate(params: &WorldParams) -> Result<World> {
+        let WorldParams { kind, seed, extent, terrain_spacing_m, max_building_m } = *params;
+        let size = extent.max - extent.min;
+        if !(size.x > 0.0 && size.y > 0.0 && size.is_finite()) {
+            return Err(DataError::bad_parameter("world extent", format!("{extent:?}"), "must be a finite, non-empty rectangle"));
+        }
+        if !(terrain_spacing_m > 0.0 && terrain_spacing_m.is_finite())
+            || (size.x / terrain_spacing_m + 2.0) * (size.y / terrain_spacing_m + 2.0) > MAX_TERRAIN_VERTICES
+        {
+            return Err(DataError::bad_parameter(
+                "terrain_spacing_m",
+                terrain_spacing_m,
+                "must be > 0 and give at most 5e7 terrain vertices over the world",
+            ));
+        }
+        if !(max_building_m > 2.0 && max_building_m.is_finite()) {
+            return Err(DataError::bad_parameter("max_building_m", max_building_m, "must be a finite height above 2 m"));
+        }
+        let terrain_seed = noise::derive_seed(seed, 1);
+        let terrain = Heightfield::sample(extent.expand(2.0 * terrain_spacing_m), terrain_spacing_m, |p| {
+            terrain_height(kind, terrain_seed, p)
+        });
+        let patterns = PatternSeeds { fields: noise::derive_seed(seed, 2), woods: noise::derive_seed(seed, 3) };
+        let mut rng = ChaCha8Rng::seed_from_u64(noise::derive_seed(seed, 4));
+        let layout = scene::layout(kind, extent, &terrain, max_building_m, patterns, &mut rng);
+
+        let light = {
+            let h = noise::derive_seed(seed, 5);
+            let elevation = (35.0 + 27.0 * noise::unit(h)).to_radians();
+            let azimuth = noise::unit(noise::mix64(h)) * std::f64::consts::TAU;
+            Lighting {
+                to_sun: DVec3::new(elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()),
+                sun: [1.1, 1.06, 0.98],
+                sky: [0.42, 0.46, 0.56],
+            }
+        };
+
+        let mut objects = Vec::with_capacity(layout.buildings.len() + layout.trees.len());
+        let mut top_z = f64::NEG_INFINITY;
+        for (i, b) in layout.buildings.iter().enumerate() {
+            let mut m = MeshBuilder::default();
+            b.append_mesh(&mut m, 0, 1);
+            let i = i as u32;
+            let surfaces = m.tags.iter().map(|&t| if t == 0 { Surface::Wall(i) } else { Surface::Roof(i) }).collect();
+            top_z = top_z.max(b.top_z());
+            objects.push(ObjectMesh { bounds: b.bounds(), vertices: m.vertices, faces: m.faces, surfaces });
+        }
+        for (i, t) in layout.trees.iter().enumerate() {
+            let mut m = MeshBuilder::default();
+            t.append_mesh(&mut m, 0, 1);
+            let i = i as u32;
+            let surfaces = m.tags.iter().map(|&k| if k == 0 { Surface::Canopy(i) } else { Surface::Trunk(i) }).collect();
+            top_z = top_z.max(t.top_z());
+            objects.push(ObjectMesh { bounds: t.bounds(), vertices: m.vertices, faces: m.faces, surfaces });
+        }
+        let (_, terrain_max) = terrain.range_in(terrain.extent()).unwrap_or((0.0, 0.0));
+        Ok(World {
+            kind,
+            seed,
+            extent,
+            roads: RoadNetwork::new(layout.roads, 12.0),
+            buildings: layout.buildings,
+            trees: layout.trees,
+            light,
+            patterns,
+            texture_seeds: TextureSeeds::new(seed),
+            objects,
+            top_z: top_z.max(terrain_max),
+            terrain,
+        })
+    }
+
+    /// Lowest terrain height and highest point of anything in the world (metres).
+    pub fn z_range(&self) -> (f64, f64) {
+        let (lo, _) = self.terrain.range_in(self.terrain.extent()).unwrap_or((0.0, 0.0));
+        (lo, self.top_z)
+    }
+
+    /// The triangles of every terrain cell and object that overlaps `rect`.
+    pub fn mesh_in(&self, rect: Rect) -> WorldMesh {
+        let (mut vertices, mut faces) = (Vec::new(), Vec::new());
+        self.terrain.append_mesh(rect, &mut vertices, &mut faces);
+        let mut surfaces = vec![Surface::Terrain; faces.len()];
+        for o in self.objects.iter().filter(|o| o.bounds.intersects(&rect)) {
+            let base = vertices.len() as u32;
+            vertices.extend_from_slice(&o.vertices);
+            faces.extend(o.faces.iter().map(|f| f.map(|i| i + base)));
+            surfaces.extend_from_slice(&o.surfaces);
+        }
+        let mesh = TriMesh { vertices, faces, colors: None, uvs: None };
+        let normals = mesh.vertex_normals();
+        WorldMesh { mesh, surfaces, normals }
+    }
+
+    /// The whole world as one mesh.
+    pub fn mesh(&self) -> WorldMesh {
+        self.mesh_in(self.terrain.extent())
+    }
+
+    /// Albedo (linear RGB in [0, 1]) of `surface` at world point `p` with unit normal `n`.
+    pub fn albedo(&self, surface: Surface, p: DVec3, n: DVec3) -> [f64; 3] {
+        match surface {
+            Surface::Terrain => materials::ground(self, p),
+            Surface::Roof(i) => materials::roof(&self.buildings[i as usize], p, n),
+            Surface::Wall(i) => materials::wall(&self.buildings[i as usize], p, n),
+            Surface::Canopy(i) => materials::canopy(&self.trees[i as usize], p),
+            Surface::Trunk(i) => materials::trunk(&self.trees[i as usize], p),
+        }
+    }
+
+    /// Reflected light (linear RGB) of a Lambertian surface: sky light weighted by how much of the sky
+    /// the normal sees, plus sunlight times `sunlit` (1 = fully lit, 0 = in shadow).
+    pub fn shade(&self, albedo: [f64; 3], n: DVec3, sunlit: f64) -> [f64; 3] {
+        let sky = 0.55 + 0.45 * n.z.clamp(-1.0, 1.0);
+        let sun = n.dot(self.light.to_sun).max(0.0) * sunlit.clamp(0.0, 1.0);
+        let l = &self.light;
+        [
+            albedo[0] * (l.sky[0] * sky + l.sun[0] * sun),
+            albedo[1] * (l.sky[1] * sky + l.sun[1] * sun),
+            albedo[2] * (l.sky[2] * sky + l.sun[2] * sun),
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(kind: SceneKind) -> WorldParams {
+        WorldParams {
+            kind,
+            seed: 42,
+            extent: Rect::new(DVec2::new(-120.0, -100.0), DVec2::new(120.0, 100.0)),
+            terrain_spacing_m: 1.0,
+            max_building_m: 40.0,
+        }
+    }
+
+    #[test]
+    fn every_kind_has_its_objects_and_is_deterministic() {
+        for kind in SceneKind::ALL {
+            let w = World::generate(&params(kind)).unwrap();
+            let again = World::generate(&params(kind)).unwrap();
+            assert_eq!(w.buildings, again.buildings);
+            assert_eq!(w.trees, again.trees);
+            assert_eq!(w.terrain, again.terrain);
+            assert!(!w.trees.is_empty(), "{kind:?} has no trees");
+            if kind != SceneKind::Rural {
+                assert!(w.buildings.len() >= 5, "{kind:?} has {} buildings", w.buildings.len());
+            }
+            let m = w.mesh();
+            m.mesh.validate().unwrap();
+            assert_eq!(m.surfaces.len(), m.mesh.faces.len());
+            let (lo, hi) = w.z_range();
+            let bb = m.mesh.bounding_box().unwrap();
+            assert!(bb.min.z >= lo - 1.0 && bb.max.z <= hi + 1e-9);
+            for b in &w.buildings {
+                assert!(b.top_z() - b.base_z <= 40.0 + 40.0, "{}", b.top_z() - b.base_z);
+            }
+        }
+        let other = World::generate(&WorldParams { seed: 43, ..params(SceneKind::Urban) }).unwrap();
+        assert_ne!(other.buildings, World::generate(&params(SceneKind::Urban)).unwrap().buildings);
+    }
+
+    #[test]
+    fn bad_parameters_are_typed_errors() {
+        let p = WorldParams { terrain_spacing_m: 0.0, ..params(SceneKind::Rural) };
+        assert!(matches!(World::generate(&p), Err(DataError::BadParameter { name: "terrain_spacing_m", .. })));
+        let p = WorldParams { extent: Rect::new(DVec2::ZERO, DVec2::new(0.0, 5.0)), ..params(SceneKind::Rural) };
+        assert!(matches!(World::generate(&p), Err(DataError::BadParameter { .. })));
+    }
+
+    #[test]
+    fn albedo_is_bounded_and_varies_at_pixel_scale() {
+        let w = World::generate(&params(SceneKind::Suburban)).unwrap();
+        let m = w.mesh();
+        let mut values = Vec::new();
+        for (f, s) in m.surfaces.iter().enumerate().step_by(97) {
+            let [a, b, c] = m.mesh.face_vertices(f);
+            let n = (b - a).cross(c - a).normalize();
+            let p = (a + b + c) / 3.0;
+            let al = w.albedo(*s, p, n);
+            assert!(al.iter().all(|v| (0.0..=1.0).contains(v)), "{al:?}");
+            values.push(al[1]);
+        }
+        // Neighbouring ground points 0.2 m apart differ (texture detail at sub-metre scale).
+        let mut diffs = 0;
+        for i in 0..200 {
+            let p = DVec3::new(-50.0 + i as f64 * 0.5, 20.0, 0.0);
+            let a = w.albedo(Surface::Terrain, p, DVec3::Z);
+            let b = w.albedo(Surface::Terrain, p + DVec3::new(0.2, 0.0, 0.0), DVec3::Z);
+            if (a[1] - b[1]).abs() > 0.003 {
+                diffs += 1;
+            }
+        }
+        assert!(diffs > 100, "only {diffs} of 200 neighbouring samples differ");
+    }
+}

@@ -1,0 +1,137 @@
+//! The generator: layout and manifest, noiseless sparse depth equal to the dense depth, byte-identical
+//! reproduction from the seed, and resuming.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use terramesh_data::generate::{GenConfig, Preset, SplitSpec, read_manifest};
+use terramesh_data::layout::Dataset;
+use terramesh_data::trajectory::TrajectorySpec;
+use terramesh_data::{NoProgress, generate_dataset};
+
+/// A small, SfM-free configuration: 2 sequences of 3 x 2 keyframes at 96 x 96.
+fn config() -> GenConfig {
+    let mut c = GenConfig::preset(Preset::Tiny);
+    c.seed = 17;
+    c.splits = vec![SplitSpec { name: "train".into(), sequences: 1 }, SplitSpec { name: "test".into(), sequences: 1 }];
+    c.camera = c.camera.resized(96, 96);
+    c.trajectory = TrajectorySpec { per_row: 3, rows: 2, ..c.trajectory };
+    c.sparse_counts = vec![50, 200];
+    c.terrain_spacing_m = 2.0;
+    c.dsm_resolution_m = 1.0;
+    c.render.shadow_map_px = 256;
+    c.sfm = None;
+    c.write_meshes = true;
+    c
+}
+
+/// Every file under `dir` (relative path -> bytes), except the run's timings.
+fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else if p.file_name().unwrap() != "timing.json" {
+                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+#[test]
+fn generation_is_reproducible_complete_and_resumable() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let cfg = config();
+    let report = generate_dataset(&cfg, a.path(), &NoProgress).unwrap();
+    assert_eq!(report.timing.iter().map(|t| t.rendered).sum::<usize>(), 12);
+    generate_dataset(&cfg, b.path(), &NoProgress).unwrap();
+    let (fa, fb) = (files(a.path()), files(b.path()));
+    assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
+    for (k, v) in &fa {
+        assert!(v == &fb[k], "{} differs between two runs with the same seed", k.display());
+    }
+    // 2 sequences x 6 frames x (Cams, Images, Depths, Meshes, 2 x Pcds_N_gt), plus per sequence
+    // generation.json, dsm.png, dsm.json, plus manifest.json.
+    assert_eq!(fa.len(), 2 * 6 * 6 + 2 * 3 + 1, "{:#?}", fa.keys().collect::<Vec<_>>());
+    assert!(fa.keys().all(|k| !k.to_string_lossy().contains("Pcds_50/")), "no noisy depth without SfM");
+
+    // A different seed gives different images.
+    let c = tempfile::tempdir().unwrap();
+    generate_dataset(&GenConfig { seed: 18, ..cfg.clone() }, c.path(), &NoProgress).unwrap();
+    let fc = files(c.path());
+    let img = Path::new("train/000_suburban/Images/0000.png");
+    assert_ne!(fa[img], fc[img]);
+
+    // Re-running does nothing; losing one image re-renders exactly that frame, identically.
+    let again = generate_dataset(&cfg, a.path(), &NoProgress).unwrap();
+    assert_eq!(again.timing.iter().map(|t| t.rendered + t.sparse_written).sum::<usize>(), 0);
+    std::fs::remove_file(a.path().join(img)).unwrap();
+    let again = generate_dataset(&cfg, a.path(), &NoProgress).unwrap();
+    assert_eq!(again.timing.iter().map(|t| t.rendered).collect::<Vec<_>>(), vec![1, 0]);
+    assert_eq!(files(a.path()), fa);
+
+    // A changed parameter invalidates what depends on it: more sparse points rewrite the sparse depth
+    // but keep the renders.
+    let more = GenConfig { sparse_counts: vec![50, 300], ..cfg.clone() };
+    let r = generate_dataset(&more, a.path(), &NoProgress).unwrap();
+    assert_eq!(r.timing.iter().map(|t| (t.rendered, t.sparse_written)).collect::<Vec<_>>(), vec![(0, 6), (0, 6)]);
+
+    let m = read_manifest(a.path()).unwrap();
+    assert_eq!(m.config, more);
+    assert_eq!(m.sequences.len(), 2);
+    assert!(m.pycolmap_version.is_none() && m.noise_total.is_empty());
+}
+
+#[test]
+fn noiseless_sparse_depth_equals_the_dense_depth_at_its_pixels() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config();
+    generate_dataset(&cfg, dir.path(), &NoProgress).unwrap();
+    let ds = Dataset::open(dir.path(), cfg.camera.depth_scale).unwrap();
+    assert_eq!(ds.splits().unwrap(), vec!["train", "test"]);
+    let mut frames = 0;
+    for seq in ds.all_sequences().unwrap() {
+        assert_eq!(seq.sparse_counts(false).unwrap(), vec![50, 200]);
+        assert!(seq.sparse_counts(true).unwrap().is_empty());
+        for id in seq.frame_ids().unwrap() {
+            let s = seq.sample(&id, 200, false).unwrap();
+            assert_eq!(s.sparse.len(), 200);
+            assert!(s.depth.valid_count() == 96 * 96, "nadir views see ground everywhere");
+            for p in &s.sparse.points {
+                assert_eq!(p.depth_m, s.depth.get(p.row, p.col), "{} {id} ({}, {})", seq.name(), p.row, p.col);
+            }
+            // The 50 are among the 200.
+            let small = seq.read_sparse(&id, 50, false).unwrap();
+            assert_eq!(small.len(), 50);
+            assert!(small.points.iter().all(|p| s.sparse.points.contains(p)));
+            // Depth is the nominal ~500 m.
+            let mean = s.depth.depth_m.iter().sum::<f64>() / s.depth.depth_m.len() as f64;
+            assert!((440.0..540.0).contains(&mean), "{mean}");
+            // The visible ground-truth mesh is in the camera frame, in front of the camera.
+            let mesh = terramesh_mesh::io::read_ply(&seq.mesh_path(&id, "ply")).unwrap();
+            assert!(!mesh.faces.is_empty() && mesh.vertices.iter().all(|v| v.z > 300.0));
+            frames += 1;
+        }
+        let dsm = terramesh_data::dsm::Dsm::read(seq.dir(), "dsm").unwrap();
+        assert!(dsm.heights.iter().all(|h| h.is_finite()));
+    }
+    assert_eq!(frames, 12);
+}
+
+#[test]
+fn bad_configurations_are_rejected_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    for bad in [
+        GenConfig { sparse_counts: vec![], ..config() },
+        GenConfig { splits: vec![], ..config() },
+        GenConfig { dsm_resolution_m: 0.0, ..config() },
+        GenConfig { camera: terramesh_data::generate::CameraSpec { altitude_m: 2000.0, ..config().camera }, ..config() },
+    ] {
+        assert!(matches!(generate_dataset(&bad, dir.path(), &NoProgress), Err(terramesh_data::DataError::BadParameter { .. })));
+    }
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
