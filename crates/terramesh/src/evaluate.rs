@@ -32,7 +32,7 @@ pub struct EvaluateArgs {
     /// Dataset root in the TerrainMesh_Data layout (`split/seq/{Cams,Images,Depths,Pcds_N,Pcds_N_gt}`).
     #[arg(long, value_name = "DIR")]
     data: PathBuf,
-    /// Depth PNG scale (metres = value / scale); default: `depth_scale` of the dataset's manifest.json.
+    /// Depth PNG scale (metres = value / scale); default: the one in the dataset's manifest.json.
     #[arg(long, value_name = "S")]
     depth_scale: Option<f64>,
     /// Split to evaluate.
@@ -78,13 +78,15 @@ struct FrameScore {
     metrics: Metrics,
 }
 
-/// Reads `depth_scale` from `root/manifest.json`.
+/// Reads the depth scale from `root/manifest.json` (`config.camera.depth_scale` as terramesh-gen-dataset
+/// writes it, or a top-level `depth_scale`).
 fn manifest_depth_scale(root: &Path) -> Result<f64> {
     let path = root.join("manifest.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("no --depth-scale given and cannot read {}", path.display()))?;
     let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-    json.get("depth_scale")
+    json.pointer("/config/camera/depth_scale")
+        .or_else(|| json.get("depth_scale"))
         .and_then(serde_json::Value::as_f64)
         .with_context(|| format!("{} has no numeric `depth_scale`; pass --depth-scale", path.display()))
 }
