@@ -105,3 +105,17 @@ pub enum InitError {
 
 /// Result alias of this crate.
 pub type Result<T, E = InitError> = std::result::Result<T, E>;
+
+/// A valid camera whose image size is the one the grid was built for.
+pub(crate) fn check_grid_camera(grid: &terramesh_mesh::GridMesh, camera: &terramesh_mesh::Camera) -> Result<()> {
+    camera.validate()?;
+    if grid.width() != camera.width || grid.height() != camera.height {
+        return Err(InitError::GridCameraMismatch {
+            grid_width: grid.width(),
+            grid_height: grid.height(),
+            camera_width: camera.width,
+            camera_height: camera.height,
+        });
+    }
+    Ok(())
+}

@@ -142,15 +142,7 @@ pub fn gradient_descent_init(
     config: &GradientDescentConfig,
 ) -> Result<GradientDescentResult> {
     config.validate()?;
-    camera.validate()?;
-    if grid.width() != camera.width || grid.height() != camera.height {
-        return Err(InitError::GridCameraMismatch {
-            grid_width: grid.width(),
-            grid_height: grid.height(),
-            camera_width: camera.width,
-            camera_height: camera.height,
-        });
-    }
+    crate::error::check_grid_camera(grid, camera)?;
     let mut rejected = Rejections::default();
     for s in sparse {
         if let Some(why) = s.check(camera) {

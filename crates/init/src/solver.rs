@@ -143,15 +143,7 @@ struct GridSystem {
 
 impl GridSystem {
     fn new(grid: GridMesh, camera: Camera, options: SolverOptions) -> Result<Self> {
-        camera.validate()?;
-        if grid.width() != camera.width || grid.height() != camera.height {
-            return Err(InitError::GridCameraMismatch {
-                grid_width: grid.width(),
-                grid_height: grid.height(),
-                camera_width: camera.width,
-                camera_height: camera.height,
-            });
-        }
+        crate::error::check_grid_camera(&grid, &camera)?;
         let natural = grid.normalized_laplacian();
         let n = natural.nrows;
         let order: Vec<u32> = match options.ordering {

@@ -123,24 +123,8 @@ impl TriMesh {
         let offset = self.vertices.len() as u32;
         let had_vertices = !self.vertices.is_empty();
         let other_empty = other.vertices.is_empty();
-        self.colors = match (self.colors.take(), &other.colors) {
-            (Some(mut a), Some(b)) => {
-                a.extend_from_slice(b);
-                Some(a)
-            }
-            (Some(a), None) if other_empty => Some(a),
-            (None, Some(b)) if !had_vertices => Some(b.clone()),
-            _ => None,
-        };
-        self.uvs = match (self.uvs.take(), &other.uvs) {
-            (Some(mut a), Some(b)) => {
-                a.extend_from_slice(b);
-                Some(a)
-            }
-            (Some(a), None) if other_empty => Some(a),
-            (None, Some(b)) if !had_vertices => Some(b.clone()),
-            _ => None,
-        };
+        self.colors = merge_attribute(self.colors.take(), &other.colors, had_vertices, other_empty);
+        self.uvs = merge_attribute(self.uvs.take(), &other.uvs, had_vertices, other_empty);
         self.vertices.extend_from_slice(&other.vertices);
         self.faces.extend(other.faces.iter().map(|f| f.map(|i| i + offset)));
     }
@@ -156,5 +140,24 @@ impl TriMesh {
         e.sort_unstable();
         e.dedup();
         e
+    }
+}
+
+/// One per-vertex attribute of a merge: kept where both sides have it, or where the side without it has
+/// no vertices (an empty mesh counts as having any attribute).
+fn merge_attribute<T: Clone>(
+    mine: Option<Vec<T>>,
+    theirs: &Option<Vec<T>>,
+    had_vertices: bool,
+    other_empty: bool,
+) -> Option<Vec<T>> {
+    match (mine, theirs) {
+        (Some(mut a), Some(b)) => {
+            a.extend_from_slice(b);
+            Some(a)
+        }
+        (Some(a), None) if other_empty => Some(a),
+        (None, Some(b)) if !had_vertices => Some(b.clone()),
+        _ => None,
     }
 }
