@@ -165,7 +165,7 @@ cargo xtask bench [--preset small|paper] [--data DIR] [--skip-criterion]
 1. Runs every crate's criterion benchmarks (`cargo bench --workspace`); medians land in target/criterion.
 2. Generates (or reuses) a dataset of the preset (default: small) and writes the Table I reproduction
    (SD-tri, the initialiser and, where a trained checkpoint exists, the refiner; l2 and l3 for 500 / 1000 /
-   2000 sparse points, noiseless and noisy) to docs/BENCHMARKS.md.
+   2000 sparse points, noiseless and noisy) to docs/table1-<preset>.md (docs/BENCHMARKS.md summarises).
 ";
 
 fn bench(args: &[String]) -> Result<()> {
@@ -188,9 +188,10 @@ fn bench(args: &[String]) -> Result<()> {
         cargo(&env)
             .args(["run", "--quiet", "--release", "-p", "terramesh", "--", "evaluate", "--data"])
             .arg(&data)
-            .args(["--split", "test", "--methods", "sdtri,init", "--points", "500,1000,2000", "--noise", "both"])
+            .args(["--split", "test", "--methods", "sdtri,init,init-ls,init-original", "--points", "500,1000,2000"])
+            .args(["--noise", "both"])
             .arg("--table")
-            .arg(workspace_root().join("docs/BENCHMARKS.md")),
+            .arg(workspace_root().join(format!("docs/table1-{preset}.md"))),
         "terramesh evaluate",
     )
 }
