@@ -85,24 +85,22 @@ pub fn gradient2(seed: u64, p: DVec2) -> f64 {
 /// Fractal sum of `octaves` layers of [`value2`], each at `lacunarity` times the frequency and `gain`
 /// times the amplitude of the last; normalised to about [-1, 1].
 pub fn fbm2(seed: u64, p: DVec2, octaves: u32, lacunarity: f64, gain: f64) -> f64 {
-    let (mut sum, mut amp, mut norm, mut q) = (0.0, 1.0, 0.0, p);
-    for o in 0..octaves {
-        sum += amp * value2(seed.wrapping_add(o as u64 * 0x9E37), q);
-        norm += amp;
-        amp *= gain;
-        // A rotation between octaves hides the lattice's axis alignment.
-        q = DVec2::new(0.8 * q.x - 0.6 * q.y, 0.6 * q.x + 0.8 * q.y) * lacunarity;
-    }
-    sum / norm
+    fbm2_of(value2, seed, p, octaves, lacunarity, gain)
 }
 
 /// Fractal sum of [`gradient2`] layers (see [`fbm2`]).
 pub fn fbm_gradient2(seed: u64, p: DVec2, octaves: u32, lacunarity: f64, gain: f64) -> f64 {
+    fbm2_of(gradient2, seed, p, octaves, lacunarity, gain)
+}
+
+/// The octave loop of [`fbm2`] over any 2-D basis noise.
+fn fbm2_of(basis: fn(u64, DVec2) -> f64, seed: u64, p: DVec2, octaves: u32, lacunarity: f64, gain: f64) -> f64 {
     let (mut sum, mut amp, mut norm, mut q) = (0.0, 1.0, 0.0, p);
     for o in 0..octaves {
-        sum += amp * gradient2(seed.wrapping_add(o as u64 * 0x9E37), q);
+        sum += amp * basis(seed.wrapping_add(o as u64 * 0x9E37), q);
         norm += amp;
         amp *= gain;
+        // A rotation between octaves hides the lattice's axis alignment.
         q = DVec2::new(0.8 * q.x - 0.6 * q.y, 0.6 * q.x + 0.8 * q.y) * lacunarity;
     }
     sum / norm
