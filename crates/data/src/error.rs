@@ -5,8 +5,8 @@ use std::path::PathBuf;
 /// Everything that can go wrong reading, writing or generating a dataset.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
-    /// A file the layout requires is not there.
-    #[error("{path}: missing (the dataset layout requires this file)")]
+    /// A file that was asked for (by path or by the dataset layout) is not there.
+    #[error("{path}: no such file or folder")]
     Missing {
         /// The file that was looked for.
         path: PathBuf,
