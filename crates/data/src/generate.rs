@@ -151,18 +151,12 @@ impl GenConfig {
                 sfm: Some(SfmConfig { image_scale: 2, ..SfmConfig::default() }),
                 write_meshes: false,
             },
+            // `small` is `tiny` with more, and more varied, sequences of longer sweeps.
             Preset::Small => Self {
-                seed: 0,
                 splits: vec![split("train", 5), split("val", 1), split("test", 2)],
                 scene_kinds: SceneKind::ALL.to_vec(),
-                camera: CameraSpec::whu().resized(256, 256),
                 trajectory: TrajectorySpec { per_row: 6, rows: 5, ..paper },
-                sparse_counts: SPARSE_COUNTS.to_vec(),
-                terrain_spacing_m: 1.0,
-                dsm_resolution_m: 0.5,
-                render: RenderSettings { supersample: 2, shadow_map_px: 1024, parallel: true },
-                sfm: Some(SfmConfig { image_scale: 2, ..SfmConfig::default() }),
-                write_meshes: false,
+                ..Self::preset(Preset::Tiny)
             },
             Preset::Paper => Self {
                 seed: 0,
