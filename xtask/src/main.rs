@@ -16,6 +16,7 @@ Commands:
                 libtorch into the workspace (idempotent; a second run takes seconds)
   test          setup when needed, then run every test of the workspace and compile the benchmarks
   gen-dataset   generate a synthetic aerial dataset in the TerrainMesh layout (see --help)
+  train         generate the `train-cpu` dataset when missing, then train the refiner on it (see --help)
   demo          end to end on a tiny generated sequence: reconstruct every keyframe with SD-tri and the
                 fast initialiser, evaluate against ground truth, print the l2 / l3 table
   bench         criterion benchmarks of every crate, then the dataset-scale table (see --help)
@@ -60,6 +61,11 @@ fn run() -> Result<()> {
         }
         "test" => test(&args),
         "gen-dataset" => gen_dataset(&args),
+        "train" if wants_help => {
+            print!("{TRAIN_HELP}");
+            Ok(())
+        }
+        "train" => train(&args),
         "demo" if wants_help => {
             print!("{DEMO_HELP}");
             Ok(())
@@ -123,6 +129,51 @@ fn gen_dataset(args: &[String]) -> Result<()> {
             .args(args),
         "terramesh-gen-dataset",
     )
+}
+
+const TRAIN_HELP: &str = "\
+cargo xtask train [--preset cpu|paper] [--data DIR] [--out DIR] [--ship] [--resume] [-- <terramesh train args>]
+
+Trains the learned refiner with `terramesh train`. The `cpu` preset (default) trains on the `train-cpu`
+dataset (generated into out/datasets/train-cpu when --data is not given and it is missing; resumable)
+on two CPU cores; `paper` expects a GPU and the `paper` dataset. The run folder (default
+out/train/<preset>) gets best.* / last.* checkpoints, state.* and train.jsonl; --resume continues a
+killed run. --ship writes the best checkpoint in half precision as the bundled model
+(crates/refine/models/refiner.*).
+";
+
+fn train(args: &[String]) -> Result<()> {
+    let env = setup::setup(&[])?;
+    let preset = flag_value(args, "--preset").unwrap_or("cpu").to_string();
+    let data_preset = if preset == "cpu" { "train-cpu" } else { preset.as_str() };
+    let data = match flag_value(args, "--data") {
+        Some(d) => PathBuf::from(d),
+        None => {
+            let data = workspace_root().join("out/datasets").join(data_preset);
+            run_checked(
+                cargo(&env)
+                    .args(["run", "--quiet", "--release", "-p", "terramesh-data", "--bin", "terramesh-gen-dataset", "--"])
+                    .args(["--preset", data_preset, "--out"])
+                    .arg(&data),
+                "terramesh-gen-dataset",
+            )?;
+            data
+        }
+    };
+    let out = flag_value(args, "--out").map(PathBuf::from).unwrap_or_else(|| workspace_root().join("out/train").join(&preset));
+    let mut cmd = cargo(&env);
+    cmd.args(["run", "--quiet", "--release", "-p", "terramesh", "--", "train", "--preset", &preset, "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out);
+    if args.iter().any(|a| a == "--resume") {
+        cmd.arg("--resume");
+    }
+    if args.iter().any(|a| a == "--ship") {
+        cmd.arg("--ship").arg(workspace_root().join("crates/refine/models/refiner"));
+    }
+    cmd.args(args.iter().skip_while(|a| *a != "--").skip(1));
+    run_checked(&mut cmd, "terramesh train")
 }
 
 const DEMO_HELP: &str = "\

@@ -1,21 +1,41 @@
-//! The learned refiner of TerraMesh (paper Sec. V-B): ResNet-18 features of RGB + rendered initial depth +
-//! distance transform, sampled at the projected grid vertices, three stages of graph convolution that
-//! predict vertex offsets, and the training loop. This is the only library crate that links libtorch.
+//! The learned refiner of TerraMesh (paper Sec. V-B): ResNet-18 features of RGB + rendered initial
+//! depth + distance transform, sampled at the projected grid vertices, three stages of graph
+//! convolution that predict vertex offsets, the training loop that scores every stage with the
+//! project's own losses, and checkpoints. This is the only library crate that links libtorch.
+//!
+//! It is not the initialiser (that is `terramesh-init`, which needs no libtorch) and it computes no
+//! geometry gradients itself: the losses and their vertex gradients come from `terramesh-loss` and
+//! `terramesh-render`, and enter autograd as `sum(v * dL/dv)`.
 
+mod adam;
+pub mod checkpoint;
+pub mod config;
+mod error;
+pub mod model;
+mod refiner;
+pub mod resnet;
+pub mod tensors;
+pub mod train;
+
+pub use adam::Adam;
+pub use checkpoint::{CheckpointMeta, Precision, TrainingInfo};
+pub use config::{Channels, ModelConfig, Normalisation};
+pub use error::{RefineError, Result};
+pub use model::RefinerNet;
+pub use refiner::{Refined, Refiner};
 pub use tch;
+pub use tensors::{PreparedInput, RefineInput};
 
-#[cfg(test)]
-mod tests {
-    use tch::{Kind, Tensor};
+/// Sets libtorch's intra-op thread count to the machine's cores (call before any tensor work; the
+/// default can oversubscribe a small machine).
+pub fn set_threads_from_cores() -> usize {
+    let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    tch::set_num_threads(n as i32);
+    n
+}
 
-    /// libtorch links and runs: a tensor op and a backward pass on CPU with a known gradient.
-    #[test]
-    fn libtorch_forward_and_backward_on_cpu() {
-        let x = Tensor::from_slice(&[1.0f32, 2.0, 3.0]).set_requires_grad(true);
-        let y = (&x * &x).sum(Kind::Float); // y = sum x², dy/dx = 2x
-        assert_eq!(y.double_value(&[]), 14.0);
-        y.backward();
-        let g: Vec<f32> = Vec::try_from(x.grad()).unwrap();
-        assert_eq!(g, vec![2.0, 4.0, 6.0]);
-    }
+/// The model shipped with TerraMesh (`crates/refine/models/refiner.{safetensors,json}`; see
+/// docs/MODEL.md), as a checkpoint stem.
+pub fn bundled_model() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("refiner")
 }

@@ -12,7 +12,7 @@ use terramesh_data::Dataset;
 use terramesh_mesh::Camera;
 use terramesh_mesh::io::write_mesh;
 
-use crate::methods::{InitArgs, Method, Reconstructor, measurements};
+use crate::methods::{InitArgs, Method, ModelArgs, Reconstructor, load_refiner, measurements};
 use crate::metrics::{EVAL_SEED, Metrics, Target};
 
 /// Which sparse depths to evaluate.
@@ -38,7 +38,8 @@ pub struct EvaluateArgs {
     /// Split to evaluate.
     #[arg(long, default_value = "test")]
     split: String,
-    /// Methods, comma separated (sdtri, init, init-ls, init-original, init-huber).
+    /// Methods, comma separated (sdtri, init, init-ls, init-original, init-huber, refine; refine reads
+    /// `Images/`).
     #[arg(long, value_delimiter = ',', default_value = "sdtri,init")]
     methods: Vec<Method>,
     /// Sparse-depth counts N (the `Pcds_N` folders), comma separated.
@@ -49,6 +50,8 @@ pub struct EvaluateArgs {
     noise: Noise,
     #[command(flatten)]
     init: InitArgs,
+    #[command(flatten)]
+    model: ModelArgs,
     /// Write every reconstructed mesh (PLY, camera frame) under DIR/<method>/<N>[-noisy]/<seq>/NNNN.ply.
     #[arg(long, value_name = "DIR")]
     meshes: Option<PathBuf>,
@@ -80,7 +83,7 @@ struct FrameScore {
 
 /// Reads the depth scale from `root/manifest.json` (`config.camera.depth_scale` as terramesh-gen-dataset
 /// writes it, or a top-level `depth_scale`).
-fn manifest_depth_scale(root: &Path) -> Result<f64> {
+pub(crate) fn manifest_depth_scale(root: &Path) -> Result<f64> {
     let path = root.join("manifest.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("no --depth-scale given and cannot read {}", path.display()))?;
@@ -120,6 +123,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         }
         frames.extend(ids.into_iter().map(|id| (seq, id)));
     }
+    let refiner = load_refiner(&a.methods, &a.model)?;
     let bar = ProgressBar::new(frames.len() as u64).with_style(
         ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} keyframes, {elapsed} (eta {eta})")?
             .progress_chars("=> "),
@@ -136,8 +140,9 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
             .with_context(|| format!("{}/{id}: building the l3 target", seq.name()))?;
         if reconstructors.first().is_none_or(|r| r.camera() != &camera) {
             reconstructors =
-                a.methods.iter().map(|&m| Reconstructor::new(m, &a.init, camera)).collect::<Result<_>>()?;
+                a.methods.iter().map(|&m| Reconstructor::new(m, &a.init, camera, refiner.clone())).collect::<Result<_>>()?;
         }
+        let rgb = if a.methods.iter().any(|m| m.needs_image()) { Some(seq.read_image(id)?) } else { None };
         for &(n, noisy) in &variants {
             let sparse = match seq.read_sparse(id, n, noisy) {
                 Ok(s) => s,
@@ -149,7 +154,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
             let meas = measurements(&sparse);
             for r in reconstructors.iter_mut() {
                 let started = Instant::now();
-                let out = r.reconstruct(&meas);
+                let out = r.reconstruct_keyframe(&meas, rgb.as_ref().map(|i| i.pixels.as_slice()));
                 let millis = started.elapsed().as_secs_f64() * 1e3;
                 let out = match out {
                     Ok(o) => o,

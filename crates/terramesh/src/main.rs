@@ -5,17 +5,18 @@ mod cli_camera;
 mod evaluate;
 mod metrics;
 mod methods;
+mod train;
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use terramesh_data::image_io::{read_depth_png, read_sparse_png};
+use terramesh_data::image_io::{read_depth_png, read_rgb, read_sparse_png};
 use terramesh_mesh::io::{MeshFormat, read_mesh, write_mesh};
 
 use crate::cli_camera::CameraArgs;
-use crate::methods::{InitArgs, Method, Reconstructor};
+use crate::methods::{InitArgs, Method, ModelArgs, Reconstructor};
 
 /// Metric terrain meshes from aerial keyframes (Feng & Atanasov, ICRA 2021, made fast).
 #[derive(Parser)]
@@ -33,6 +34,8 @@ enum Command {
     Eval(EvalArgs),
     /// Reconstruct and score every keyframe of a dataset split with several methods; print Table I.
     Evaluate(evaluate::EvaluateArgs),
+    /// Train the learned refiner on a dataset (train / val splits); writes checkpoints and a log.
+    Train(train::TrainArgs),
 }
 
 #[derive(clap::Args)]
@@ -45,12 +48,19 @@ struct ReconstructArgs {
     depth_scale: f64,
     #[command(flatten)]
     camera: CameraArgs,
-    /// Reconstruction method: `init` (fast sparse-linear initialiser on a regular grid) or `sdtri`
-    /// (Delaunay triangulation of the sparse pixels, the paper's baseline).
-    #[arg(long, default_value = "init")]
-    method: Method,
+    /// The keyframe's RGB image (PNG or JPEG, the sparse depth's size); the refiner needs it.
+    #[arg(long, value_name = "RGB.png")]
+    image: Option<PathBuf>,
+    /// Reconstruction method: `refine` (the learned refiner on the initial mesh), `init` (fast
+    /// sparse-linear initialiser on a regular grid), `sdtri` (Delaunay triangulation of the sparse
+    /// pixels, the paper's baseline), or an `init-*` preset [default: refine when --image is given and
+    /// a model is found, else init].
+    #[arg(long)]
+    method: Option<Method>,
     #[command(flatten)]
     init: InitArgs,
+    #[command(flatten)]
+    model: ModelArgs,
     /// Output mesh in the camera frame; the extension picks the format (.obj, .ply, .glb).
     #[arg(long, value_name = "MESH")]
     out: PathBuf,
@@ -86,6 +96,7 @@ fn main() {
         Command::Reconstruct(a) => reconstruct(a),
         Command::Eval(a) => eval(a),
         Command::Evaluate(a) => evaluate::run(a),
+        Command::Train(a) => train::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
@@ -104,17 +115,45 @@ fn reconstruct(a: ReconstructArgs) -> Result<()> {
     check_scale(a.depth_scale)?;
     // Refuse an unknown extension before doing any work, so nothing is half-written.
     MeshFormat::from_path(&a.out)?;
+    let method = a.method.unwrap_or_else(|| methods::default_method(a.image.is_some(), &a.model));
+    if method == Method::Refine {
+        if a.image.is_none() {
+            bail!("--method refine needs the keyframe's RGB image: give --image RGB.png");
+        }
+        methods::check_model_file(&a.model.path())?;
+    }
     let sparse = read_sparse_png(&a.sparse, a.depth_scale)?;
     let camera = a.camera.resolve(sparse.width, sparse.height)?;
+    let rgb = match (&a.image, method.needs_image()) {
+        (Some(path), true) => {
+            let rgb = read_rgb(path)?;
+            if (rgb.width, rgb.height) != (sparse.width, sparse.height) {
+                bail!(
+                    "{} is {} x {}, but the sparse depth {} is {} x {}",
+                    path.display(),
+                    rgb.width,
+                    rgb.height,
+                    a.sparse.display(),
+                    sparse.width,
+                    sparse.height
+                );
+            }
+            Some(rgb)
+        }
+        _ => None,
+    };
     let measurements = methods::measurements(&sparse);
-    let mut reconstructor = Reconstructor::new(a.method, &a.init, camera)?;
+    let refiner = methods::load_refiner(&[method], &a.model)?;
+    let mut reconstructor = Reconstructor::new(method, &a.init, camera, refiner)?;
     let started = Instant::now();
-    let out = reconstructor.reconstruct(&measurements).with_context(|| format!("reconstructing {}", a.sparse.display()))?;
+    let out = reconstructor
+        .reconstruct_keyframe(&measurements, rgb.as_ref().map(|r| r.pixels.as_slice()))
+        .with_context(|| format!("reconstructing {}", a.sparse.display()))?;
     let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
     write_mesh(&a.out, &out.mesh)?;
     eprintln!(
         "{}: {} vertices, {} faces from {} of {} measurements ({}) in {elapsed_ms:.2} ms -> {}",
-        a.method,
+        method,
         out.mesh.vertices.len(),
         out.mesh.faces.len(),
         out.used,

@@ -1,9 +1,14 @@
 //! The reconstruction methods the tool offers, behind one interface.
 
-use anyhow::{Result, bail};
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+
+use anyhow::{Context, Result, bail};
 use terramesh_data::SparseDepth as SparseImage;
 use terramesh_init::{DataLoss, InitConfig, Initializer, SmoothnessNorm, SparseDepth, sd_tri};
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
+use terramesh_refine::tch::Device;
+use terramesh_refine::{RefineInput, Refiner};
 
 /// A reconstruction method.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -18,6 +23,15 @@ pub enum Method {
     InitOriginal,
     /// The fast initialiser with a Huber data term and a squared Laplacian.
     InitHuber,
+    /// The learned refiner (paper Sec. V-B) on top of the default initialiser; needs the RGB image.
+    Refine,
+}
+
+impl Method {
+    /// Whether the method needs the keyframe's RGB image.
+    pub fn needs_image(self) -> bool {
+        self == Method::Refine
+    }
 }
 
 impl std::fmt::Display for Method {
@@ -28,6 +42,7 @@ impl std::fmt::Display for Method {
             Method::InitLs => "init-ls",
             Method::InitOriginal => "init-original",
             Method::InitHuber => "init-huber",
+            Method::Refine => "refine",
         };
         f.write_str(name)
     }
@@ -102,6 +117,109 @@ impl InitArgs {
     }
 }
 
+/// Where the refiner's model comes from and where it runs.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Refiner checkpoint (`NAME.safetensors` beside `NAME.json`) [default: $TERRAMESH_MODEL, else the
+    /// model bundled with TerraMesh].
+    #[arg(long, value_name = "PATH")]
+    pub model: Option<PathBuf>,
+    /// Device of the refiner: `cpu`, `cuda` or `auto` (CUDA when available).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceArg,
+}
+
+/// `--device` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceArg {
+    /// CUDA when libtorch sees a GPU, else the CPU.
+    Auto,
+    /// The CPU.
+    Cpu,
+    /// The first CUDA GPU.
+    Cuda,
+}
+
+impl DeviceArg {
+    /// The libtorch device.
+    pub fn device(self) -> Result<Device> {
+        Ok(match self {
+            DeviceArg::Cpu => Device::Cpu,
+            DeviceArg::Auto => Device::cuda_if_available(),
+            DeviceArg::Cuda => {
+                if !terramesh_refine::tch::Cuda::is_available() {
+                    bail!("--device cuda: libtorch sees no CUDA device");
+                }
+                Device::Cuda(0)
+            }
+        })
+    }
+}
+
+impl ModelArgs {
+    /// The checkpoint path this resolves to.
+    pub fn path(&self) -> PathBuf {
+        self.model
+            .clone()
+            .or_else(|| std::env::var_os("TERRAMESH_MODEL").map(PathBuf::from))
+            .unwrap_or_else(terramesh_refine::bundled_model)
+    }
+
+    /// Whether a checkpoint exists there.
+    pub fn available(&self) -> bool {
+        let (weights, json) = terramesh_refine::checkpoint::checkpoint_paths(&self.path());
+        weights.exists() && json.exists()
+    }
+
+    /// Loads the model.
+    pub fn load(&self) -> Result<Rc<Refiner>> {
+        terramesh_refine::set_threads_from_cores();
+        let path = self.path();
+        let refiner = Refiner::load(&path, self.device()?)
+            .with_context(|| format!("loading the refiner model {}", path.display()))?;
+        Ok(Rc::new(refiner))
+    }
+
+    /// The device.
+    pub fn device(&self) -> Result<Device> {
+        self.device.device()
+    }
+}
+
+/// Loads the refiner once when any of `methods` needs it.
+pub fn load_refiner(methods: &[Method], model: &ModelArgs) -> Result<Option<Rc<Refiner>>> {
+    if methods.contains(&Method::Refine) { model.load().map(Some) } else { Ok(None) }
+}
+
+/// The method a command uses when none is named: the refiner when the keyframe's image and a model
+/// are there, else the fast initialiser.
+pub fn default_method(have_image: bool, model: &ModelArgs) -> Method {
+    if have_image && model.available() { Method::Refine } else { Method::Init }
+}
+
+/// The pixel mask of the measurements (for the refiner's distance transform).
+pub fn measurement_mask(measurements: &[SparseDepth], camera: &Camera) -> Vec<bool> {
+    let mut mask = vec![false; camera.width as usize * camera.height as usize];
+    for m in measurements {
+        let (col, row) = (m.uv().x.floor(), m.uv().y.floor());
+        if col >= 0.0 && row >= 0.0 && (col as u32) < camera.width && (row as u32) < camera.height {
+            mask[row as usize * camera.width as usize + col as usize] = true;
+        }
+    }
+    mask
+}
+
+/// Checks that a model file given on the command line exists before any work is done.
+pub fn check_model_file(path: &Path) -> Result<()> {
+    let (weights, json) = terramesh_refine::checkpoint::checkpoint_paths(path);
+    for p in [&weights, &json] {
+        if !p.exists() {
+            bail!("{}: no such refiner checkpoint file", p.display());
+        }
+    }
+    Ok(())
+}
+
 /// The measurements of a sparse depth image, at their pixel centres.
 pub fn measurements(sparse: &SparseImage) -> Vec<SparseDepth> {
     sparse.points.iter().map(|p| SparseDepth::new(p.uv().x, p.uv().y, p.depth_m)).collect()
@@ -123,13 +241,14 @@ pub struct Reconstructor {
     camera: Camera,
     config: InitConfig,
     initializer: Option<Initializer>,
+    refiner: Option<Rc<Refiner>>,
 }
 
 impl Reconstructor {
-    /// Prepares `method` for images of `camera`.
-    pub fn new(method: Method, args: &InitArgs, camera: Camera) -> Result<Self> {
+    /// Prepares `method` for images of `camera`; `refiner` is required by [`Method::Refine`].
+    pub fn new(method: Method, args: &InitArgs, camera: Camera, refiner: Option<Rc<Refiner>>) -> Result<Self> {
         let config = match method {
-            Method::Sdtri | Method::Init => args.config(),
+            Method::Sdtri | Method::Init | Method::Refine => args.config(),
             Method::InitLs => InitConfig::least_squares(),
             Method::InitOriginal => InitConfig::original(),
             Method::InitHuber => InitConfig::huber(),
@@ -138,13 +257,19 @@ impl Reconstructor {
         let initializer = match method {
             Method::Sdtri => None,
             _ => {
-                if args.grid < 2 {
-                    bail!("--grid must be at least 2, got {}", args.grid);
+                let grid = match (&refiner, method) {
+                    (Some(r), Method::Refine) => r.config().grid,
+                    (None, Method::Refine) => bail!("the refine method needs a loaded model"),
+                    _ => args.grid,
+                };
+                if grid < 2 {
+                    bail!("--grid must be at least 2, got {grid}");
                 }
-                Some(Initializer::new(GridMesh::new(args.grid, camera.width, camera.height)?, camera)?)
+                Some(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?)
             }
         };
-        Ok(Self { method, camera, config, initializer })
+        let refiner = if method == Method::Refine { refiner } else { None };
+        Ok(Self { method, camera, config, initializer, refiner })
     }
 
     /// The camera this reconstructor was built for.
@@ -152,8 +277,36 @@ impl Reconstructor {
         &self.camera
     }
 
-    /// Builds the mesh from one keyframe's measurements.
+    /// Builds the mesh from one keyframe's measurements (methods that need no image).
     pub fn reconstruct(&mut self, measurements: &[SparseDepth]) -> Result<Reconstruction> {
+        self.reconstruct_keyframe(measurements, None)
+    }
+
+    /// Builds the mesh from one keyframe's measurements and, for the refiner, its RGB pixels
+    /// (row-major, the camera's size).
+    pub fn reconstruct_keyframe(&mut self, measurements: &[SparseDepth], rgb: Option<&[[u8; 3]]>) -> Result<Reconstruction> {
+        if let Some(refiner) = &self.refiner {
+            let rgb = rgb.context("the refine method needs the keyframe's RGB image (--image)")?;
+            let init = self.initializer.as_mut().expect("refine has an initialiser");
+            let initial = init.initialize(measurements, &self.config)?;
+            let mask = measurement_mask(measurements, &self.camera);
+            let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask };
+            let refined = refiner.refine(&input)?;
+            let moved = refined
+                .mesh()
+                .vertices
+                .iter()
+                .zip(&initial.mesh.vertices)
+                .map(|(a, b)| (*a - *b).length())
+                .sum::<f64>()
+                / initial.mesh.vertices.len().max(1) as f64;
+            let note = format!(
+                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh",
+                refined.stages.len(),
+                refiner.device()
+            );
+            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: refined.mesh().clone(), note });
+        }
         match &mut self.initializer {
             None => {
                 let r = sd_tri(measurements, &self.camera)?;

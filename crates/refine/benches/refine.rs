@@ -1,0 +1,48 @@
+//! Refiner timings on one 512 x 512 keyframe (1024 vertices, 1000 sparse points) on the CPU with the
+//! machine's cores: input preparation (render + EDT + resampling), the forward pass of the `cpu` model
+//! (128 px backbone input) and of the paper's (512 px), and the whole keyframe (initialise + prepare +
+//! refine). Weights are random: time does not depend on them.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use terramesh_init::{InitConfig, Initializer, SparseDepth};
+use terramesh_mesh::{Camera, GridMesh};
+use terramesh_refine::tch::Device;
+use terramesh_refine::{ModelConfig, RefineInput, Refiner};
+
+fn bench(c: &mut Criterion) {
+    terramesh_refine::set_threads_from_cores();
+    let camera = Camera::new(512.0, 512.0, 256.0, 256.0, 512, 512).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let rgb: Vec<[u8; 3]> = (0..512 * 512).map(|_| [rng.random(), rng.random(), rng.random()]).collect();
+    let measurements: Vec<SparseDepth> = (0..1000)
+        .map(|_| SparseDepth::at_pixel(rng.random_range(0..512), rng.random_range(0..512), 60.0 + rng.random_range(-5.0..5.0)))
+        .collect();
+    let mut mask = vec![false; 512 * 512];
+    for m in &measurements {
+        mask[m.uv().y as usize * 512 + m.uv().x as usize] = true;
+    }
+    let mut init = Initializer::new(GridMesh::new(32, 512, 512).unwrap(), camera).unwrap();
+    let initial = init.initialize(&measurements, &InitConfig::default()).unwrap().mesh;
+    let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask };
+    let mut group = c.benchmark_group("refine_512px");
+    group.sample_size(10);
+    for (name, config) in [("cpu_model", ModelConfig::cpu()), ("paper_model", ModelConfig::paper())] {
+        let refiner = Refiner::new(config, Device::Cpu, 0).unwrap();
+        let prepared = refiner.prepare(&input).unwrap();
+        group.bench_function(format!("prepare/{name}"), |b| b.iter(|| refiner.prepare(&input).unwrap()));
+        group.bench_function(format!("forward/{name}"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
+        group.bench_function(format!("whole_keyframe/{name}"), |b| {
+            b.iter(|| {
+                let initial = init.initialize(&measurements, &InitConfig::default()).unwrap().mesh;
+                let input = RefineInput { initial: &initial, ..input };
+                refiner.refine(&input).unwrap()
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

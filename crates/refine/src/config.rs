@@ -1,0 +1,175 @@
+//! The model's configuration (config-then-module: a [`ModelConfig`] fixes every shape, then
+//! [`crate::RefinerNet::new`] builds the module), stored as JSON beside every checkpoint.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{RefineError, Result};
+
+/// Which images the backbone sees (paper Table I: RGB, RGB+RD, RGB+RD+EDT).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Channels {
+    /// RGB only (3 channels).
+    Rgb,
+    /// RGB and the rendered depth of the initial mesh (4 channels).
+    RgbRd,
+    /// RGB, rendered depth and the distance transform of the sparse-depth mask (5 channels).
+    RgbRdEdt,
+}
+
+impl Channels {
+    /// Number of input channels.
+    pub fn count(self) -> i64 {
+        match self {
+            Channels::Rgb => 3,
+            Channels::RgbRd => 4,
+            Channels::RgbRdEdt => 5,
+        }
+    }
+
+    /// The paper's name of the variant.
+    pub fn name(self) -> &'static str {
+        match self {
+            Channels::Rgb => "RGB",
+            Channels::RgbRd => "RGB+RD",
+            Channels::RgbRdEdt => "RGB+RD+EDT",
+        }
+    }
+}
+
+impl std::str::FromStr for Channels {
+    type Err = RefineError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "rgb" => Ok(Channels::Rgb),
+            "rgb-rd" | "rgb+rd" => Ok(Channels::RgbRd),
+            "rgb-rd-edt" | "rgb+rd+edt" => Ok(Channels::RgbRdEdt),
+            _ => Err(RefineError::bad("channels", s, "one of rgb, rgb-rd, rgb-rd-edt")),
+        }
+    }
+}
+
+/// How the inputs are normalised so that one model serves any altitude and image size.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    /// Rendered depth channel = `rd_gain` * (rho / d - 1), d = the initial mesh's mean vertex depth;
+    /// 0 where the initial mesh covers no pixel. Relative depth, so altitude drops out.
+    pub rd_gain: f64,
+    /// EDT channel = min(EDT_px * (edt_reference_px / image width) / edt_divisor, edt_clamp): the
+    /// original code's EDT / 20 clamped to [0, 2] at 512 px, scaled with the image width.
+    pub edt_divisor: f64,
+    /// Image width at which `edt_divisor` holds.
+    pub edt_reference_px: f64,
+    /// Upper clamp of the EDT channel.
+    pub edt_clamp: f64,
+}
+
+impl Default for Normalisation {
+    fn default() -> Self {
+        Self { rd_gain: 10.0, edt_divisor: 20.0, edt_reference_px: 512.0, edt_clamp: 2.0 }
+    }
+}
+
+/// Every shape of the refiner.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Input images.
+    pub channels: Channels,
+    /// Grid vertices per side (32 = the paper's 1024 vertices).
+    pub grid: usize,
+    /// Side of the square image the backbone sees (the keyframe is resampled to it); 512 is the paper's,
+    /// smaller sides trade detail for speed on a CPU.
+    pub backbone_px: i64,
+    /// Hidden width of the graph convolutions (paper: 64).
+    pub hidden: i64,
+    /// Refinement stages (paper: 3).
+    pub stages: usize,
+    /// Graph convolutions per stage (paper: 3).
+    pub gconvs_per_stage: usize,
+
+    /// Input normalisation.
+    pub normalisation: Normalisation,
+}
+
+impl ModelConfig {
+    /// The paper's model: RGB+RD+EDT, 1024 vertices, 512 px backbone input, 3 stages of 3 graph
+    /// convolutions of width 64.
+    pub fn paper() -> Self {
+        Self {
+            channels: Channels::RgbRdEdt,
+            grid: 32,
+            backbone_px: 512,
+            hidden: 64,
+            stages: 3,
+            gconvs_per_stage: 3,
+            normalisation: Normalisation::default(),
+        }
+    }
+
+    /// The CPU model: the paper's, with the backbone input reduced to 128 px (a quarter of the
+    /// paper's side; at 32 x 32 vertices the first feature map still has one cell per vertex).
+    pub fn cpu() -> Self {
+        Self { backbone_px: 128, ..Self::paper() }
+    }
+
+    /// Number of grid vertices.
+    pub fn vertices(&self) -> usize {
+        self.grid * self.grid
+    }
+
+    /// Checks every field.
+    pub fn validate(&self) -> Result<()> {
+        if self.grid < 2 || self.grid > 512 {
+            return Err(RefineError::bad("grid", self.grid, "must lie in 2..=512"));
+        }
+        if self.backbone_px < 32 || self.backbone_px > 4096 || self.backbone_px % 32 != 0 {
+            return Err(RefineError::bad("backbone_px", self.backbone_px, "must be a multiple of 32 in 32..=4096"));
+        }
+        if self.hidden < 1 || self.hidden > 4096 {
+            return Err(RefineError::bad("hidden", self.hidden, "must lie in 1..=4096"));
+        }
+        if self.stages < 1 || self.stages > 16 {
+            return Err(RefineError::bad("stages", self.stages, "must lie in 1..=16"));
+        }
+        if self.gconvs_per_stage < 1 || self.gconvs_per_stage > 16 {
+            return Err(RefineError::bad("gconvs_per_stage", self.gconvs_per_stage, "must lie in 1..=16"));
+        }
+        let n = &self.normalisation;
+        for (name, v) in [
+            ("rd_gain", n.rd_gain),
+            ("edt_divisor", n.edt_divisor),
+            ("edt_reference_px", n.edt_reference_px),
+            ("edt_clamp", n.edt_clamp),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(RefineError::bad(name, v, "must be finite and > 0"));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channels_parse_and_count() {
+        assert_eq!("rgb+rd+edt".parse::<Channels>().unwrap(), Channels::RgbRdEdt);
+        assert_eq!("RGB-RD".parse::<Channels>().unwrap(), Channels::RgbRd);
+        assert_eq!(Channels::Rgb.count(), 3);
+        assert!("depth".parse::<Channels>().is_err());
+    }
+
+    #[test]
+    fn config_round_trips_through_json_and_validates() {
+        let c = ModelConfig::cpu();
+        let text = serde_json::to_string(&c).unwrap();
+        assert!(text.contains("\"channels\":\"rgb-rd-edt\""), "{text}");
+        let back: ModelConfig = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, c);
+        c.validate().unwrap();
+        assert!(ModelConfig { backbone_px: 100, ..c }.validate().is_err());
+        assert!(ModelConfig { grid: 1, ..c }.validate().is_err());
+    }
+}

@@ -1,0 +1,79 @@
+//! Errors of the refiner.
+
+use std::path::PathBuf;
+
+/// What can go wrong building, running, loading or training the refiner.
+#[derive(Debug, thiserror::Error)]
+pub enum RefineError {
+    /// libtorch refused an operation (shape mismatch, device, out of memory).
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A checkpoint's JSON config does not parse.
+    #[error("{path}: not a TerraMesh refiner config: {source}")]
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: serde_json::Error,
+    },
+    /// A checkpoint's weights do not fit the model its config describes.
+    #[error("{path}: weights do not match the model: {what}")]
+    Weights {
+        /// The weights file.
+        path: PathBuf,
+        /// Which tensor and how.
+        what: String,
+    },
+    /// A parameter is out of its range.
+    #[error("{name} = {value}: {rule}")]
+    BadParameter {
+        /// The parameter.
+        name: &'static str,
+        /// Its value.
+        value: String,
+        /// The rule it breaks.
+        rule: &'static str,
+    },
+    /// An input keyframe does not fit the model (vertex count, image size).
+    #[error("input does not fit the model: {0}")]
+    BadInput(String),
+    /// A mesh stage produced a mesh the losses cannot score (non-finite vertices).
+    #[error("loss: {0}")]
+    Loss(#[from] terramesh_loss::LossError),
+    /// Rendering the initial mesh failed.
+    #[error("render: {0}")]
+    Render(#[from] terramesh_render::RenderError),
+    /// The initialiser failed on a training keyframe.
+    #[error("initialiser: {0}")]
+    Init(#[from] terramesh_init::InitError),
+    /// Reading the dataset failed.
+    #[error("{0}")]
+    Data(#[from] terramesh_data::DataError),
+    /// Building the grid or a mesh failed.
+    #[error("mesh: {0}")]
+    Mesh(#[from] terramesh_mesh::MeshError),
+    /// The dataset has no keyframe to train or validate on.
+    #[error("{0}: no keyframe with images, depth and {1}-point sparse depth")]
+    EmptySplit(PathBuf, usize),
+}
+
+impl RefineError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io { path: path.into(), source }
+    }
+
+    pub(crate) fn bad(name: &'static str, value: impl std::fmt::Display, rule: &'static str) -> Self {
+        Self::BadParameter { name, value: value.to_string(), rule }
+    }
+}
+
+/// Result with [`RefineError`].
+pub type Result<T, E = RefineError> = std::result::Result<T, E>;

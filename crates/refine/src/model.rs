@@ -1,0 +1,183 @@
+//! The refinement network of paper Sec. V-B: ResNet-18 features (eq. (9)), vertex-image alignment
+//! (eq. (10)) and three stages of graph convolution predicting vertex offsets (eq. (11)).
+
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+use terramesh_mesh::GridMesh;
+
+use crate::config::ModelConfig;
+use crate::resnet::{ResNet18, STAGE_CHANNELS};
+use crate::tensors::Batch;
+use crate::Result;
+
+/// The undirected grid edges as two directed index lists (both directions), on the model's device.
+#[derive(Debug)]
+pub struct GraphEdges {
+    /// Source vertex of each directed edge, `[2 * edges]`, int64.
+    pub src: Tensor,
+    /// Target vertex, `[2 * edges]`, int64.
+    pub dst: Tensor,
+}
+
+impl GraphEdges {
+    /// The edges of the `n x n` grid.
+    pub fn grid(n: usize, device: Device) -> Result<Self> {
+        let grid = GridMesh::new(n, 64, 64)?;
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        for &[a, b] in grid.edges() {
+            src.extend([a as i64, b as i64]);
+            dst.extend([b as i64, a as i64]);
+        }
+        Ok(Self { src: Tensor::from_slice(&src).to_device(device), dst: Tensor::from_slice(&dst).to_device(device) })
+    }
+}
+
+/// Mesh R-CNN's graph convolution: y_i = W0 x_i + sum over neighbours j of W1 x_j.
+#[derive(Debug)]
+pub struct GraphConv {
+    w0: nn::Linear,
+    w1: nn::Linear,
+}
+
+impl GraphConv {
+    /// A graph convolution from `c_in` to `c_out` features under `p` (`w0`, `w1`), initialised as
+    /// Mesh R-CNN does (weights normal with std 0.01, zero bias): with sums over up to six neighbours,
+    /// default initialisations grow the features about tenfold per layer, and the stages compound it.
+    pub fn new(p: &nn::Path<'_>, c_in: i64, c_out: i64) -> Self {
+        let cfg = nn::LinearConfig {
+            ws_init: nn::Init::Randn { mean: 0.0, stdev: 0.01 },
+            bs_init: Some(nn::Init::Const(0.0)),
+            bias: true,
+        };
+        Self { w0: nn::linear(p / "w0", c_in, c_out, cfg), w1: nn::linear(p / "w1", c_in, c_out, cfg) }
+    }
+
+    /// `[batch, vertices, c_in]` to `[batch, vertices, c_out]`.
+    pub fn forward(&self, x: &Tensor, edges: &GraphEdges) -> Tensor {
+        let own = x.apply(&self.w0);
+        let messages = x.apply(&self.w1);
+        let gathered = messages.index_select(1, &edges.src);
+        own + messages.zeros_like().index_add(1, &edges.dst, &gathered)
+    }
+}
+
+/// Samples every feature map bilinearly at the projected vertices: `[batch, vertices, 960]`.
+///
+/// A vertex (x, y, z) projects to u = cx + fx x / z (DESIGN.md: pixel (i, j) has its centre at
+/// (j + 0.5, i + 0.5)); `grid_sampler` with align_corners = false puts -1 and +1 at the outer pixel
+/// edges of every map, so the normalised coordinate is 2 u / W - 1 whatever the map's resolution.
+/// Vertices outside the image (the grid's margin) read the border.
+pub fn vert_align(maps: &[Tensor; 4], vertices_norm: &Tensor, intrinsics_norm: &Tensor) -> Tensor {
+    let x = vertices_norm.select(2, 0);
+    let y = vertices_norm.select(2, 1);
+    let z = vertices_norm.select(2, 2).clamp_min(1e-3);
+    let k = |i: i64| intrinsics_norm.select(1, i).unsqueeze(1);
+    let u = (k(0) * &x / &z + k(2)) * 2.0 - 1.0;
+    let v = (k(1) * &y / &z + k(3)) * 2.0 - 1.0;
+    let grid = Tensor::stack(&[u, v], -1).unsqueeze(1);
+    let sampled: Vec<Tensor> =
+        maps.iter().map(|m| m.grid_sampler_2d(&grid, 0, 1, false).squeeze_dim(2).transpose(1, 2)).collect();
+    Tensor::cat(&sampled, 2)
+}
+
+/// One refinement stage: align, reduce, graph convolutions, offset head.
+#[derive(Debug)]
+struct Stage {
+    reduce: nn::Linear,
+    gconvs: Vec<GraphConv>,
+    head: nn::Linear,
+}
+
+impl Stage {
+    fn new(p: &nn::Path<'_>, config: &ModelConfig, first: bool) -> Self {
+        let h = config.hidden;
+        let features: i64 = STAGE_CHANNELS.iter().sum();
+        let c_in0 = h + 3 + if first { 0 } else { h };
+        let gconvs = (0..config.gconvs_per_stage)
+            .map(|i| GraphConv::new(&(p / "gconv" / i), if i == 0 { c_in0 } else { h + 3 }, h))
+            .collect();
+        // Zero-initialised head: an untrained stage returns its input mesh exactly.
+        let zero = nn::LinearConfig { ws_init: nn::Init::Const(0.0), bs_init: Some(nn::Init::Const(0.0)), bias: true };
+        Self {
+            reduce: nn::linear(p / "reduce", features, h, Default::default()),
+            gconvs,
+            head: nn::linear(p / "head", h, 3, zero),
+        }
+    }
+
+    /// Returns (offsets `[batch, vertices, 3]`, features `[batch, vertices, hidden]`).
+    fn forward(
+        &self,
+        maps: &[Tensor; 4],
+        vertices_norm: &Tensor,
+        intrinsics_norm: &Tensor,
+        previous: Option<&Tensor>,
+        edges: &GraphEdges,
+    ) -> (Tensor, Tensor) {
+        // Coordinates re-appended to every layer's input: (x/d, y/d, z/d - 1), centred on the mean depth.
+        let shift = Tensor::from_slice(&[0f32, 0.0, 1.0]).to_device(vertices_norm.device());
+        let coords = vertices_norm - shift;
+        let reduced = vert_align(maps, vertices_norm, intrinsics_norm).apply(&self.reduce).relu();
+        let mut x = match previous {
+            Some(p) => Tensor::cat(&[&reduced, p, &coords], 2),
+            None => Tensor::cat(&[&reduced, &coords], 2),
+        };
+        let mut features = reduced;
+        for (i, g) in self.gconvs.iter().enumerate() {
+            features = g.forward(&x, edges).relu();
+            if i + 1 < self.gconvs.len() {
+                x = Tensor::cat(&[&features, &coords], 2);
+            }
+        }
+        (self.head.forward(&features), features)
+    }
+}
+
+/// The whole refiner network, its variables under `backbone.*` (torchvision's ResNet names) and
+/// `stage{i}.*`.
+#[derive(Debug)]
+pub struct RefinerNet {
+    config: ModelConfig,
+    backbone: ResNet18,
+    stages: Vec<Stage>,
+    edges: GraphEdges,
+}
+
+impl RefinerNet {
+    /// Builds the network's variables in `root` (random weights, zero offset heads).
+    pub fn new(root: &nn::Path<'_>, config: ModelConfig) -> Result<Self> {
+        config.validate()?;
+        let backbone = ResNet18::new(&(root / "backbone"), config.channels.count());
+        let stages = (0..config.stages).map(|i| Stage::new(&(root / format!("stage{i}")), &config, i == 0)).collect();
+        let edges = GraphEdges::grid(config.grid, root.device())?;
+        Ok(Self { config, backbone, stages, edges })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Every stage's vertices, normalised (metres / the keyframe's scale): `stages` tensors of shape
+    /// `[batch, vertices, 3]`. `train` selects batch statistics in the backbone's batch norms.
+    pub fn forward(&self, batch: &Batch, train: bool) -> Result<Vec<Tensor>> {
+        let size = batch.vertices_norm.size();
+        if size.len() != 3 || size[1] != self.config.vertices() as i64 || size[2] != 3 {
+            return Err(crate::RefineError::BadInput(format!(
+                "vertices of shape {size:?}, the model needs [batch, {}, 3]",
+                self.config.vertices()
+            )));
+        }
+        let maps = self.backbone.forward(&batch.images.to_kind(Kind::Float), train);
+        let mut vertices = batch.vertices_norm.shallow_clone();
+        let mut previous: Option<Tensor> = None;
+        let mut out = Vec::with_capacity(self.stages.len());
+        for stage in &self.stages {
+            let (offsets, features) = stage.forward(&maps, &vertices, &batch.intrinsics_norm, previous.as_ref(), &self.edges);
+            vertices = vertices + offsets;
+            out.push(vertices.shallow_clone());
+            previous = Some(features);
+        }
+        Ok(out)
+    }
+}

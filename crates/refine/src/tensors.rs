@@ -1,0 +1,207 @@
+//! The one place where Rust geometry becomes tensors and back (STYLE.md 9): the backbone's input
+//! image, normalised vertices, intrinsics, and vertex gradients.
+
+use tch::{Device, Kind, Tensor};
+use terramesh_mesh::glam::DVec3;
+use terramesh_mesh::{Camera, TriMesh};
+
+use crate::config::{Channels, ModelConfig};
+use crate::{RefineError, Result};
+
+/// One keyframe as the refiner takes it: what a drone has after initialisation.
+#[derive(Clone, Copy, Debug)]
+pub struct RefineInput<'a> {
+    /// Intrinsics of the keyframe.
+    pub camera: &'a Camera,
+    /// RGB pixels, row-major, `camera.width * camera.height`.
+    pub rgb: &'a [[u8; 3]],
+    /// The initial grid mesh (camera frame, `grid * grid` vertices, grid faces).
+    pub initial: &'a TriMesh,
+    /// Where a sparse depth was measured, row-major (for the EDT channel).
+    pub sparse_mask: &'a [bool],
+}
+
+/// The tensors of one keyframe, on the CPU.
+#[derive(Debug)]
+pub struct PreparedInput {
+    /// Backbone input, `[channels, backbone_px, backbone_px]`, f32.
+    pub image: Tensor,
+    /// Initial vertices divided by `scale_m`, `[vertices, 3]`, f32.
+    pub vertices_norm: Tensor,
+    /// (fx / W, fy / H, cx / W, cy / H): the projection in units of the image size.
+    pub intrinsics_norm: [f32; 4],
+    /// The metric scale d (mean initial vertex depth, metres): vertices in metres = `vertices_norm * d`.
+    pub scale_m: f64,
+}
+
+/// A batch of prepared keyframes, on the model's device.
+#[derive(Debug)]
+pub struct Batch {
+    /// `[batch, channels, backbone_px, backbone_px]`.
+    pub images: Tensor,
+    /// `[batch, vertices, 3]`, normalised.
+    pub vertices_norm: Tensor,
+    /// `[batch, 4]`: fx / W, fy / H, cx / W, cy / H.
+    pub intrinsics_norm: Tensor,
+    /// `[batch]`: the metric scale of each keyframe, metres.
+    pub scale_m: Tensor,
+}
+
+impl Batch {
+    /// Stacks prepared keyframes onto `device`.
+    pub fn stack(inputs: &[&PreparedInput], device: Device) -> Result<Self> {
+        if inputs.is_empty() {
+            return Err(RefineError::BadInput("an empty batch".into()));
+        }
+        let images = Tensor::f_stack(&inputs.iter().map(|p| &p.image).collect::<Vec<_>>(), 0)?;
+        let vertices_norm = Tensor::f_stack(&inputs.iter().map(|p| &p.vertices_norm).collect::<Vec<_>>(), 0)?;
+        let intr: Vec<f32> = inputs.iter().flat_map(|p| p.intrinsics_norm).collect();
+        let intrinsics_norm = Tensor::from_slice(&intr).view([inputs.len() as i64, 4]);
+        let scales: Vec<f32> = inputs.iter().map(|p| p.scale_m as f32).collect();
+        Ok(Self {
+            images: images.to_device(device),
+            vertices_norm: vertices_norm.to_device(device),
+            intrinsics_norm: intrinsics_norm.to_device(device),
+            scale_m: Tensor::from_slice(&scales).to_device(device),
+        })
+    }
+}
+
+/// Vertices divided by `scale_m`, as a `[vertices, 3]` f32 tensor.
+pub fn vertices_to_tensor(vertices: &[DVec3], scale_m: f64) -> Tensor {
+    let flat: Vec<f32> = vertices.iter().flat_map(|v| (*v / scale_m).to_array().map(|x| x as f32)).collect();
+    Tensor::from_slice(&flat).view([vertices.len() as i64, 3])
+}
+
+/// The inverse of [`vertices_to_tensor`]: a `[vertices, 3]` tensor (any device, any float kind) times
+/// `scale_m`.
+pub fn tensor_to_vertices(t: &Tensor, scale_m: f64) -> Result<Vec<DVec3>> {
+    let size = t.size();
+    if size.len() != 2 || size[1] != 3 {
+        return Err(RefineError::BadInput(format!("vertex tensor of shape {size:?}, want [vertices, 3]")));
+    }
+    let flat: Vec<f64> = Vec::try_from(t.to_device(Device::Cpu).to_kind(Kind::Double).contiguous().view([-1]))?;
+    Ok(flat.chunks_exact(3).map(|c| DVec3::new(c[0], c[1], c[2]) * scale_m).collect())
+}
+
+/// d loss / d vertex (metres) as a `[vertices, 3]` f32 tensor, each row times `factor`.
+pub fn gradient_to_tensor(grad: &[DVec3], factor: f64) -> Tensor {
+    let flat: Vec<f32> = grad.iter().flat_map(|g| (*g * factor).to_array().map(|x| x as f32)).collect();
+    Tensor::from_slice(&flat).view([grad.len() as i64, 3])
+}
+
+/// The mean depth (camera z) of `vertices`, the metric scale d of the normalised frame.
+pub fn mean_depth(vertices: &[DVec3]) -> Result<f64> {
+    let d = vertices.iter().map(|v| v.z).sum::<f64>() / vertices.len().max(1) as f64;
+    if !(d.is_finite() && d > 0.0) {
+        return Err(RefineError::BadInput(format!("initial mesh mean depth {d} m, want finite and > 0")));
+    }
+    Ok(d)
+}
+
+/// Builds the backbone input and normalised vertices of one keyframe (DESIGN.md "The refiner"):
+/// RGB / 255; rendered depth of the initial mesh as `rd_gain * (rho / d - 1)`, 0 where uncovered;
+/// EDT of the sparse mask in pixels scaled to 512 px width, / 20, clamped to [0, 2]; all resampled to
+/// `backbone_px` (area average for integer factors, bilinear with pixel-centre alignment otherwise).
+pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<PreparedInput> {
+    let camera = input.camera;
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let pixels = w * h;
+    if input.rgb.len() != pixels || input.sparse_mask.len() != pixels {
+        return Err(RefineError::BadInput(format!(
+            "{} RGB pixels and {} mask pixels for a {w} x {h} camera",
+            input.rgb.len(),
+            input.sparse_mask.len()
+        )));
+    }
+    if input.initial.vertices.len() != config.vertices() {
+        return Err(RefineError::BadInput(format!(
+            "initial mesh has {} vertices, the model's {}-grid needs {}",
+            input.initial.vertices.len(),
+            config.grid,
+            config.vertices()
+        )));
+    }
+    let scale_m = mean_depth(&input.initial.vertices)?;
+    let channels = config.channels.count() as usize;
+    let mut data = vec![0f32; channels * pixels];
+    for (i, p) in input.rgb.iter().enumerate() {
+        for c in 0..3 {
+            data[c * pixels + i] = p[c] as f32 / 255.0;
+        }
+    }
+    if matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) {
+        let rho = terramesh_render::render_depth(input.initial, camera)?;
+        let gain = config.normalisation.rd_gain;
+        for (i, &r) in rho.iter().enumerate() {
+            if r > 0.0 && r.is_finite() {
+                data[3 * pixels + i] = (gain * (r / scale_m - 1.0)) as f32;
+            }
+        }
+    }
+    if config.channels == Channels::RgbRdEdt {
+        let n = &config.normalisation;
+        let edt = terramesh_data::distance_transform(input.sparse_mask, camera.width, camera.height)?;
+        let factor = n.edt_reference_px / w as f64 / n.edt_divisor;
+        for (i, &e) in edt.iter().enumerate() {
+            // An empty mask gives infinite distances: the clamp turns them into "far from everything".
+            data[4 * pixels + i] = (e * factor).min(n.edt_clamp) as f32;
+        }
+    }
+    let full = Tensor::from_slice(&data).view([1, channels as i64, h as i64, w as i64]);
+    let image = resample(&full, config.backbone_px)?.squeeze_dim(0);
+    let intrinsics_norm = [
+        (camera.fx / w as f64) as f32,
+        (camera.fy / h as f64) as f32,
+        (camera.cx / w as f64) as f32,
+        (camera.cy / h as f64) as f32,
+    ];
+    Ok(PreparedInput { image, vertices_norm: vertices_to_tensor(&input.initial.vertices, scale_m), intrinsics_norm, scale_m })
+}
+
+/// Resamples `[1, C, H, W]` to `[1, C, side, side]` keeping pixel-centre alignment: an exact area
+/// average when both sides divide by `side`, bilinear (align_corners = false) otherwise.
+fn resample(image: &Tensor, side: i64) -> Result<Tensor> {
+    let size = image.size();
+    let (h, w) = (size[2], size[3]);
+    if h == side && w == side {
+        return Ok(image.shallow_clone());
+    }
+    if h % side == 0 && w % side == 0 {
+        let (kh, kw) = (h / side, w / side);
+        return Ok(image.f_avg_pool2d([kh, kw], [kh, kw], [0, 0], false, true, None::<i64>)?);
+    }
+    Ok(image.f_upsample_bilinear2d([side, side], false, None, None)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vertices_round_trip_through_tensors() {
+        let v = vec![DVec3::new(1.5, -2.0, 60.0), DVec3::new(-0.25, 3.0, 64.0)];
+        let t = vertices_to_tensor(&v, 62.0);
+        assert_eq!(t.size(), vec![2, 3]);
+        assert!((t.double_value(&[0, 2]) - 60.0 / 62.0).abs() < 1e-7);
+        let back = tensor_to_vertices(&t, 62.0).unwrap();
+        for (a, b) in v.iter().zip(&back) {
+            assert!((*a - *b).length() < 1e-5, "{a} vs {b}");
+        }
+        assert!(tensor_to_vertices(&Tensor::zeros([2, 2], (Kind::Float, Device::Cpu)), 1.0).is_err());
+    }
+
+    #[test]
+    fn gradients_become_scaled_rows() {
+        let g = gradient_to_tensor(&[DVec3::new(1.0, 2.0, 3.0)], 0.5);
+        assert_eq!(Vec::<f32>::try_from(g.view([-1])).unwrap(), vec![0.5, 1.0, 1.5]);
+    }
+
+    #[test]
+    fn area_resample_averages_blocks() {
+        let t = Tensor::from_slice(&[1f32, 2., 3., 4., 5., 6., 7., 8., 9., 10., 11., 12., 13., 14., 15., 16.])
+            .view([1, 1, 4, 4]);
+        let r = resample(&t, 2).unwrap();
+        assert_eq!(Vec::<f32>::try_from(r.view([-1])).unwrap(), vec![3.5, 5.5, 11.5, 13.5]);
+    }
+}

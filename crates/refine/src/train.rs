@@ -1,0 +1,681 @@
+//! Training (paper Sec. V-B, VI-B): every stage's mesh is scored with eq. (7) at the refine weights
+//! against the ground-truth depth by `terramesh-loss`, whose vertex gradients enter autograd as
+//! `sum(v * dL/dv)`; AMSGrad Adam with reduce-on-plateau on the validation l2; the best checkpoint by
+//! validation l2; state saved every few steps so that a killed run resumes where it stopped.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+use terramesh_data::{Dataset, Sample};
+use terramesh_init::{InitConfig, Initializer, SparseDepth as Measurement};
+use terramesh_loss::{L3Options, LossWeights, Objective, PointCloud, PseudoGtOptions};
+use terramesh_mesh::glam::DVec3;
+use terramesh_mesh::{Camera, CsrMatrix, GridMesh, TriMesh};
+
+use crate::checkpoint::{self, Precision, TrainingInfo};
+use crate::config::ModelConfig;
+use crate::tensors::{self, Batch, PreparedInput, RefineInput};
+use crate::{Adam, RefineError, Refiner, Result};
+
+/// Everything that determines a training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Preset name (recorded in checkpoints).
+    pub preset: String,
+    /// The model.
+    pub model: ModelConfig,
+    /// Epochs.
+    pub epochs: usize,
+    /// Keyframes per step.
+    pub batch_size: usize,
+    /// Initial learning rate (paper: 5e-4).
+    pub lr: f64,
+    /// Loss weights [w2, w3, wV, wE] on every stage (paper: [3, 1, 0.5, 0.01]; 3D-only: [0, 1, 0.5, 0.01]).
+    pub weights: [f64; 4],
+    /// Sparse points per keyframe (paper: 1000).
+    pub sparse_points: usize,
+    /// Train on the noisy (SfM) sparse depth.
+    pub noisy: bool,
+    /// Seed of the weights, the shuffles and the l3 samples.
+    pub seed: u64,
+    /// Chamfer samples per side of l3 (paper: 10 000).
+    pub l3_samples: usize,
+    /// Halve the learning rate after this many epochs without a better validation l2.
+    pub plateau_patience: usize,
+    /// Factor of each learning-rate reduction.
+    pub plateau_factor: f64,
+    /// Save the resumable state every this many steps (and at every epoch's end).
+    pub state_every_steps: usize,
+    /// Use at most this many training keyframes (spread over the split); `None`: all.
+    pub max_train_frames: Option<usize>,
+    /// Use at most this many validation keyframes.
+    pub max_val_frames: Option<usize>,
+}
+
+impl TrainConfig {
+    /// The paper's schedule: 512 px, 200 epochs, batch 8 (for a GPU).
+    pub fn paper() -> Self {
+        Self {
+            preset: "paper".into(),
+            model: ModelConfig::paper(),
+            epochs: 200,
+            batch_size: 8,
+            lr: 5e-4,
+            weights: [3.0, 1.0, 0.5, 0.01],
+            sparse_points: 1000,
+            noisy: true,
+            seed: 0,
+            l3_samples: terramesh_loss::DEFAULT_SAMPLES,
+            plateau_patience: 10,
+            plateau_factor: 0.5,
+            state_every_steps: 20,
+            max_train_frames: None,
+            max_val_frames: None,
+        }
+    }
+
+    /// Two CPU cores in well under an hour: the 128 px backbone input of [`ModelConfig::cpu`], fewer
+    /// epochs with a shorter plateau patience.
+    pub fn cpu() -> Self {
+        Self {
+            preset: "cpu".into(),
+            model: ModelConfig::cpu(),
+            epochs: 16,
+            plateau_patience: 2,
+            state_every_steps: 25,
+            ..Self::paper()
+        }
+    }
+
+    /// A preset by name (`paper`, `cpu`).
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "cpu" => Ok(Self::cpu()),
+            _ => Err(RefineError::bad("preset", name, "one of paper, cpu")),
+        }
+    }
+
+    /// The loss weights.
+    pub fn loss_weights(&self) -> LossWeights {
+        let [w2, w3, w_v, w_e] = self.weights;
+        LossWeights { w2, w3, w_v, w_e }
+    }
+
+    /// Checks every field.
+    pub fn validate(&self) -> Result<()> {
+        self.model.validate()?;
+        self.loss_weights().validate()?;
+        if self.batch_size == 0 || self.epochs == 0 || self.l3_samples == 0 || self.state_every_steps == 0 {
+            return Err(RefineError::bad("batch_size / epochs / l3_samples / state_every_steps", 0, "must be > 0"));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) || !(self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
+            return Err(RefineError::bad("lr / plateau_factor", self.lr, "lr > 0 and 0 < plateau_factor < 1"));
+        }
+        Ok(())
+    }
+}
+
+/// One prepared keyframe: the model's input and what its meshes are scored against.
+#[derive(Debug)]
+pub struct TrainSample {
+    /// `split/sequence/frame`.
+    pub name: String,
+    /// The model's input (CPU).
+    pub prepared: PreparedInput,
+    /// What its meshes are scored against (plain data, shared across threads).
+    pub truth: Truth,
+}
+
+/// The ground truth of one keyframe and its initial mesh.
+#[derive(Debug)]
+pub struct Truth {
+    /// Intrinsics.
+    pub camera: Camera,
+    /// Ground-truth depth per pixel (0 = none).
+    pub gt_depth_m: Vec<f64>,
+    /// Q_D of l3: samples of the ground-truth pseudo mesh.
+    pub target: Arc<PointCloud>,
+    /// The initial mesh (camera frame).
+    pub initial: TriMesh,
+}
+
+/// Reports what a long library call is doing; binaries draw it.
+pub trait TrainProgress: Sync {
+    /// Keyframes of a split are being prepared.
+    fn preparing(&self, _split: &str, _total: usize) {}
+    /// One keyframe prepared.
+    fn prepared_one(&self) {}
+    /// An epoch starts with this many steps.
+    fn epoch_start(&self, _epoch: usize, _steps: usize) {}
+    /// A step finished with this batch loss.
+    fn step(&self, _epoch: usize, _step: usize, _loss: f64) {}
+    /// An epoch finished.
+    fn epoch_end(&self, _record: &EpochRecord) {}
+    /// Something worth a line.
+    fn note(&self, _message: &str) {}
+}
+
+/// Reports nothing.
+pub struct Silent;
+impl TrainProgress for Silent {}
+
+/// Mean loss terms over an epoch's training keyframes and stages.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TermMeans {
+    /// Weighted total, summed over stages.
+    pub total: f64,
+    /// l2 of the last stage.
+    pub l2: f64,
+    /// l3 of the last stage.
+    pub l3: f64,
+    /// l_V of the last stage.
+    pub l_v: f64,
+    /// l_E of the last stage.
+    pub l_e: f64,
+}
+
+/// One line of `train.jsonl`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// Epoch (1-based).
+    pub epoch: usize,
+    /// Learning rate during the epoch.
+    pub lr: f64,
+    /// Training loss terms.
+    pub train: TermMeans,
+    /// Validation l2 / l3 / coverage of the last stage.
+    pub val: EvalScores,
+    /// Validation scores of the initial meshes (the baseline the refiner must beat).
+    pub val_initial: EvalScores,
+    /// Whether this epoch's model became `best`.
+    pub best: bool,
+    /// Wall time of the epoch, seconds.
+    pub duration_secs: f64,
+}
+
+/// Mean l2 / l3 / coverage over keyframes (evaluation sampling, fixed seed).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalScores {
+    /// l2 over the meshes that cover some valid pixel, metres.
+    pub l2: f64,
+    /// Meshes that cover no valid pixel (no l2; coverage 0).
+    pub lost: usize,
+    /// l3, metres.
+    pub l3: f64,
+    /// l2's coverage.
+    pub coverage: f64,
+}
+
+/// What the loop keeps across a kill (`state.json`; the tensors live in `state.safetensors`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct TrainState {
+    config: TrainConfig,
+    /// Epochs finished.
+    epoch: usize,
+    /// Steps finished within the current epoch.
+    step_in_epoch: usize,
+    lr: f64,
+    best_val_l2: Option<f64>,
+    bad_epochs: usize,
+    /// Lines of train.jsonl written by finished epochs.
+    log_lines: usize,
+    /// Running sums of the current epoch: [total, l2, l3, l_v, l_e] and the count.
+    sums: [f64; 5],
+    count: usize,
+    /// Wall time already spent in the current epoch.
+    epoch_secs: f64,
+}
+
+/// Where a training run writes: `best.*` and `last.*` checkpoints, `state.*`, `train.jsonl`.
+#[derive(Clone, Debug)]
+pub struct RunDir(pub PathBuf);
+
+impl RunDir {
+    /// The best checkpoint by validation l2.
+    pub fn best(&self) -> PathBuf {
+        self.0.join("best")
+    }
+    /// The latest epoch's checkpoint.
+    pub fn last(&self) -> PathBuf {
+        self.0.join("last")
+    }
+    fn state(&self) -> (PathBuf, PathBuf) {
+        (self.0.join("state.safetensors"), self.0.join("state.json"))
+    }
+    /// The JSON-lines log.
+    pub fn log(&self) -> PathBuf {
+        self.0.join("train.jsonl")
+    }
+}
+
+/// Builds the initial mesh of every keyframe of `split` (the default robust initialiser on its
+/// `n`-point sparse depth) and the model's inputs, in parallel. Keyframes without the sparse file are
+/// skipped; `max` keeps an evenly spread subset.
+pub fn load_split(
+    data: &Path,
+    depth_scale: f64,
+    split: &str,
+    config: &TrainConfig,
+    max: Option<usize>,
+    progress: &dyn TrainProgress,
+) -> Result<Vec<TrainSample>> {
+    let dataset = Dataset::open(data, depth_scale)?;
+    let mut frames = Vec::new();
+    for seq in dataset.sequences(split)? {
+        for id in seq.frame_ids()? {
+            if seq.sparse_path(&id, config.sparse_points, config.noisy).exists() {
+                frames.push((seq.clone(), id));
+            }
+        }
+    }
+    if let Some(m) = max.filter(|&m| m < frames.len()) {
+        let step = frames.len() as f64 / m as f64;
+        frames = (0..m).map(|i| frames[(i as f64 * step) as usize].clone()).collect();
+    }
+    if frames.is_empty() {
+        return Err(RefineError::EmptySplit(data.join(split), config.sparse_points));
+    }
+    progress.preparing(split, frames.len());
+    let model = config.model;
+    frames
+        .par_iter()
+        .map_init(HashMap::new, |initialisers, (seq, id)| {
+            let sample = seq.sample(id, config.sparse_points, config.noisy)?;
+            let out = prepare_sample(&model, &sample, initialisers)?;
+            progress.prepared_one();
+            Ok(out)
+        })
+        .collect()
+}
+
+/// Identifies a camera's intrinsics bit for bit (initialisers are cached per camera).
+pub type CameraKey = [u64; 6];
+
+fn camera_key(c: &Camera) -> CameraKey {
+    [c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits(), c.width as u64, c.height as u64]
+}
+
+/// The default initial mesh of a dataset keyframe, with an initialiser cached per camera.
+pub fn initial_mesh(
+    grid: usize,
+    sample: &Sample,
+    initialisers: &mut HashMap<CameraKey, Initializer>,
+) -> Result<TriMesh> {
+    let camera = sample.camera;
+    let init = match initialisers.entry(camera_key(&camera)) {
+        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+        std::collections::hash_map::Entry::Vacant(e) => {
+            e.insert(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?)
+        }
+    };
+    let measurements: Vec<Measurement> =
+        sample.sparse.points.iter().map(|p| Measurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+    Ok(init.initialize(&measurements, &InitConfig::default())?.mesh)
+}
+
+/// Prepares one dataset keyframe: its default initial mesh, the model's inputs and the l3 target.
+pub fn prepare_sample(
+    model: &ModelConfig,
+    sample: &Sample,
+    initialisers: &mut HashMap<CameraKey, Initializer>,
+) -> Result<TrainSample> {
+    let initial = initial_mesh(model.grid, sample, initialisers)?;
+    let mask = sample.sparse.mask();
+    let input = RefineInput { camera: &sample.camera, rgb: &sample.rgb.pixels, initial: &initial, sparse_mask: &mask };
+    let prepared = tensors::prepare(model, &input)?;
+    let target = PointCloud::from_depth(&sample.depth.depth_m, &sample.camera, &PseudoGtOptions::default())?;
+    Ok(TrainSample {
+        name: format!("{}/{}/{}", sample.split, sample.sequence, sample.frame_id),
+        prepared,
+        truth: Truth { camera: sample.camera, gt_depth_m: sample.depth.depth_m.clone(), target: Arc::new(target), initial },
+    })
+}
+
+/// The shared topology every keyframe's loss needs.
+struct Topology {
+    laplacian: CsrMatrix,
+    edges: Vec<[u32; 2]>,
+}
+
+impl Topology {
+    fn new(grid: usize) -> Result<Self> {
+        let g = GridMesh::new(grid, 64, 64)?;
+        Ok(Self { laplacian: g.normalized_laplacian(), edges: g.edges().to_vec() })
+    }
+}
+
+/// Scores every stage of every keyframe of a batch with eq. (7) and returns the autograd surrogate
+/// `sum_s sum_b (v_sb * dL/dv_sb) / batch` (its gradient is the batch-mean loss gradient) and the mean terms.
+fn batch_loss(
+    samples: &[&TrainSample],
+    stages: &[Tensor],
+    weights: LossWeights,
+    l3_samples: usize,
+    l3_seed: u64,
+    topology: &Topology,
+) -> Result<(Tensor, f64, TermMeans)> {
+    let b = samples.len();
+    let truths: Vec<&Truth> = samples.iter().map(|s| &s.truth).collect();
+    let cpu: Vec<Vec<Vec<DVec3>>> = stages
+        .iter()
+        .map(|s| {
+            let s = s.detach().to_device(Device::Cpu);
+            (0..b).map(|i| tensors::tensor_to_vertices(&s.get(i as i64), samples[i].prepared.scale_m)).collect()
+        })
+        .collect::<Result<_>>()?;
+    let jobs: Vec<(usize, usize)> = (0..stages.len()).flat_map(|s| (0..b).map(move |i| (s, i))).collect();
+    let results = jobs
+        .par_iter()
+        .map(|&(s, i)| {
+            let sample = truths[i];
+            let mesh = TriMesh::new(cpu[s][i].clone(), sample.initial.faces.clone())?;
+            let objective = Objective {
+                camera: &sample.camera,
+                target_depth_m: &sample.gt_depth_m,
+                target_samples: Some(&sample.target),
+                normalized_laplacian: &topology.laplacian,
+                edges: &topology.edges,
+                weights,
+                l3: L3Options { samples: l3_samples, seed: l3_seed ^ ((s * 7919 + i) as u64) },
+            };
+            match objective.evaluate(&mesh, None) {
+                // A stage that left the view has no l2; the 3-D terms still pull it back.
+                Err(terramesh_loss::LossError::NoOverlap { .. }) => {
+                    let weights = LossWeights { w2: 0.0, ..weights };
+                    Ok(Objective { weights, ..objective }.evaluate(&mesh, None)?)
+                }
+                other => Ok(other?),
+            }
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let device = stages[0].device();
+    let mut surrogate = Tensor::zeros([], (Kind::Float, device));
+    let mut total = 0.0;
+    let mut last = TermMeans::default();
+    for (s, stage) in stages.iter().enumerate() {
+        let grads: Vec<Tensor> = (0..b)
+            .map(|i| {
+                let r = &results[s * b + i];
+                // dL/dv_norm = dL/dv_metres * d; the batch mean divides by b.
+                tensors::gradient_to_tensor(&r.grad, samples[i].prepared.scale_m / b as f64)
+            })
+            .collect();
+        let g = Tensor::stack(&grads, 0).to_device(device);
+        surrogate = surrogate + (stage * g).sum(Kind::Float);
+        for i in 0..b {
+            let r = &results[s * b + i];
+            total += r.total / b as f64;
+            if s + 1 == stages.len() {
+                let t = r.terms;
+                last.l2 += t.l2.unwrap_or(0.0) / b as f64;
+                last.l3 += t.l3.unwrap_or(0.0) / b as f64;
+                last.l_v += t.l_v.unwrap_or(0.0) / b as f64;
+                last.l_e += t.l_e.unwrap_or(0.0) / b as f64;
+            }
+        }
+    }
+    last.total = total;
+    Ok((surrogate, total, last))
+}
+
+/// Mean l2 / l3 / coverage of `meshes[i]` against `samples[i]` (evaluation: 10 000 samples, seed 0);
+/// a mesh that covers no valid pixel is counted in `lost`, with coverage 0 and no l2.
+pub fn score(samples: &[TrainSample], meshes: &[TriMesh]) -> Result<EvalScores> {
+    let truths: Vec<&Truth> = samples.iter().map(|s| &s.truth).collect();
+    let per: Vec<(f64, f64, f64)> = truths
+        .par_iter()
+        .zip(meshes.par_iter())
+        .map(|(s, m)| {
+            let l3 = terramesh_loss::l3(m, &s.target, &L3Options::default())?;
+            match terramesh_loss::l2(m, &s.camera, &s.gt_depth_m) {
+                Ok(l2) => Ok((l2.value, l3.value, l2.coverage)),
+                // A mesh that covers none of the valid pixels has no l2.
+                Err(terramesh_loss::LossError::NoOverlap { .. }) => Ok((f64::NAN, l3.value, 0.0)),
+                Err(e) => Err(e.into()),
+            }
+        })
+        .collect::<Result<_>>()?;
+    let n = per.len().max(1) as f64;
+    let scored: Vec<f64> = per.iter().map(|p| p.0).filter(|x| !x.is_nan()).collect();
+    Ok(EvalScores {
+        l2: if scored.is_empty() { f64::MAX } else { scored.iter().sum::<f64>() / scored.len() as f64 },
+        lost: per.len() - scored.len(),
+        l3: per.iter().map(|p| p.1).sum::<f64>() / n,
+        coverage: per.iter().map(|p| p.2).sum::<f64>() / n,
+    })
+}
+
+/// Refines `samples` with `refiner` in batches of `batch` (inference mode): the final meshes.
+pub fn refine_samples(refiner: &Refiner, samples: &[TrainSample], batch: usize) -> Result<Vec<TriMesh>> {
+    let mut out = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(batch.max(1)) {
+        let prepared: Vec<&PreparedInput> = chunk.iter().map(|s| &s.prepared).collect();
+        for (s, stages) in chunk.iter().zip(refiner.forward_prepared(&prepared)?) {
+            let last = stages.into_iter().last().expect("at least one stage");
+            out.push(TriMesh::new(last, s.truth.initial.faces.clone())?);
+        }
+    }
+    Ok(out)
+}
+
+/// Options of [`train`] that do not change its result.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Continue from `state.*` in the run folder when it is there.
+    pub resume: bool,
+    /// Stop (state saved) after this many steps in this call: how tests simulate a kill.
+    pub stop_after_steps: Option<usize>,
+    /// The code's git commit, recorded in checkpoints.
+    pub git_commit: Option<String>,
+    /// The dataset's name, recorded in checkpoints.
+    pub data_name: String,
+}
+
+/// What [`train`] returns.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    /// Every finished epoch's record (also in `train.jsonl`), including those of earlier calls.
+    pub records: Vec<EpochRecord>,
+    /// Whether every epoch ran (false when `stop_after_steps` stopped it).
+    pub finished: bool,
+}
+
+/// Trains a refiner on prepared keyframes, writing checkpoints, state and the log into `run`.
+pub fn train(
+    config: &TrainConfig,
+    train_set: &[TrainSample],
+    val_set: &[TrainSample],
+    run: &RunDir,
+    device: Device,
+    options: &RunOptions,
+    progress: &dyn TrainProgress,
+) -> Result<TrainOutcome> {
+    config.validate()?;
+    if train_set.is_empty() || val_set.is_empty() {
+        return Err(RefineError::BadInput("training needs at least one training and one validation keyframe".into()));
+    }
+    std::fs::create_dir_all(&run.0).map_err(|e| RefineError::io(&run.0, e))?;
+    let refiner = Refiner::new(config.model, device, config.seed)?;
+    let mut adam = Adam::new(refiner.var_store(), config.lr);
+    let (state_weights, state_json) = run.state();
+    let mut state = TrainState {
+        config: config.clone(),
+        epoch: 0,
+        step_in_epoch: 0,
+        lr: config.lr,
+        best_val_l2: None,
+        bad_epochs: 0,
+        log_lines: 0,
+        sums: [0.0; 5],
+        count: 0,
+        epoch_secs: 0.0,
+    };
+    if options.resume && state_json.exists() {
+        let text = std::fs::read_to_string(&state_json).map_err(|e| RefineError::io(&state_json, e))?;
+        let saved: TrainState =
+            serde_json::from_str(&text).map_err(|e| RefineError::Config { path: state_json.clone(), source: e })?;
+        if saved.config != *config {
+            return Err(RefineError::BadInput(format!(
+                "{} was written by another training configuration; use a new run folder or drop --resume",
+                state_json.display()
+            )));
+        }
+        let mut tensors = checkpoint::read_tensors(&state_weights)?;
+        let mut model: BTreeMap<String, Tensor> = BTreeMap::new();
+        for key in tensors.keys().filter(|k| k.starts_with("model.")).cloned().collect::<Vec<_>>() {
+            let t = tensors.remove(&key).expect("listed key");
+            model.insert(key["model.".len()..].to_string(), t);
+        }
+        checkpoint::load_into(refiner.var_store(), model, &state_weights)?;
+        adam.load_state(&mut tensors)?;
+        state = saved;
+        progress.note(&format!("resuming at epoch {} step {}", state.epoch + 1, state.step_in_epoch));
+    } else if state_json.exists() {
+        return Err(RefineError::BadInput(format!(
+            "{} holds an earlier run; pass --resume to continue it or choose another folder",
+            run.0.display()
+        )));
+    }
+    adam.lr = state.lr;
+    let mut records = read_log(&run.log(), state.log_lines)?;
+    let topology = Topology::new(config.model.grid)?;
+    let weights = config.loss_weights();
+    let val_initial = score(val_set, &val_set.iter().map(|s| s.truth.initial.clone()).collect::<Vec<_>>())?;
+    let steps_per_epoch = train_set.len().div_ceil(config.batch_size);
+    let mut steps_this_call = 0usize;
+    while state.epoch < config.epochs {
+        let epoch = state.epoch + 1;
+        let started = Instant::now();
+        let mut order: Vec<usize> = (0..train_set.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(config.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)));
+        progress.epoch_start(epoch, steps_per_epoch);
+        for step in state.step_in_epoch..steps_per_epoch {
+            if options.stop_after_steps.is_some_and(|m| steps_this_call >= m) {
+                state.epoch_secs += started.elapsed().as_secs_f64();
+                save_state(&refiner, &adam, &state, run)?;
+                return Ok(TrainOutcome { records, finished: false });
+            }
+            let idx = &order[step * config.batch_size..((step + 1) * config.batch_size).min(order.len())];
+            let samples: Vec<&TrainSample> = idx.iter().map(|&i| &train_set[i]).collect();
+            let batch = Batch::stack(&samples.iter().map(|s| &s.prepared).collect::<Vec<_>>(), device)?;
+            adam.zero_grad();
+            let stages = refiner.net().forward(&batch, true)?;
+            let l3_seed = config.seed.wrapping_mul(1_000_003) ^ ((epoch * 100_000 + step) as u64);
+            let (surrogate, total, terms) =
+                batch_loss(&samples, &stages, weights, config.l3_samples, l3_seed, &topology)?;
+            surrogate.backward();
+            adam.step();
+            for (acc, v) in state.sums.iter_mut().zip([terms.total, terms.l2, terms.l3, terms.l_v, terms.l_e]) {
+                *acc += v * samples.len() as f64;
+            }
+            state.count += samples.len();
+            state.step_in_epoch = step + 1;
+            steps_this_call += 1;
+            progress.step(epoch, step + 1, total);
+            if state.step_in_epoch % config.state_every_steps == 0 && state.step_in_epoch < steps_per_epoch {
+                let mut s = state.clone();
+                s.epoch_secs += started.elapsed().as_secs_f64();
+                save_state(&refiner, &adam, &s, run)?;
+            }
+        }
+        // Validation, schedule, checkpoints.
+        let meshes = refine_samples(&refiner, val_set, config.batch_size)?;
+        let val = score(val_set, &meshes)?;
+        let n = state.count.max(1) as f64;
+        let train_means =
+            TermMeans { total: state.sums[0] / n, l2: state.sums[1] / n, l3: state.sums[2] / n, l_v: state.sums[3] / n, l_e: state.sums[4] / n };
+        let best = val.lost == 0 && state.best_val_l2.is_none_or(|b| val.l2 < b);
+        let record = EpochRecord {
+            epoch,
+            lr: state.lr,
+            train: train_means,
+            val,
+            val_initial,
+            best,
+            duration_secs: state.epoch_secs + started.elapsed().as_secs_f64(),
+        };
+        let info = TrainingInfo {
+            preset: config.preset.clone(),
+            data: options.data_name.clone(),
+            seed: config.seed,
+            epochs: epoch,
+            val_l2: Some(val.l2),
+            val_l3: Some(val.l3),
+            git_commit: options.git_commit.clone(),
+            weights: config.weights,
+            sparse_points: config.sparse_points,
+            noisy: config.noisy,
+        };
+        refiner.save(&run.last(), Precision::F32, Some(info.clone()))?;
+        if best {
+            state.best_val_l2 = Some(val.l2);
+            state.bad_epochs = 0;
+            refiner.save(&run.best(), Precision::F32, Some(info))?;
+        } else {
+            state.bad_epochs += 1;
+            if state.bad_epochs > config.plateau_patience {
+                state.lr *= config.plateau_factor;
+                adam.lr = state.lr;
+                state.bad_epochs = 0;
+                progress.note(&format!("validation l2 plateaued: learning rate now {:.2e}", state.lr));
+            }
+        }
+        append_log(&run.log(), state.log_lines, &record)?;
+        state.log_lines += 1;
+        state.epoch = epoch;
+        state.step_in_epoch = 0;
+        state.sums = [0.0; 5];
+        state.count = 0;
+        state.epoch_secs = 0.0;
+        save_state(&refiner, &adam, &state, run)?;
+        progress.epoch_end(&record);
+        records.push(record);
+    }
+    Ok(TrainOutcome { records, finished: true })
+}
+
+fn save_state(refiner: &Refiner, adam: &Adam, state: &TrainState, run: &RunDir) -> Result<()> {
+    let (weights, json) = run.state();
+    let mut named: Vec<(String, Tensor)> = checkpoint::named_variables(refiner.var_store(), Precision::F32)
+        .into_iter()
+        .map(|(n, t)| (format!("model.{n}"), t))
+        .collect();
+    named.extend(adam.state());
+    checkpoint::save_tensors(&named, &weights)?;
+    let text = serde_json::to_string_pretty(state).expect("training state serialises");
+    checkpoint::write_atomic(&json, |tmp| std::fs::write(tmp, text.as_bytes()).map_err(|e| RefineError::io(tmp, e)))
+}
+
+/// The first `lines` records of the log (a resumed run drops what a killed epoch may have appended).
+fn read_log(path: &Path, lines: usize) -> Result<Vec<EpochRecord>> {
+    if lines == 0 || !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| RefineError::io(path, e))?;
+    text.lines()
+        .take(lines)
+        .map(|l| serde_json::from_str(l).map_err(|e| RefineError::Config { path: path.to_path_buf(), source: e }))
+        .collect()
+}
+
+/// Rewrites the log as its first `lines` lines plus `record` (atomically).
+fn append_log(path: &Path, lines: usize, record: &EpochRecord) -> Result<()> {
+    let old = if path.exists() { std::fs::read_to_string(path).map_err(|e| RefineError::io(path, e))? } else { String::new() };
+    let mut text: String = old.lines().take(lines).flat_map(|l| [l, "\n"]).collect();
+    text.push_str(&serde_json::to_string(record).expect("epoch record serialises"));
+    text.push('\n');
+    checkpoint::write_atomic(path, |tmp| {
+        let mut f = std::fs::File::create(tmp).map_err(|e| RefineError::io(tmp, e))?;
+        f.write_all(text.as_bytes()).map_err(|e| RefineError::io(tmp, e))
+    })
+}

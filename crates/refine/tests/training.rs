@@ -1,0 +1,84 @@
+//! Learning is checked by learning: overfitting one keyframe halves its l2; a killed run resumes to the
+//! same numbers as an uninterrupted one.
+
+mod common;
+
+use tch::Device;
+use terramesh_refine::train::{RunDir, RunOptions, Silent, TrainConfig, refine_samples, score, train};
+
+use common::{small_model, train_samples};
+
+fn config() -> TrainConfig {
+    TrainConfig {
+        preset: "test".into(),
+        model: small_model(),
+        epochs: 2,
+        batch_size: 2,
+        lr: 1e-3,
+        l3_samples: 2000,
+        state_every_steps: 1,
+        ..TrainConfig::cpu()
+    }
+}
+
+/// 100 steps (two epochs of 50) on one keyframe bring its refined l2 below half the initial mesh's.
+#[test]
+fn overfitting_one_keyframe_halves_its_l2() {
+    tch::set_num_threads(2);
+    let samples = common::repeated(&small_model(), 50);
+    let one = &samples[..1];
+    let initial = score(one, &[samples[0].truth.initial.clone()]).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig { epochs: 2, batch_size: 1, lr: 3e-3, plateau_patience: 1000, state_every_steps: 1000, ..config() };
+    let out = train(&cfg, &samples, one, &RunDir(dir.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    assert!(out.finished);
+    let best = terramesh_refine::Refiner::load(&RunDir(dir.path().to_path_buf()).best(), Device::Cpu).unwrap();
+    let refined = score(one, &refine_samples(&best, one, 1).unwrap()).unwrap();
+    assert!(
+        refined.l2 < 0.5 * initial.l2,
+        "refined l2 {:.3} m vs initial {:.3} m (log: first {:?}, last {:?})",
+        refined.l2,
+        initial.l2,
+        out.records.first().map(|r| r.train.total),
+        out.records.last().map(|r| r.train.total)
+    );
+    // l2 alone rewards a mesh that shrinks; it must still cover most of the image.
+    assert!(refined.coverage > 0.85, "{refined:?}");
+    // The log has one line per epoch, and the training loss fell.
+    let log = std::fs::read_to_string(dir.path().join("train.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 2);
+    assert!(out.records.last().unwrap().train.total < out.records[0].train.total);
+}
+
+/// Stopping after 3 steps (mid second epoch) and resuming gives the uninterrupted run's epoch losses
+/// and weights.
+#[test]
+fn killed_training_resumes_to_the_same_result() {
+    tch::set_num_threads(2);
+    let model = small_model();
+    let train_set = train_samples(&model, 4);
+    let val_set = train_samples(&model, 2);
+    let cfg = config();
+    let a = tempfile::tempdir().unwrap();
+    let whole = train(&cfg, &train_set, &val_set, &RunDir(a.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    assert!(whole.finished && whole.records.len() == 2);
+
+    let b = tempfile::tempdir().unwrap();
+    let run = RunDir(b.path().to_path_buf());
+    let stop = RunOptions { stop_after_steps: Some(3), ..Default::default() };
+    let first = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &stop, &Silent).unwrap();
+    assert!(!first.finished && first.records.len() == 1);
+    // Without --resume the folder is refused rather than overwritten.
+    let err = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
+    assert!(err.to_string().contains("--resume"), "{err}");
+    let resume = RunOptions { resume: true, ..Default::default() };
+    let rest = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &resume, &Silent).unwrap();
+    assert!(rest.finished && rest.records.len() == 2);
+    for (x, y) in whole.records.iter().zip(&rest.records) {
+        assert!((x.train.total - y.train.total).abs() < 1e-6, "{:?} vs {:?}", x.train, y.train);
+        assert!((x.val.l2 - y.val.l2).abs() < 1e-6, "{:?} vs {:?}", x.val, y.val);
+    }
+    let wa = std::fs::read(a.path().join("last.safetensors")).unwrap();
+    let wb = std::fs::read(b.path().join("last.safetensors")).unwrap();
+    assert!(wa == wb, "resumed weights differ from the uninterrupted run's");
+}

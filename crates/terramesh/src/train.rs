@@ -1,0 +1,201 @@
+//! `terramesh train`: the learned refiner on a dataset's train / val splits, with a progress bar,
+//! checkpoints, a JSON-lines log and `--resume`.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, load_split, train};
+use terramesh_refine::{Channels, Precision, Refiner};
+
+use crate::methods::DeviceArg;
+
+/// `--loss` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LossArg {
+    /// The paper's 3D+2D loss, [w2, w3, wV, wE] = [3, 1, 0.5, 0.01].
+    Both,
+    /// 3D only, [0, 1, 0.5, 0.01].
+    ThreeD,
+}
+
+/// Options of `terramesh train`.
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Dataset root in the TerrainMesh_Data layout with `train` and `val` splits.
+    #[arg(long, value_name = "DIR")]
+    data: PathBuf,
+    /// Depth PNG scale (metres = value / scale); default: the one in the dataset's manifest.json.
+    #[arg(long, value_name = "S")]
+    depth_scale: Option<f64>,
+    /// Run folder: best.* and last.* checkpoints, state.* (for --resume), train.jsonl.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// `cpu` (128 px backbone input, 16 epochs: two CPU cores in well under an hour on `train-cpu`) or
+    /// `paper` (512 px, 200 epochs, for a GPU).
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Input variant: rgb, rgb-rd, rgb-rd-edt [default: the preset's, rgb-rd-edt].
+    #[arg(long)]
+    channels: Option<String>,
+    /// Loss: `both` (3D+2D) or `three-d` (3D only).
+    #[arg(long, default_value = "both")]
+    loss: LossArg,
+    /// Grid vertices per side [default: the preset's, 32].
+    #[arg(long)]
+    grid: Option<usize>,
+    /// Epochs [default: the preset's].
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Keyframes per step [default: 8].
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Seed of the weights, shuffles and loss samples.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Use at most this many training keyframes (evenly spread).
+    #[arg(long)]
+    max_train_frames: Option<usize>,
+    /// Use at most this many validation keyframes.
+    #[arg(long)]
+    max_val_frames: Option<usize>,
+    /// Continue the run in --out where it stopped.
+    #[arg(long)]
+    resume: bool,
+    /// Device: `auto` (CUDA when available), `cpu` or `cuda`.
+    #[arg(long, default_value = "auto")]
+    device: DeviceArg,
+    /// Also write the best checkpoint in half precision here (the form TerraMesh ships).
+    #[arg(long, value_name = "PATH")]
+    ship: Option<PathBuf>,
+}
+
+struct Bars {
+    bar: Mutex<Option<ProgressBar>>,
+    style: ProgressStyle,
+}
+
+impl TrainProgress for Bars {
+    fn preparing(&self, split: &str, total: usize) {
+        let bar = ProgressBar::new(total as u64).with_style(self.style.clone());
+        bar.set_message(format!("prepare {split}"));
+        *self.bar.lock().unwrap() = Some(bar);
+    }
+    fn prepared_one(&self) {
+        if let Some(b) = &*self.bar.lock().unwrap() {
+            b.inc(1);
+        }
+    }
+    fn epoch_start(&self, epoch: usize, steps: usize) {
+        let bar = ProgressBar::new(steps as u64).with_style(self.style.clone());
+        bar.set_message(format!("epoch {epoch}"));
+        if let Some(old) = self.bar.lock().unwrap().replace(bar) {
+            old.finish_and_clear();
+        }
+    }
+    fn step(&self, epoch: usize, _step: usize, loss: f64) {
+        if let Some(b) = &*self.bar.lock().unwrap() {
+            b.set_message(format!("epoch {epoch} loss {loss:.3}"));
+            b.inc(1);
+        }
+    }
+    fn epoch_end(&self, r: &EpochRecord) {
+        if let Some(b) = self.bar.lock().unwrap().take() {
+            b.finish_and_clear();
+        }
+        eprintln!(
+            "epoch {:>3}: train loss {:.3} (l2 {:.3}, l3 {:.3}) | val l2 {:.3} l3 {:.3} (initial {:.3} / {:.3}) | lr {:.1e} | {:.0} s{}",
+            r.epoch,
+            r.train.total,
+            r.train.l2,
+            r.train.l3,
+            r.val.l2,
+            r.val.l3,
+            r.val_initial.l2,
+            r.val_initial.l3,
+            r.lr,
+            r.duration_secs,
+            if r.best { " | best" } else { "" }
+        );
+    }
+    fn note(&self, message: &str) {
+        eprintln!("{message}");
+    }
+}
+
+fn git_commit() -> Option<String> {
+    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
+    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+/// Runs the training.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let mut config = TrainConfig::preset(&a.preset)?;
+    if let Some(c) = &a.channels {
+        config.model.channels = c.parse::<Channels>()?;
+    }
+    if let Some(g) = a.grid {
+        config.model.grid = g;
+    }
+    if let Some(e) = a.epochs {
+        config.epochs = e;
+    }
+    if let Some(b) = a.batch_size {
+        config.batch_size = b;
+    }
+    if a.loss == LossArg::ThreeD {
+        config.weights[0] = 0.0;
+    }
+    config.seed = a.seed;
+    config.max_train_frames = a.max_train_frames;
+    config.max_val_frames = a.max_val_frames;
+    config.validate()?;
+    let threads = terramesh_refine::set_threads_from_cores();
+    let device = a.device.device()?;
+    let scale = match a.depth_scale {
+        Some(s) => s,
+        None => crate::evaluate::manifest_depth_scale(&a.data)?,
+    };
+    crate::check_scale(scale)?;
+    let bars = Bars {
+        bar: Mutex::new(None),
+        style: ProgressStyle::with_template("{msg:>24} [{bar:30}] {pos}/{len} {per_sec} (eta {eta})")?
+            .progress_chars("=> "),
+    };
+    eprintln!(
+        "training the {} refiner ({}, {} vertices, {} px backbone input) on {} with {threads} threads on {device:?}",
+        config.preset,
+        config.model.channels.name(),
+        config.model.vertices(),
+        config.model.backbone_px,
+        a.data.display()
+    );
+    let train_set = load_split(&a.data, scale, "train", &config, config.max_train_frames, &bars)?;
+    let val_set = load_split(&a.data, scale, "val", &config, config.max_val_frames, &bars)?;
+    eprintln!("{} training and {} validation keyframes", train_set.len(), val_set.len());
+    let run = RunDir(a.out.clone());
+    let options = RunOptions {
+        resume: a.resume,
+        stop_after_steps: None,
+        git_commit: git_commit(),
+        data_name: a.data.display().to_string(),
+    };
+    let outcome = train(&config, &train_set, &val_set, &run, device, &options, &bars)?;
+    let best = outcome.records.iter().filter(|r| r.best).last().context("no epoch finished")?;
+    eprintln!(
+        "best epoch {}: val l2 {:.3} m, l3 {:.3} m (initial meshes {:.3} / {:.3}); checkpoint {}",
+        best.epoch,
+        best.val.l2,
+        best.val.l3,
+        best.val_initial.l2,
+        best.val_initial.l3,
+        run.best().display()
+    );
+    if let Some(ship) = &a.ship {
+        let model = Refiner::load(&run.best(), terramesh_refine::tch::Device::Cpu)?;
+        model.save(ship, Precision::F16, None)?;
+        eprintln!("half-precision copy written to {}", ship.display());
+    }
+    Ok(())
+}
