@@ -1,0 +1,72 @@
+//! Typed errors of the map crate; every variant names the rule that was broken and the value that broke it.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong building or exporting a map.
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    /// A configuration value outside its valid range.
+    #[error("map config `{name}` = {value}: {rule}")]
+    BadConfig {
+        /// The field.
+        name: &'static str,
+        /// Its value, as text.
+        value: String,
+        /// What it must satisfy.
+        rule: &'static str,
+    },
+    /// A keyframe whose footprint on the grid is larger than [`crate::MapConfig::max_cells_per_frame`]
+    /// (a mesh with a vertex far off, usually a broken reconstruction).
+    #[error("keyframe footprint covers {cells} cells, more than max_cells_per_frame = {max}")]
+    FrameTooLarge {
+        /// Cells of the footprint's bounding box.
+        cells: u64,
+        /// The limit.
+        max: u64,
+    },
+    /// An image that does not match the camera it is given with.
+    #[error("image is {got_w} x {got_h} but the camera is {want_w} x {want_h}")]
+    ImageSize {
+        /// Image width.
+        got_w: u32,
+        /// Image height.
+        got_h: u32,
+        /// Camera width.
+        want_w: u32,
+        /// Camera height.
+        want_h: u32,
+    },
+    /// Nothing has been fused yet, so there is no raster to export.
+    #[error("the map is empty: no keyframe has covered any cell yet")]
+    Empty,
+    /// A mesh or file error from the mesh crate (invalid mesh, failed write).
+    #[error(transparent)]
+    Mesh(#[from] terramesh_mesh::MeshError),
+    /// A file could not be written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A JSON sidecar could not be encoded.
+    #[error("{path}: cannot encode JSON: {source}")]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+impl MapError {
+    pub(crate) fn bad_config(name: &'static str, value: impl std::fmt::Display, rule: &'static str) -> Self {
+        Self::BadConfig { name, value: value.to_string(), rule }
+    }
+}
+
+/// `Result` with [`MapError`].
+pub type Result<T, E = MapError> = std::result::Result<T, E>;
