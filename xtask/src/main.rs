@@ -17,7 +17,8 @@ Commands:
   test          setup when needed, then run every test of the workspace and compile the benchmarks
   gen-dataset   generate a synthetic aerial dataset in the TerrainMesh layout (see --help)
   demo          end to end on a tiny generated sequence: reconstruct every keyframe with SD-tri and the
-                fast initialiser, evaluate against ground truth, print the l2 / l3 table
+                fast initialiser, evaluate against ground truth (l2 / l3 table), fuse the test sequence
+                into the map (DSM, GeoTIFF, GLB, orthophoto, hillshade) and draw the Fig. 4 sheet
   bench         criterion benchmarks of every crate, then the dataset-scale table (see --help)
 
 Run `cargo xtask <command> --help` for the options of one command.
@@ -130,8 +131,11 @@ cargo xtask demo [--out DIR]
 
 Generates the `tiny` synthetic sequence (real COLMAP sparse depth) into DIR/data, reconstructs every
 test keyframe with SD-tri and the fast initialiser, evaluates each mesh against the ground-truth depth
-and prints the l2 / l3 / coverage table. Meshes go to DIR/meshes, the table to DIR/table.md.
-Default DIR: out/demo in the workspace.
+and prints the l2 / l3 / coverage table. Then fuses the test sequence into the global map with
+`terramesh map --preview` (DSM GeoTIFF + variance + sidecar, GLB terrain, merged mesh, orthophoto,
+hillshade, report.json with the DSM error against the generator's ground-truth DSM) and draws the
+paper's Fig. 4 for three keyframes with `terramesh figure`. Meshes go to DIR/meshes, the table to
+DIR/table.md, the map to DIR/map, the sheet to DIR/figure.png. Default DIR: out/demo in the workspace.
 ";
 
 fn demo(args: &[String]) -> Result<()> {
@@ -155,8 +159,57 @@ fn demo(args: &[String]) -> Result<()> {
             .arg(out.join("table.md")),
         "terramesh evaluate",
     )?;
-    println!("demo outputs: dataset {}, meshes {}, table {}", data.display(), out.join("meshes").display(), out.join("table.md").display());
+    let test = data.join("test");
+    let mut seqs: Vec<PathBuf> = std::fs::read_dir(&test)
+        .with_context(|| format!("cannot list {}", test.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("Images").is_dir())
+        .collect();
+    seqs.sort();
+    let seq = seqs.first().with_context(|| format!("{} holds no sequence", test.display()))?;
+    let map = out.join("map");
+    run_checked(
+        cargo(&env).args(["run", "--quiet", "--release", "-p", "terramesh", "--", "map"]).arg(seq).arg("--out").arg(&map).arg("--preview"),
+        "terramesh map",
+    )?;
+    let figure = out.join("figure.png");
+    run_checked(
+        cargo(&env)
+            .args(["run", "--quiet", "--release", "-p", "terramesh", "--", "figure"])
+            .arg(seq)
+            .args(["--frames", "0,4,8", "--out"])
+            .arg(&figure),
+        "terramesh figure",
+    )?;
+    let table = std::fs::read_to_string(out.join("table.md")).context("cannot read the evaluation table")?;
+    let report = std::fs::read_to_string(map.join("report.json")).context("cannot read the map report")?;
+    println!("demo outputs:");
+    println!("  dataset  {}", data.display());
+    println!("  meshes   {}", out.join("meshes").display());
+    println!("  table    {}", out.join("table.md").display());
+    println!("  map      {} (dsm.tif, variance.tif, dsm.json, dsm.glb, merged.glb, orthophoto.png, hillshade.png, report.json)", map.display());
+    println!("  figure   {}", figure.display());
+    println!("l2 per method (metres, from the table):");
+    for line in table.lines().filter(|l| l.starts_with('|') && !l.contains("---")) {
+        println!("  {line}");
+    }
+    let number = |key: &str| json_number(&report, key).map_or_else(|| "?".to_string(), |v| format!("{v:.3}"));
+    println!(
+        "DSM error of the map vs the ground-truth DSM: MAE {} m, RMSE {} m, coverage {} (flat plane at the mean height: MAE {} m)",
+        number("mae_m"),
+        number("rmse_m"),
+        number("coverage"),
+        number("flat_mae_m")
+    );
     Ok(())
+}
+
+/// The number after `"key":` in a JSON text (xtask has no JSON parser, on purpose).
+fn json_number(text: &str, key: &str) -> Option<f64> {
+    let at = text.find(&format!("\"{key}\""))? + key.len() + 2;
+    let rest = text[at..].trim_start().strip_prefix(':')?.trim_start();
+    let end = rest.find(|c: char| !(c.is_ascii_digit() || "+-.eE".contains(c))).unwrap_or(rest.len());
+    rest[..end].parse().ok()
 }
 
 const BENCH_HELP: &str = "\

@@ -12,12 +12,15 @@ use crate::{run_checked, workspace_root};
 pub const TORCH_VERSION: &str = "2.13.0";
 /// COLMAP's Python bindings used for the structure-from-motion sparse depths.
 pub const PYCOLMAP_VERSION: &str = "4.2.1";
+/// tifffile: the independent GeoTIFF reader the map tests check the DSM export with.
+pub const TIFFFILE_VERSION: &str = "2026.3.3";
 
 pub const HELP: &str = "\
 cargo xtask setup [--force]
 
-Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against)
-and pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths) in
+Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against),
+pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths) and tifffile==2026.3.3 (the
+independent GeoTIFF reader of the map tests) in
   $TERRAMESH_CACHE/venv-torch2.13.0-pycolmap4.2.1   (TERRAMESH_CACHE default: $XDG_CACHE_HOME/terramesh
                                                      or ~/.cache/terramesh)
 or uses $TERRAMESH_VENV when set, then links the workspace to it:
@@ -47,8 +50,10 @@ impl Env {
 
 const MARKER: &str = ".terramesh-setup-ok";
 
+/// The marker names every pinned package, so an environment made before a package was added is topped
+/// up (pip skips what is already there) instead of being trusted.
 fn marker_text() -> String {
-    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION}\n")
+    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION}\n")
 }
 
 fn venv_dir() -> Result<PathBuf> {
@@ -101,7 +106,7 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
         )?;
     }
     eprintln!(
-        "xtask setup: installing torch=={TORCH_VERSION} and pycolmap=={PYCOLMAP_VERSION} (~4.7 GB, once per machine)"
+        "xtask setup: installing torch=={TORCH_VERSION}, pycolmap=={PYCOLMAP_VERSION} and tifffile=={TIFFFILE_VERSION} (~4.7 GB, once per machine)"
     );
     run_checked(
         Command::new(python).args([
@@ -112,6 +117,7 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
             "--no-input",
             &format!("torch=={TORCH_VERSION}"),
             &format!("pycolmap=={PYCOLMAP_VERSION}"),
+            &format!("tifffile=={TIFFFILE_VERSION}"),
             "numpy",
         ]),
         "pip install",
@@ -121,14 +127,14 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
          a partial environment is repaired by running `cargo xtask setup` again",
     )?;
     let check = Command::new(python)
-        .args(["-c", "import torch, pycolmap; print(torch.__version__.split('+')[0], pycolmap.__version__)"])
+        .args(["-c", "import torch, pycolmap, tifffile; print(torch.__version__.split('+')[0], pycolmap.__version__, tifffile.__version__)"])
         .output()
         .context("cannot run the environment's python")?;
     let got = String::from_utf8_lossy(&check.stdout).trim().to_string();
-    let want = format!("{TORCH_VERSION} {PYCOLMAP_VERSION}");
+    let want = format!("{TORCH_VERSION} {PYCOLMAP_VERSION} {TIFFFILE_VERSION}");
     if !check.status.success() || got != want {
         bail!(
-            "the environment {} does not import torch and pycolmap at the pinned versions (got `{got}`, want `{want}`): {}",
+            "the environment {} does not import torch, pycolmap and tifffile at the pinned versions (got `{got}`, want `{want}`): {}",
             venv.display(),
             String::from_utf8_lossy(&check.stderr).trim()
         );

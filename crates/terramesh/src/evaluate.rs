@@ -80,7 +80,7 @@ struct FrameScore {
 
 /// Reads the depth scale from `root/manifest.json` (`config.camera.depth_scale` as terramesh-gen-dataset
 /// writes it, or a top-level `depth_scale`).
-fn manifest_depth_scale(root: &Path) -> Result<f64> {
+pub(crate) fn manifest_depth_scale(root: &Path) -> Result<f64> {
     let path = root.join("manifest.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("no --depth-scale given and cannot read {}", path.display()))?;

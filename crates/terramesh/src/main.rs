@@ -1,8 +1,11 @@
 //! The `terramesh` command-line tool: reconstruct a keyframe mesh from sparse depth, evaluate any mesh
-//! against ground-truth depth, and evaluate whole datasets (the paper's Table I).
+//! against ground-truth depth, evaluate whole datasets (the paper's Table I), fuse a sequence into the
+//! global map (`map`) and draw the paper's Fig. 4 (`figure`).
 
 mod cli_camera;
 mod evaluate;
+mod figure;
+mod map_cmd;
 mod metrics;
 mod methods;
 
@@ -33,6 +36,11 @@ enum Command {
     Eval(EvalArgs),
     /// Reconstruct and score every keyframe of a dataset split with several methods; print Table I.
     Evaluate(evaluate::EvaluateArgs),
+    /// Reconstruct every keyframe of a sequence, move it to the world frame and fuse it into the global
+    /// map: merged mesh (GLB), fused DSM (GeoTIFF + variance + JSON sidecar, GLB terrain), orthophoto.
+    Map(map_cmd::MapArgs),
+    /// Draw the paper's Fig. 4 for some keyframes: RGB, sparse depth, SD-tri, initialised, ground truth.
+    Figure(figure::FigureArgs),
 }
 
 #[derive(clap::Args)]
@@ -86,6 +94,8 @@ fn main() {
         Command::Reconstruct(a) => reconstruct(a),
         Command::Eval(a) => eval(a),
         Command::Evaluate(a) => evaluate::run(a),
+        Command::Map(a) => map_cmd::run(a),
+        Command::Figure(a) => figure::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -1,0 +1,306 @@
+//! `terramesh map`: every keyframe of a sequence reconstructed, moved to the world frame and fused into
+//! the global map in delivery order, as a drone would feed it; outputs appear all at once or not at all.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use terramesh_data::Sequence;
+use terramesh_data::dsm::Dsm;
+use terramesh_map::{DsmRaster, ExportOptions, Fusion, Map, MapConfig, write_outputs};
+use terramesh_mesh::io::RgbTexture;
+
+use crate::methods::{InitArgs, Method, Reconstructor, measurements};
+
+/// Options of `terramesh map`.
+#[derive(clap::Args)]
+pub struct MapArgs {
+    /// Sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Pcds_N/` ...).
+    #[arg(value_name = "SEQ_DIR")]
+    pub seq: PathBuf,
+    /// Output folder (replaced as a whole when the map is complete; nothing is left on failure).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Reconstruction method per keyframe [default: refine when a trained model and the images are
+    /// present, else init].
+    #[arg(long)]
+    pub method: Option<Method>,
+    /// Cell size of the fused height grid, metres [default: twice the ground sampling distance of the
+    /// first keyframe, rounded down to 1, 2 or 5 x 10^k (0.5 m for the tiny preset)].
+    #[arg(long, value_name = "M")]
+    pub resolution: Option<f64>,
+    /// Per-cell fusion rule: `robust` (ours: weighted median of the best views, image-position weights,
+    /// keyframe gate) or `kalman` (the reference 1-D Kalman filter with range variance and gating).
+    #[arg(long, default_value = "robust")]
+    pub fusion: FusionArg,
+    /// Also write hillshade.png, a shaded relief of the DSM.
+    #[arg(long)]
+    pub preview: bool,
+    /// Depth PNG scale (metres = value / scale); default: the one in the dataset's manifest.json two
+    /// folders up.
+    #[arg(long, value_name = "S")]
+    pub depth_scale: Option<f64>,
+    /// Sparse depths to use: the `Pcds_N` folder's N.
+    #[arg(long, default_value_t = 1000)]
+    pub points: usize,
+    /// Use the noiseless `Pcds_N_gt` sparse depths instead of the structure-from-motion ones.
+    #[arg(long)]
+    pub clean: bool,
+    /// EPSG code of the world frame, when the poses are in a known projected CRS (recorded in the GeoTIFF).
+    #[arg(long)]
+    pub epsg: Option<u16>,
+    /// Do not keep or write the merged keyframe meshes (merged.glb grows with the number of keyframes).
+    #[arg(long)]
+    pub no_merged_mesh: bool,
+    #[command(flatten)]
+    pub init: InitArgs,
+}
+
+/// `--fusion` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FusionArg {
+    /// Ours.
+    Robust,
+    /// The reference.
+    Kalman,
+}
+
+/// The method `terramesh map` uses without `--method`. The refiner is the better method once a trained
+/// model and the keyframe images are there; `Method` has no refiner yet, so this is the initialiser.
+pub fn default_map_method() -> Method {
+    Method::Init
+}
+
+/// The DSM error of a map against a ground-truth DSM, over the ground-truth cells with a surface.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct DsmError {
+    /// Mean |map - truth| over the cells both have, metres.
+    pub mae_m: f64,
+    /// Root mean square of the same, metres.
+    pub rmse_m: f64,
+    /// Cells both have / cells the truth has.
+    pub coverage: f64,
+    /// MAE of a flat plane at the mean true height over the same cells (what a map must beat).
+    pub flat_mae_m: f64,
+    /// RMSE of that plane.
+    pub flat_rmse_m: f64,
+    /// Cells compared.
+    pub cells: usize,
+}
+
+/// Compares at the centre of every ground-truth cell: the map's cell containing it.
+pub fn dsm_error(map: &DsmRaster, truth: &Dsm) -> DsmError {
+    let mut pairs = Vec::new();
+    let mut valid = 0usize;
+    for row in 0..truth.height {
+        for col in 0..truth.width {
+            let t = truth.heights[(row * truth.width + col) as usize];
+            if t.is_nan() {
+                continue;
+            }
+            valid += 1;
+            let p = truth.cell_centre(row, col);
+            if let Some(m) = map.height_at(p.x, p.y) {
+                pairs.push((m, t));
+            }
+        }
+    }
+    let n = pairs.len().max(1) as f64;
+    let mean_t = pairs.iter().map(|p| p.1).sum::<f64>() / n;
+    let mae = pairs.iter().map(|(m, t)| (m - t).abs()).sum::<f64>() / n;
+    let rmse = (pairs.iter().map(|(m, t)| (m - t).powi(2)).sum::<f64>() / n).sqrt();
+    let flat_mae = pairs.iter().map(|(_, t)| (mean_t - t).abs()).sum::<f64>() / n;
+    let flat_rmse = (pairs.iter().map(|(_, t)| (mean_t - t).powi(2)).sum::<f64>() / n).sqrt();
+    let (mae, rmse) = if pairs.is_empty() { (f64::NAN, f64::NAN) } else { (mae, rmse) };
+    DsmError { mae_m: mae, rmse_m: rmse, coverage: pairs.len() as f64 / valid.max(1) as f64, flat_mae_m: flat_mae, flat_rmse_m: flat_rmse, cells: pairs.len() }
+}
+
+/// 2 x the ground sampling distance, rounded down to 1, 2 or 5 x 10^k metres.
+pub fn default_resolution(gsd_m: f64) -> f64 {
+    let target = 2.0 * gsd_m;
+    let decade = 10f64.powf(target.log10().floor());
+    [5.0, 2.0, 1.0].iter().map(|m| m * decade).find(|&r| r <= target * (1.0 + 1e-9)).unwrap_or(decade)
+}
+
+/// `report.json`.
+#[derive(serde::Serialize)]
+struct Report {
+    sequence: String,
+    method: String,
+    fusion: String,
+    resolution_m: f64,
+    points: usize,
+    noisy: bool,
+    frames: usize,
+    frames_skipped: Vec<String>,
+    tiles: usize,
+    seconds: f64,
+    frames_per_second: f64,
+    map_update_ms_mean: f64,
+    dsm_error: Option<DsmError>,
+    files: Vec<String>,
+}
+
+/// Removes a partial output folder unless the map completed.
+struct TempDir(Option<PathBuf>);
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if let Some(p) = self.0.take() {
+            let _ = std::fs::remove_dir_all(p);
+        }
+    }
+}
+
+/// Runs `terramesh map`.
+pub fn run(a: MapArgs) -> Result<()> {
+    let scale = match a.depth_scale {
+        Some(s) => s,
+        None => {
+            let root = a.seq.parent().and_then(Path::parent).unwrap_or(Path::new("."));
+            crate::evaluate::manifest_depth_scale(root)?
+        }
+    };
+    crate::check_scale(scale)?;
+    let seq = Sequence::open(&a.seq, scale)?;
+    let ids = seq.frame_ids()?;
+    if ids.is_empty() {
+        bail!("{}: no keyframes (empty sequence)", seq.dir().join("Images").display());
+    }
+    let noisy = !a.clean;
+    let sparse_dir = seq.dir().join(terramesh_data::layout::sparse_dir_name(a.points, noisy));
+    if !sparse_dir.is_dir() {
+        bail!("{}: no such folder (sparse depths with --points {})", sparse_dir.display(), a.points);
+    }
+    let method = a.method.unwrap_or_else(default_map_method);
+
+    let out = a.out.clone();
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+    let name = out.file_name().with_context(|| format!("--out {} has no folder name", out.display()))?;
+    let tmp = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    let mut guard = TempDir(Some(tmp.clone()));
+
+    let bar = ProgressBar::new(ids.len() as u64).with_style(
+        ProgressStyle::with_template("{msg:>6} [{bar:40}] {pos}/{len} keyframes, {per_sec}, {elapsed} (eta {eta})")?.progress_chars("=> "),
+    );
+    bar.set_message("map");
+    let started = Instant::now();
+    let mut map: Option<Map> = None;
+    let mut reconstructor: Option<Reconstructor> = None;
+    let mut skipped = Vec::new();
+    let mut update_s = 0.0;
+    for id in &ids {
+        let sample = seq.sample(id, a.points, noisy)?;
+        let camera = sample.camera;
+        if reconstructor.as_ref().is_none_or(|r| *r.camera() != camera) {
+            reconstructor = Some(Reconstructor::new(method, &a.init, camera)?);
+        }
+        let meas = measurements(&sample.sparse);
+        if meas.len() < 3 {
+            bar.println(format!("{}: {} sparse depths, keyframe skipped", seq.sparse_path(id, a.points, noisy).display(), meas.len()));
+            skipped.push(id.clone());
+            bar.inc(1);
+            continue;
+        }
+        let map = match &mut map {
+            Some(m) => m,
+            None => {
+                let resolution_m = match a.resolution {
+                    Some(r) => r,
+                    None => {
+                        let mut depths: Vec<f64> = meas.iter().map(|m| m.depth_m).collect();
+                        let mid = depths.len() / 2;
+                        let median = *depths.select_nth_unstable_by(mid, f64::total_cmp).1;
+                        default_resolution(median / camera.fx)
+                    }
+                };
+                let fusion = match a.fusion {
+                    FusionArg::Robust => Fusion::Robust,
+                    FusionArg::Kalman => Fusion::Kalman,
+                };
+                let config = MapConfig { resolution_m, fusion, keep_merged_mesh: !a.no_merged_mesh, epsg: a.epsg, ..MapConfig::default() };
+                map.insert(Map::new(config)?)
+            }
+        };
+        let rec = reconstructor.as_mut().expect("set above").reconstruct(&meas).with_context(|| format!("reconstructing {}", seq.sparse_path(id, a.points, noisy).display()))?;
+        let image = RgbTexture::new(sample.rgb.width, sample.rgb.height, sample.rgb.pixels.iter().flatten().copied().collect())?;
+        let t = Instant::now();
+        map.insert_with_image(&rec.mesh, &sample.world_from_camera, &camera, &image).with_context(|| format!("fusing keyframe {}", seq.cams_path(id).display()))?;
+        update_s += t.elapsed().as_secs_f64();
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let Some(map) = map else {
+        bail!("{}: no keyframe had sparse depths to reconstruct", sparse_dir.display());
+    };
+    let fused_s = started.elapsed().as_secs_f64();
+    let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh }, &terramesh_map::NoProgress)?;
+    let dsm_error = if seq.dir().join("dsm.json").is_file() {
+        let truth = Dsm::read(seq.dir(), "dsm")?;
+        Some(dsm_error(&map.dsm()?, &truth))
+    } else {
+        None
+    };
+    let fused = map.frames();
+    let report = Report {
+        sequence: seq.dir().display().to_string(),
+        method: method.to_string(),
+        fusion: map.config().fusion.to_string(),
+        resolution_m: map.config().resolution_m,
+        points: a.points,
+        noisy,
+        frames: fused,
+        frames_skipped: skipped,
+        tiles: map.tile_count(),
+        seconds: fused_s,
+        frames_per_second: ids.len() as f64 / fused_s,
+        map_update_ms_mean: 1e3 * update_s / fused.max(1) as f64,
+        dsm_error,
+        files: export.files.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect(),
+    };
+    terramesh_mesh::io::write_atomic(&tmp.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    // Swap the finished folder in; an older output goes only once the new one is in place.
+    let old = parent.join(format!(".{}.old-{}", name.to_string_lossy(), std::process::id()));
+    let had_old = out.exists();
+    if had_old {
+        std::fs::rename(&out, &old).with_context(|| format!("cannot move the previous {} aside", out.display()))?;
+    }
+    std::fs::rename(&tmp, &out).with_context(|| format!("cannot rename {} to {}", tmp.display(), out.display()))?;
+    guard.0 = None;
+    if had_old {
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    let error = match &report.dsm_error {
+        Some(e) => format!(
+            ", DSM vs ground truth: MAE {:.3} m, RMSE {:.3} m, coverage {:.3} (flat plane: MAE {:.3} m)",
+            e.mae_m, e.rmse_m, e.coverage, e.flat_mae_m
+        ),
+        None => String::new(),
+    };
+    eprintln!(
+        "map: {fused} keyframes ({method}, {} fusion, {} m cells, {} tiles) in {fused_s:.2} s = {:.1} keyframes/s, map update {:.2} ms{error} -> {}",
+        report.fusion,
+        report.resolution_m,
+        report.tiles,
+        report.frames_per_second,
+        report.map_update_ms_mean,
+        out.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_resolution_rounds_down_to_a_round_number() {
+        assert_eq!(default_resolution(500.0 / 1280.0), 0.5);
+        assert_eq!(default_resolution(0.2), 0.2);
+        assert_eq!(default_resolution(65.0 / 512.0), 0.2);
+        assert_eq!(default_resolution(3.0), 5.0);
+    }
+}
