@@ -41,7 +41,7 @@ fn dependencies() -> BTreeMap<String, Vec<String>> {
 #[test]
 fn heavy_libraries_enter_through_one_crate_each() {
     let deps = dependencies();
-    for k in ["mesh", "render", "loss", "init", "data", "refine", "terramesh"] {
+    for k in ["mesh", "render", "loss", "init", "data", "map", "refine", "terramesh"] {
         assert!(deps.contains_key(k), "crate `{k}` of DESIGN.md is missing, found {:?}", deps.keys());
     }
     for (krate, list) in &deps {
@@ -90,6 +90,15 @@ fn every_library_opens_with_its_purpose() {
             let para: usize = text.lines().take_while(|l| l.starts_with("//!")).map(str::len).sum();
             assert!(para > 120, "{}: the opening paragraph should say what the crate is and is not for", lib.display());
         }
+    }
+}
+
+#[test]
+fn the_map_stays_light() {
+    // `map` is usable without libtorch or faer: a mapping engineer links it with `mesh` alone.
+    let deps = dependencies();
+    for d in &deps["map"] {
+        assert!(!["faer", "tch", "torch-sys", "terramesh-init", "terramesh-refine", "terramesh-data"].contains(&d.as_str()), "`map` must not depend on {d}");
     }
 }
 

@@ -1,0 +1,331 @@
+//! End to end on a tiny generated sequence (structure from motion off, so it takes seconds): the
+//! `terramesh` binary's reconstruct (every method, every format), eval, map and figure; the map's DSM
+//! beats a flat plane; the GeoTIFF reads back in an independent reader (tifffile in the project's Python
+//! environment); bad input fails with one line naming the file and leaves no output.
+//!
+//! The binary is built (or found up to date) with `cargo build -p terramesh` in the profile of this test.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use terramesh_data::{GenConfig, NoProgress, Preset, generate_dataset};
+
+/// The workspace root.
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// The `terramesh` binary of this test's profile, built once.
+fn terramesh_bin() -> &'static Path {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let exe = std::env::current_exe().unwrap();
+        // target/<profile>/deps/<test> -> target/<profile>
+        let profile_dir = exe.parent().unwrap().parent().unwrap().to_path_buf();
+        let release = profile_dir.file_name().unwrap() == "release";
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(root()).args(["build", "--quiet", "-p", "terramesh"]);
+        if release {
+            cmd.arg("--release");
+        }
+        cmd.env("CARGO_TARGET_DIR", profile_dir.parent().unwrap());
+        let status = cmd.status().unwrap();
+        assert!(status.success(), "cargo build -p terramesh failed");
+        profile_dir.join("terramesh")
+    })
+}
+
+/// A tiny generated dataset (one test sequence of 3 x 3 keyframes, noiseless sparse depth), made once.
+fn dataset() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::Builder::new().prefix("terramesh-pipeline-").tempdir().unwrap().keep();
+        let mut config = GenConfig::preset(Preset::Tiny);
+        config.splits.retain(|s| s.name == "test");
+        config.sfm = None;
+        config.sparse_counts = vec![1000];
+        generate_dataset(&config, &dir, &NoProgress).unwrap();
+        dir
+    })
+}
+
+fn sequence() -> PathBuf {
+    let test = dataset().join("test");
+    let seq = std::fs::read_dir(&test).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap();
+    seq
+}
+
+fn terramesh(args: &[&str]) -> Output {
+    Command::new(terramesh_bin()).args(args).output().unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn ok(out: &Output, what: &str) -> String {
+    assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// The one-line error contract: exit code 1, a single `error:` line mentioning `needle`.
+fn assert_rejected(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected one error line, got {err:?}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    assert!(err.contains(needle), "error should mention {needle:?}: {err}");
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn reconstruct_every_method_and_format_then_eval() {
+    let seq = sequence();
+    let sparse = seq.join("Pcds_1000_gt/0004.png");
+    let cams = seq.join("Cams/0004.txt");
+    let depth = seq.join("Depths/0004.png");
+    let dir = tempfile::tempdir().unwrap();
+    for method in ["sdtri", "init", "init-ls", "init-original", "init-huber"] {
+        for ext in ["obj", "ply", "glb"] {
+            let mesh = dir.path().join(format!("{method}.{ext}"));
+            let out = terramesh(&["reconstruct", "--sparse", s(&sparse), "--depth-scale", "64", "--camera", s(&cams), "--method", method, "--out", s(&mesh)]);
+            ok(&out, &format!("reconstruct {method} {ext}"));
+            let out = terramesh(&["eval", "--mesh", s(&mesh), "--gt-depth", s(&depth), "--depth-scale", "64", "--camera", s(&cams), "--json", "--samples", "2000"]);
+            ok(&out, &format!("eval {method} {ext}"));
+            let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            let (l2, coverage) = (m["l2"].as_f64().unwrap(), m["coverage"].as_f64().unwrap());
+            // Noiseless sparse depth at 500 m: a mesh within metres of the truth over most of the image.
+            assert!(l2.is_finite() && l2 < 10.0, "{method} {ext}: l2 {l2}");
+            assert!(coverage > 0.5, "{method} {ext}: coverage {coverage}");
+        }
+    }
+}
+
+#[test]
+fn map_beats_a_flat_plane_and_writes_every_product() {
+    let seq = sequence();
+    let dir = tempfile::tempdir().unwrap();
+    for fusion in ["robust", "kalman"] {
+        let out_dir = dir.path().join(format!("map-{fusion}"));
+        let out = terramesh(&["map", s(&seq), "--out", s(&out_dir), "--clean", "--fusion", fusion, "--preview"]);
+        let log = ok(&out, "map");
+        assert!(log.contains("MAE"), "the log line reports the DSM error: {log}");
+        let report = read_json(&out_dir.join("report.json"));
+        assert_eq!(report["frames"], 9);
+        assert_eq!(report["fusion"], fusion);
+        assert_eq!(report["resolution_m"], 0.5);
+        let e = &report["dsm_error"];
+        let (mae, rmse, coverage, flat) = (e["mae_m"].as_f64().unwrap(), e["rmse_m"].as_f64().unwrap(), e["coverage"].as_f64().unwrap(), e["flat_mae_m"].as_f64().unwrap());
+        assert!(mae.is_finite() && rmse >= mae, "{fusion}: MAE {mae}, RMSE {rmse}");
+        assert!(mae < flat, "{fusion}: map MAE {mae} m is no better than a flat plane's {flat} m");
+        assert!(coverage > 0.5, "{fusion}: coverage {coverage}");
+        for f in ["dsm.tif", "variance.tif", "dsm.json", "dsm.glb", "merged.glb", "orthophoto.png", "hillshade.png", "report.json"] {
+            assert!(out_dir.join(f).is_file(), "{fusion}: {f} missing");
+        }
+        let terrain = terramesh_mesh::io::read_glb(&out_dir.join("dsm.glb")).unwrap();
+        assert!(terrain.mesh.faces.len() > 1000 && terrain.mesh.colors.is_some());
+        let merged = terramesh_mesh::io::read_glb(&out_dir.join("merged.glb")).unwrap();
+        // Nine keyframes of the initialiser's 32 x 32 grid.
+        assert_eq!(merged.mesh.vertices.len(), 9 * 32 * 32);
+        let ortho = image::open(out_dir.join("orthophoto.png")).unwrap().to_rgb8();
+        let sidecar = read_json(&out_dir.join("dsm.json"));
+        assert_eq!(ortho.width() as u64, sidecar["width"].as_u64().unwrap());
+        // Nothing else is left next to the output.
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n.to_string_lossy().starts_with('.')).collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+        if fusion == "robust" {
+            check_geotiff(&out_dir);
+        }
+    }
+}
+
+/// The interpreter of the project's Python environment: `$TERRAMESH_PYTHON`, else `.terramesh/python`.
+fn python() -> Option<PathBuf> {
+    if let Ok(p) = std::env::var("TERRAMESH_PYTHON").map(PathBuf::from) {
+        return Some(p);
+    }
+    let p = root().join(".terramesh/python");
+    p.exists().then_some(p)
+}
+
+const READ_TIFF: &str = r#"
+import json, sys
+import numpy as np
+import tifffile
+with tifffile.TiffFile(sys.argv[1]) as t:
+    page = t.pages[0]
+    a = page.asarray()
+    geo = page.geotiff_tags or {}
+    print(json.dumps({
+        "shape": list(a.shape), "dtype": str(a.dtype), "tiled": bool(page.is_tiled),
+        "tile": [int(page.tilelength), int(page.tilewidth)], "compression": int(page.compression),
+        "nodata": page.tags["GDAL_NODATA"].value, "scale": list(page.tags["ModelPixelScaleTag"].value),
+        "tiepoint": list(page.tags["ModelTiepointTag"].value),
+        "model_type": int(geo.get("GTModelTypeGeoKey", 0)), "raster_type": int(geo.get("GTRasterTypeGeoKey", 0)),
+        "nodata_cells": int((a == -9999).sum()), "nan_cells": int(np.isnan(a).sum()),
+        "values": [float(v) for v in a.ravel()],
+    }))
+"#;
+
+/// Reads a GeoTIFF with tifffile; `None` (with a message) where no project Python is set up.
+fn read_tiff(path: &Path) -> Option<serde_json::Value> {
+    let Some(python) = python() else {
+        println!("skipped the tifffile read-back: run `cargo xtask setup` or set TERRAMESH_PYTHON");
+        return None;
+    };
+    let out = Command::new(&python).args(["-c", READ_TIFF, s(path)]).output().unwrap();
+    assert!(out.status.success(), "{} could not read {}: {}", python.display(), path.display(), String::from_utf8_lossy(&out.stderr));
+    Some(serde_json::from_slice(&out.stdout).unwrap())
+}
+
+fn check_geotiff(out_dir: &Path) {
+    let sidecar = read_json(&out_dir.join("dsm.json"));
+    let Some(t) = read_tiff(&out_dir.join("dsm.tif")) else { return };
+    let (w, h) = (sidecar["width"].as_u64().unwrap(), sidecar["height"].as_u64().unwrap());
+    assert_eq!(t["shape"], serde_json::json!([h, w]));
+    assert_eq!(t["dtype"], "float32");
+    assert_eq!(t["tiled"], true);
+    assert_eq!(t["tile"], serde_json::json!([256, 256]));
+    assert_eq!(t["compression"], 8, "Deflate");
+    assert_eq!(t["nodata"], "-9999");
+    let res = sidecar["resolution_m"].as_f64().unwrap();
+    assert_eq!(t["scale"], serde_json::json!([res, res, 0.0]));
+    assert_eq!(t["tiepoint"], serde_json::json!([0.0, 0.0, 0.0, sidecar["origin_x"], sidecar["origin_y"], 0.0]));
+    assert_eq!((t["model_type"].as_u64(), t["raster_type"].as_u64()), (Some(1), Some(1)));
+    assert_eq!(t["nan_cells"], 0);
+    let valid = sidecar["valid_cells"].as_u64().unwrap();
+    assert_eq!(t["nodata_cells"].as_u64().unwrap(), w * h - valid);
+}
+
+#[test]
+fn geotiff_values_round_trip_through_an_independent_reader() {
+    use terramesh_map::{ExportOptions, Map, MapConfig, NoProgress as Quiet, write_outputs};
+    use terramesh_mesh::glam::{DMat3, DVec3};
+    use terramesh_mesh::{Pose, TriMesh};
+    // A plane z = 0.25 x - 0.5 y + 3 (camera frame: x right, y down, z forward, looking straight down
+    // from 50 m), 21 x 13 m with a missing corner triangle, at 0.5 m cells.
+    let down = DMat3::from_cols(DVec3::X, -DVec3::Y, -DVec3::Z);
+    let world_from_camera = Pose::new(down, DVec3::new(100.0, 200.0, 50.0)).unwrap();
+    let camera_from_world = world_from_camera.inverse();
+    let corner = |x: f64, y: f64| camera_from_world.transform_point(DVec3::new(100.0 + x, 200.0 + y, 0.25 * x - 0.5 * y + 3.0));
+    let v = vec![corner(-10.0, -6.0), corner(11.0, -6.0), corner(11.0, 7.0), corner(-10.0, 7.0), corner(0.0, 0.0)];
+    let mesh = TriMesh::new(v, vec![[0, 1, 4], [1, 2, 4], [2, 3, 4]]).unwrap();
+    let mut map = Map::new(MapConfig { resolution_m: 0.5, ..MapConfig::default() }).unwrap();
+    map.insert(&mesh, &world_from_camera).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    write_outputs(&map, dir.path(), &ExportOptions::default(), &Quiet).unwrap();
+    let dsm = map.dsm().unwrap();
+    let Some(t) = read_tiff(&dir.path().join("dsm.tif")) else { return };
+    assert_eq!(t["shape"], serde_json::json!([dsm.height, dsm.width]));
+    assert_eq!(t["tiepoint"], serde_json::json!([0.0, 0.0, 0.0, dsm.min_x, dsm.max_y, 0.0]));
+    let values: Vec<f64> = t["values"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let mut nodata = 0;
+    for (k, (&got, &want)) in values.iter().zip(&dsm.heights).enumerate() {
+        if want.is_nan() {
+            assert_eq!(got, -9999.0, "cell {k}");
+            nodata += 1;
+        } else {
+            assert_eq!(got, f64::from(want), "cell {k}");
+            // And the value is the plane at the cell centre (the georeferencing is right).
+            let (row, col) = (k / dsm.width as usize, k % dsm.width as usize);
+            let x = dsm.min_x + (col as f64 + 0.5) * 0.5 - 100.0;
+            let y = dsm.max_y - (row as f64 + 0.5) * 0.5 - 200.0;
+            assert!((got - (0.25 * x - 0.5 * y + 3.0)).abs() < 1e-4, "cell {k} at ({x}, {y}): {got}");
+        }
+    }
+    // The missing triangle [0, 3, 4] left cells without data.
+    assert!(nodata > 20, "{nodata}");
+}
+
+#[test]
+fn figure_draws_one_column_per_keyframe() {
+    let seq = sequence();
+    let dir = tempfile::tempdir().unwrap();
+    let sheet = dir.path().join("sheet.png");
+    ok(&terramesh(&["figure", s(&seq), "--frames", "0,4,8", "--clean", "--out", s(&sheet)]), "figure");
+    let img = image::open(&sheet).unwrap().to_rgb8();
+    // 120 px of labels, three 256 px columns with 6 px gaps; five rows of 256 px under a 24 px header.
+    assert_eq!(img.width(), 120 + 3 * (256 + 6) + 6);
+    assert!(img.height() > 24 + 5 * (256 + 6));
+    // Colour-mapped depth is colourful; text is black.
+    let colourful = img.pixels().filter(|p| p.0.iter().max().unwrap() - p.0.iter().min().unwrap() > 100).count();
+    assert!(colourful > 100_000, "{colourful}");
+    assert!(img.pixels().any(|p| p.0 == [0, 0, 0]));
+    let out = terramesh(&["figure", s(&seq), "--frames", "0,99", "--clean", "--out", s(&sheet)]);
+    assert_rejected(&out, "0099.txt");
+}
+
+/// A copy of the sequence (and the manifest two folders up, for its depth scale).
+fn copy_sequence(to: &Path) -> PathBuf {
+    let seq = sequence();
+    let dst = to.join("data/test").join(seq.file_name().unwrap());
+    std::fs::copy(dataset().join("manifest.json"), {
+        std::fs::create_dir_all(&dst).unwrap();
+        to.join("data/manifest.json")
+    })
+    .unwrap();
+    copy_dir(&seq, &dst);
+    dst
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let q = to.join(p.file_name().unwrap());
+        if p.is_dir() { copy_dir(&p, &q) } else { std::fs::copy(&p, &q).map(|_| ()).unwrap() }
+    }
+}
+
+#[test]
+fn bad_input_gives_one_line_naming_the_file_and_no_output() {
+    let cases: [(&str, fn(&Path) -> String); 5] = [
+        ("missing frame", |seq| {
+            std::fs::remove_file(seq.join("Pcds_1000_gt/0003.png")).unwrap();
+            "Pcds_1000_gt/0003.png".into()
+        }),
+        ("corrupt frame", |seq| {
+            std::fs::write(seq.join("Images/0005.png"), b"not a png").unwrap();
+            "Images/0005.png".into()
+        }),
+        ("image and depth sizes differ", |seq| {
+            let small = image::ImageBuffer::<image::Luma<u16>, _>::from_pixel(100, 80, image::Luma([32000u16]));
+            small.save(seq.join("Depths/0002.png")).unwrap();
+            "Depths/0002.png".into()
+        }),
+        ("pose is not a rotation", |seq| {
+            let p = seq.join("Cams/0001.txt");
+            let text = std::fs::read_to_string(&p).unwrap();
+            let mut lines: Vec<String> = text.lines().map(String::from).collect();
+            let at = lines.iter().position(|l| l.trim() == "extrinsic").unwrap() + 1;
+            // Scale the first row of the rotation by 2.
+            let row: Vec<f64> = lines[at].split_whitespace().map(|v| v.parse().unwrap()).collect();
+            lines[at] = format!("{} {} {} {}", 2.0 * row[0], 2.0 * row[1], 2.0 * row[2], row[3]);
+            std::fs::write(&p, lines.join("\n") + "\n").unwrap();
+            "Cams/0001.txt".into()
+        }),
+        ("empty sequence", |seq| {
+            for e in std::fs::read_dir(seq.join("Images")).unwrap() {
+                std::fs::remove_file(e.unwrap().path()).unwrap();
+            }
+            "Images".into()
+        }),
+    ];
+    for (what, spoil) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        let seq = copy_sequence(dir.path());
+        let needle = spoil(&seq);
+        let out_dir = dir.path().join("out/map");
+        let out = terramesh(&["map", s(&seq), "--out", s(&out_dir), "--clean"]);
+        assert_rejected(&out, &needle);
+        assert!(!out_dir.exists(), "{what}: partial output left at {}", out_dir.display());
+        let left: Vec<_> = std::fs::read_dir(dir.path().join("out")).map(|r| r.map(|e| e.unwrap().file_name()).collect()).unwrap_or_default();
+        assert!(left.is_empty(), "{what}: left {left:?}");
+    }
+}
