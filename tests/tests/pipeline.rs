@@ -53,8 +53,7 @@ fn dataset() -> &'static Path {
 
 fn sequence() -> PathBuf {
     let test = dataset().join("test");
-    let seq = std::fs::read_dir(&test).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap();
-    seq
+    std::fs::read_dir(&test).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap()
 }
 
 fn terramesh(args: &[&str]) -> Output {
@@ -285,7 +284,9 @@ fn copy_dir(from: &Path, to: &Path) {
 
 #[test]
 fn bad_input_gives_one_line_naming_the_file_and_no_output() {
-    let cases: [(&str, fn(&Path) -> String); 5] = [
+    // (what, how to spoil a copy of the sequence, returning the path the error must name)
+    type Spoil = fn(&Path) -> String;
+    let cases: [(&str, Spoil); 5] = [
         ("missing frame", |seq| {
             std::fs::remove_file(seq.join("Pcds_1000_gt/0003.png")).unwrap();
             "Pcds_1000_gt/0003.png".into()

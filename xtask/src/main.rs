@@ -190,7 +190,7 @@ fn demo(args: &[String]) -> Result<()> {
     println!("  map      {} (dsm.tif, variance.tif, dsm.json, dsm.glb, merged.glb, orthophoto.png, hillshade.png, report.json)", map.display());
     println!("  figure   {}", figure.display());
     println!("l2 per method (metres, from the table):");
-    for line in table.lines().filter(|l| l.starts_with('|') && !l.contains("---")) {
+    for line in table.lines().filter(|l| l.starts_with("| metric") || l.starts_with("| l2 ")) {
         println!("  {line}");
     }
     let number = |key: &str| json_number(&report, key).map_or_else(|| "?".to_string(), |v| format!("{v:.3}"));
