@@ -19,7 +19,8 @@ pub struct MapArgs {
     /// Sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Pcds_N/` ...).
     #[arg(value_name = "SEQ_DIR")]
     pub seq: PathBuf,
-    /// Output folder (replaced as a whole when the map is complete; nothing is left on failure).
+    /// Output folder, replaced as a whole once every product is written: a failure leaves no partial
+    /// DIR (a killed run may leave a hidden `.DIR.partial-PID` folder beside it, never DIR itself).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Reconstruction method per keyframe [default: refine when a trained model and the images are
@@ -175,6 +176,9 @@ pub fn run(a: MapArgs) -> Result<()> {
     let method = a.method.unwrap_or_else(default_map_method);
 
     let out = a.out.clone();
+    if out.exists() && !out.is_dir() {
+        bail!("--out {} is a file; it must name a folder (replaced as a whole)", out.display());
+    }
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
     let name = out.file_name().with_context(|| format!("--out {} has no folder name", out.display()))?;
