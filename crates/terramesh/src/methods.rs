@@ -277,11 +277,6 @@ impl Reconstructor {
         &self.camera
     }
 
-    /// Builds the mesh from one keyframe's measurements (methods that need no image).
-    pub fn reconstruct(&mut self, measurements: &[SparseDepth]) -> Result<Reconstruction> {
-        self.reconstruct_keyframe(measurements, None)
-    }
-
     /// Builds the mesh from one keyframe's measurements and, for the refiner, its RGB pixels
     /// (row-major, the camera's size).
     pub fn reconstruct_keyframe(&mut self, measurements: &[SparseDepth], rgb: Option<&[[u8; 3]]>) -> Result<Reconstruction> {
