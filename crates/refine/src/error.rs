@@ -6,23 +6,23 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum RefineError {
     /// libtorch refused an operation (shape mismatch, device, out of memory).
-    #[error("libtorch: {0}")]
+    #[error(transparent)]
     Torch(#[from] tch::TchError),
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The cause.
-        source: std::io::Error,
+        /// The cause (in the message, so not also a `source`: the CLI prints each cause once).
+        error: std::io::Error,
     },
     /// A checkpoint's JSON config does not parse.
-    #[error("{path}: not a TerraMesh refiner config: {source}")]
+    #[error("{path}: not a TerraMesh refiner config: {error}")]
     Config {
         /// The file.
         path: PathBuf,
         /// The cause.
-        source: serde_json::Error,
+        error: serde_json::Error,
     },
     /// A checkpoint's weights do not fit the model its config describes.
     #[error("{path}: weights do not match the model: {what}")]
@@ -46,19 +46,19 @@ pub enum RefineError {
     #[error("input does not fit the model: {0}")]
     BadInput(String),
     /// A mesh stage produced a mesh the losses cannot score (non-finite vertices).
-    #[error("loss: {0}")]
+    #[error(transparent)]
     Loss(#[from] terramesh_loss::LossError),
     /// Rendering the initial mesh failed.
-    #[error("render: {0}")]
+    #[error(transparent)]
     Render(#[from] terramesh_render::RenderError),
     /// The initialiser failed on a training keyframe.
-    #[error("initialiser: {0}")]
+    #[error(transparent)]
     Init(#[from] terramesh_init::InitError),
     /// Reading the dataset failed.
-    #[error("{0}")]
+    #[error(transparent)]
     Data(#[from] terramesh_data::DataError),
     /// Building the grid or a mesh failed.
-    #[error("mesh: {0}")]
+    #[error(transparent)]
     Mesh(#[from] terramesh_mesh::MeshError),
     /// The dataset has no keyframe to train or validate on.
     #[error("{0}: no keyframe with images, depth and {1}-point sparse depth")]
@@ -67,7 +67,7 @@ pub enum RefineError {
 
 impl RefineError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Self::Io { path: path.into(), source }
+        Self::Io { path: path.into(), error: source }
     }
 
     pub(crate) fn bad(name: &'static str, value: impl std::fmt::Display, rule: &'static str) -> Self {

@@ -258,9 +258,12 @@ impl RunDir {
     }
 }
 
+/// Keyframes with fewer sparse depths are left out of training and validation.
+pub const MIN_SPARSE: usize = 10;
+
 /// Builds the initial mesh of every keyframe of `split` (the default robust initialiser on its
-/// `n`-point sparse depth) and the model's inputs, in parallel. Keyframes without the sparse file are
-/// skipped; `max` keeps an evenly spread subset.
+/// `n`-point sparse depth) and the model's inputs, in parallel. Keyframes without the sparse file or
+/// with fewer than [`MIN_SPARSE`] depths are skipped; `max` keeps an evenly spread subset.
 pub fn load_split(
     data: &Path,
     depth_scale: f64,
@@ -273,7 +276,9 @@ pub fn load_split(
     let mut frames = Vec::new();
     for seq in dataset.sequences(split)? {
         for id in seq.frame_ids()? {
-            if seq.sparse_path(&id, config.sparse_points, config.noisy).exists() {
+            let path = seq.sparse_path(&id, config.sparse_points, config.noisy);
+            // A keyframe where structure from motion failed has (almost) no sparse depth: no input.
+            if path.exists() && seq.read_sparse(&id, config.sparse_points, config.noisy)?.len() >= MIN_SPARSE {
                 frames.push((seq.clone(), id));
             }
         }
@@ -523,7 +528,7 @@ pub fn train(
     if options.resume && state_json.exists() {
         let text = std::fs::read_to_string(&state_json).map_err(|e| RefineError::io(&state_json, e))?;
         let saved: TrainState =
-            serde_json::from_str(&text).map_err(|e| RefineError::Config { path: state_json.clone(), source: e })?;
+            serde_json::from_str(&text).map_err(|e| RefineError::Config { path: state_json.clone(), error: e })?;
         if saved.config != *config {
             return Err(RefineError::BadInput(format!(
                 "{} was written by another training configuration; use a new run folder or drop --resume",
@@ -664,7 +669,7 @@ fn read_log(path: &Path, lines: usize) -> Result<Vec<EpochRecord>> {
     let text = std::fs::read_to_string(path).map_err(|e| RefineError::io(path, e))?;
     text.lines()
         .take(lines)
-        .map(|l| serde_json::from_str(l).map_err(|e| RefineError::Config { path: path.to_path_buf(), source: e }))
+        .map(|l| serde_json::from_str(l).map_err(|e| RefineError::Config { path: path.to_path_buf(), error: e }))
         .collect()
 }
 
