@@ -181,8 +181,8 @@ const DEMO_HELP: &str = "\
 cargo xtask demo [--out DIR]
 
 Generates the `tiny` synthetic sequence (real COLMAP sparse depth) into DIR/data, reconstructs every
-test keyframe with SD-tri and the fast initialiser, evaluates each mesh against the ground-truth depth
-and prints the l2 / l3 / coverage table. Then fuses the test sequence into the global map with
+test keyframe with SD-tri, the fast initialiser and the bundled learned refiner, evaluates each mesh against the ground-truth depth
+and prints the l2 / l3 / coverage table. Then fuses the test sequence into the global map (refined meshes) with
 `terramesh map --preview` (DSM GeoTIFF + variance + sidecar, GLB terrain, merged mesh, orthophoto,
 hillshade, report.json with the DSM error against the generator's ground-truth DSM) and draws the
 paper's Fig. 4 for three keyframes with `terramesh figure`. Meshes go to DIR/meshes, the table to
@@ -204,7 +204,7 @@ fn demo(args: &[String]) -> Result<()> {
         cargo(&env)
             .args(["run", "--quiet", "--release", "-p", "terramesh", "--", "evaluate", "--data"])
             .arg(&data)
-            .args(["--split", "test", "--methods", "sdtri,init", "--meshes"])
+            .args(["--split", "test", "--methods", "sdtri,init,refine", "--meshes"])
             .arg(out.join("meshes"))
             .arg("--table")
             .arg(out.join("table.md")),

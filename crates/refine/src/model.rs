@@ -174,7 +174,7 @@ impl RefinerNet {
         let mut out = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
             let (offsets, features) = stage.forward(&maps, &vertices, &batch.intrinsics_norm, previous.as_ref(), &self.edges);
-            vertices = vertices + offsets;
+            vertices += offsets;
             out.push(vertices.shallow_clone());
             previous = Some(features);
         }

@@ -89,7 +89,7 @@ impl TrainConfig {
         Self {
             preset: "cpu".into(),
             model: ModelConfig::cpu(),
-            epochs: 16,
+            epochs: 20,
             plateau_patience: 2,
             state_every_steps: 25,
             ..Self::paper()
@@ -118,7 +118,7 @@ impl TrainConfig {
         if self.batch_size == 0 || self.epochs == 0 || self.l3_samples == 0 || self.state_every_steps == 0 {
             return Err(RefineError::bad("batch_size / epochs / l3_samples / state_every_steps", 0, "must be > 0"));
         }
-        if !(self.lr.is_finite() && self.lr > 0.0) || !(self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
             return Err(RefineError::bad("lr / plateau_factor", self.lr, "lr > 0 and 0 < plateau_factor < 1"));
         }
         Ok(())
@@ -416,7 +416,7 @@ fn batch_loss(
             })
             .collect();
         let g = Tensor::stack(&grads, 0).to_device(device);
-        surrogate = surrogate + (stage * g).sum(Kind::Float);
+        surrogate += (stage * g).sum(Kind::Float);
         for i in 0..b {
             let r = &results[s * b + i];
             total += r.total / b as f64;
@@ -587,7 +587,7 @@ pub fn train(
             state.step_in_epoch = step + 1;
             steps_this_call += 1;
             progress.step(epoch, step + 1, total);
-            if state.step_in_epoch % config.state_every_steps == 0 && state.step_in_epoch < steps_per_epoch {
+            if state.step_in_epoch.is_multiple_of(config.state_every_steps) && state.step_in_epoch < steps_per_epoch {
                 let mut s = state.clone();
                 s.epoch_secs += started.elapsed().as_secs_f64();
                 save_state(&refiner, &adam, &s, run)?;

@@ -32,7 +32,7 @@ pub struct TrainArgs {
     /// Run folder: best.* and last.* checkpoints, state.* (for --resume), train.jsonl.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// `cpu` (128 px backbone input, 16 epochs: two CPU cores in well under an hour on `train-cpu`) or
+    /// `cpu` (128 px backbone input, 20 epochs: two CPU cores in well under an hour on `train-cpu`) or
     /// `paper` (512 px, 200 epochs, for a GPU).
     #[arg(long, default_value = "cpu")]
     preset: String,
@@ -51,6 +51,9 @@ pub struct TrainArgs {
     /// Keyframes per step [default: 8].
     #[arg(long)]
     batch_size: Option<usize>,
+    /// Initial learning rate [default: the paper's 5e-4].
+    #[arg(long)]
+    lr: Option<f64>,
     /// Seed of the weights, shuffles and loss samples.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -144,6 +147,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if let Some(b) = a.batch_size {
         config.batch_size = b;
     }
+    if let Some(lr) = a.lr {
+        config.lr = lr;
+    }
     if a.loss == LossArg::ThreeD {
         config.weights[0] = 0.0;
     }
@@ -182,7 +188,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         data_name: a.data.display().to_string(),
     };
     let outcome = train(&config, &train_set, &val_set, &run, device, &options, &bars)?;
-    let best = outcome.records.iter().filter(|r| r.best).last().context("no epoch finished")?;
+    let best = outcome.records.iter().rfind(|r| r.best).context("no epoch finished")?;
     eprintln!(
         "best epoch {}: val l2 {:.3} m, l3 {:.3} m (initial meshes {:.3} / {:.3}); checkpoint {}",
         best.epoch,
