@@ -174,7 +174,8 @@ impl RefinerNet {
         let mut out = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
             let (offsets, features) = stage.forward(&maps, &vertices, &batch.intrinsics_norm, previous.as_ref(), &self.edges);
-            vertices += offsets;
+            // Not `+=`: tch's AddAssign is in place and would clobber a tensor autograd saved.
+            vertices = &vertices + offsets;
             out.push(vertices.shallow_clone());
             previous = Some(features);
         }

@@ -416,7 +416,7 @@ fn batch_loss(
             })
             .collect();
         let g = Tensor::stack(&grads, 0).to_device(device);
-        surrogate += (stage * g).sum(Kind::Float);
+        surrogate = &surrogate + (stage * g).sum(Kind::Float);
         for i in 0..b {
             let r = &results[s * b + i];
             total += r.total / b as f64;
