@@ -49,6 +49,28 @@ impl std::str::FromStr for Channels {
     }
 }
 
+/// How a stage moves the vertices.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Offsets {
+    /// The paper's free 3-D offsets, v' = v + delta (normalised units).
+    #[default]
+    Free3d,
+    /// Along each vertex's camera ray, v' = v (1 + delta): the grid keeps its image-plane layout (no
+    /// folds, no lateral sliding that trades l3 for l2), as the initialiser's vertices do.
+    AlongRay,
+}
+
+impl Offsets {
+    /// Outputs of the offset head per vertex.
+    pub fn dims(self) -> i64 {
+        match self {
+            Offsets::Free3d => 3,
+            Offsets::AlongRay => 1,
+        }
+    }
+}
+
 /// How the inputs are normalised so that one model serves any altitude and image size.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalisation {
@@ -89,6 +111,9 @@ pub struct ModelConfig {
 
     /// Input normalisation.
     pub normalisation: Normalisation,
+    /// How a stage moves the vertices (absent in older checkpoints: the paper's 3-D offsets).
+    #[serde(default)]
+    pub offsets: Offsets,
 }
 
 impl ModelConfig {
@@ -103,6 +128,7 @@ impl ModelConfig {
             stages: 3,
             gconvs_per_stage: 3,
             normalisation: Normalisation::default(),
+            offsets: Offsets::Free3d,
         }
     }
 

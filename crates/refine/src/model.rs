@@ -5,7 +5,7 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 use terramesh_mesh::GridMesh;
 
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, Offsets};
 use crate::resnet::{ResNet18, STAGE_CHANNELS};
 use crate::tensors::Batch;
 use crate::Result;
@@ -83,6 +83,7 @@ pub fn vert_align(maps: &[Tensor; 4], vertices_norm: &Tensor, intrinsics_norm: &
 /// One refinement stage: align, reduce, graph convolutions, offset head.
 #[derive(Debug)]
 struct Stage {
+    offsets: Offsets,
     reduce: nn::Linear,
     gconvs: Vec<GraphConv>,
     head: nn::Linear,
@@ -99,13 +100,14 @@ impl Stage {
         // Zero-initialised head: an untrained stage returns its input mesh exactly.
         let zero = nn::LinearConfig { ws_init: nn::Init::Const(0.0), bs_init: Some(nn::Init::Const(0.0)), bias: true };
         Self {
+            offsets: config.offsets,
             reduce: nn::linear(p / "reduce", features, h, Default::default()),
             gconvs,
-            head: nn::linear(p / "head", h, 3, zero),
+            head: nn::linear(p / "head", h, config.offsets.dims(), zero),
         }
     }
 
-    /// Returns (offsets `[batch, vertices, 3]`, features `[batch, vertices, hidden]`).
+    /// Returns (the moved vertices `[batch, vertices, 3]`, features `[batch, vertices, hidden]`).
     fn forward(
         &self,
         maps: &[Tensor; 4],
@@ -129,7 +131,12 @@ impl Stage {
                 x = Tensor::cat(&[&features, &coords], 2);
             }
         }
-        (self.head.forward(&features), features)
+        let delta = self.head.forward(&features);
+        let moved = match self.offsets {
+            Offsets::Free3d => vertices_norm + delta,
+            Offsets::AlongRay => vertices_norm * (delta + 1.0),
+        };
+        (moved, features)
     }
 }
 
@@ -173,9 +180,9 @@ impl RefinerNet {
         let mut previous: Option<Tensor> = None;
         let mut out = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
-            let (offsets, features) = stage.forward(&maps, &vertices, &batch.intrinsics_norm, previous.as_ref(), &self.edges);
-            // Not `+=`: tch's AddAssign is in place and would clobber a tensor autograd saved.
-            vertices = &vertices + offsets;
+            // A new tensor each stage (tch's `+=` is in place and would clobber what autograd saved).
+            let (moved, features) = stage.forward(&maps, &vertices, &batch.intrinsics_norm, previous.as_ref(), &self.edges);
+            vertices = moved;
             out.push(vertices.shallow_clone());
             previous = Some(features);
         }

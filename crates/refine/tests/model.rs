@@ -150,3 +150,28 @@ fn inference_is_deterministic_on_cpu() {
     let s = score(&samples, &samples.iter().map(|s| s.truth.initial.clone()).collect::<Vec<_>>()).unwrap();
     assert!(s.l2 > 0.1 && s.coverage > 0.99, "{s:?}");
 }
+
+/// With offsets along the rays, a trained-looking model moves every vertex in depth only: its pixel
+/// position stays where the grid put it.
+#[test]
+fn along_ray_offsets_keep_every_vertex_on_its_ray() {
+    let model = terramesh_refine::ModelConfig { offsets: terramesh_refine::Offsets::AlongRay, ..small_model() };
+    let refiner = Refiner::new(model, Device::Cpu, 5).unwrap();
+    tch::no_grad(|| {
+        for (_, mut t) in refiner.var_store().variables() {
+            if t.kind() == Kind::Float && t.requires_grad() {
+                let _ = t.f_add_(&(t.randn_like() * 0.01)).unwrap();
+            }
+        }
+    });
+    let samples = train_samples(&model, 1);
+    let out = refiner.forward_prepared(&[&samples[0].prepared]).unwrap();
+    let camera = samples[0].truth.camera;
+    let mut moved = 0.0f64;
+    for (v, v0) in out[0][2].iter().zip(&samples[0].truth.initial.vertices) {
+        let (a, b) = (camera.project_unchecked(*v), camera.project_unchecked(*v0));
+        assert!((a - b).length() < 1e-3, "vertex left its ray: {a} vs {b}");
+        moved = moved.max((v.z - v0.z).abs());
+    }
+    assert!(moved > 1e-3, "the perturbed model moves vertices in depth");
+}

@@ -20,6 +20,15 @@ pub enum LossArg {
     ThreeD,
 }
 
+/// `--offsets` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OffsetsArg {
+    /// Free 3-D offsets (the paper's).
+    Free3d,
+    /// Along each vertex's camera ray.
+    AlongRay,
+}
+
 /// Options of `terramesh train`.
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -42,6 +51,9 @@ pub struct TrainArgs {
     /// Loss: `both` (3D+2D) or `three-d` (3D only).
     #[arg(long, default_value = "both")]
     loss: LossArg,
+    /// How stages move vertices: `free3d` (the paper's 3-D offsets) or `along-ray` [default: the preset's].
+    #[arg(long)]
+    offsets: Option<OffsetsArg>,
     /// Grid vertices per side [default: the preset's, 32].
     #[arg(long)]
     grid: Option<usize>,
@@ -137,6 +149,12 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let mut config = TrainConfig::preset(&a.preset)?;
     if let Some(c) = &a.channels {
         config.model.channels = c.parse::<Channels>()?;
+    }
+    if let Some(o) = a.offsets {
+        config.model.offsets = match o {
+            OffsetsArg::Free3d => terramesh_refine::Offsets::Free3d,
+            OffsetsArg::AlongRay => terramesh_refine::Offsets::AlongRay,
+        };
     }
     if let Some(g) = a.grid {
         config.model.grid = g;
