@@ -59,6 +59,10 @@ pub struct TrainConfig {
     pub max_train_frames: Option<usize>,
     /// Use at most this many validation keyframes.
     pub max_val_frames: Option<usize>,
+    /// Score each keyframe's loss relative to its scale d (its mean initial depth) and pick the best
+    /// checkpoint by the mean relative validation l2: without it, keyframes flown at 500 m outweigh
+    /// those at 65 m about sevenfold and the model learns the high altitude at the low one's expense.
+    pub relative_loss: bool,
 }
 
 impl TrainConfig {
@@ -80,6 +84,7 @@ impl TrainConfig {
             state_every_steps: 20,
             max_train_frames: None,
             max_val_frames: None,
+            relative_loss: true,
         }
     }
 
@@ -208,6 +213,8 @@ pub struct EpochRecord {
 pub struct EvalScores {
     /// l2 over the meshes that cover some valid pixel, metres.
     pub l2: f64,
+    /// Mean of l2 / d over the same meshes (d = the keyframe's mean initial depth): comparable across altitudes.
+    pub l2_rel: f64,
     /// Meshes that cover no valid pixel (no l2; coverage 0).
     pub lost: usize,
     /// l3, metres.
@@ -225,6 +232,7 @@ struct TrainState {
     /// Steps finished within the current epoch.
     step_in_epoch: usize,
     lr: f64,
+    /// Best validation l2 so far (relative when `relative_loss`).
     best_val_l2: Option<f64>,
     bad_epochs: usize,
     /// Lines of train.jsonl written by finished epochs.
@@ -368,6 +376,7 @@ fn batch_loss(
     l3_samples: usize,
     l3_seed: u64,
     topology: &Topology,
+    relative_loss: bool,
 ) -> Result<(Tensor, f64, TermMeans)> {
     let b = samples.len();
     let truths: Vec<&Truth> = samples.iter().map(|s| &s.truth).collect();
@@ -411,8 +420,10 @@ fn batch_loss(
         let grads: Vec<Tensor> = (0..b)
             .map(|i| {
                 let r = &results[s * b + i];
-                // dL/dv_norm = dL/dv_metres * d; the batch mean divides by b.
-                tensors::gradient_to_tensor(&r.grad, samples[i].prepared.scale_m / b as f64)
+                // dL/dv_norm = dL/dv_metres * d; relative to the scale, (L / d) has dL/dv_metres; the
+                // batch mean divides by b.
+                let d = samples[i].prepared.scale_m;
+                tensors::gradient_to_tensor(&r.grad, if relative_loss { 1.0 } else { d } / b as f64)
             })
             .collect();
         let g = Tensor::stack(&grads, 0).to_device(device);
@@ -437,23 +448,28 @@ fn batch_loss(
 /// a mesh that covers no valid pixel is counted in `lost`, with coverage 0 and no l2.
 pub fn score(samples: &[TrainSample], meshes: &[TriMesh]) -> Result<EvalScores> {
     let truths: Vec<&Truth> = samples.iter().map(|s| &s.truth).collect();
-    let per: Vec<(f64, f64, f64)> = truths
+    let per: Vec<(f64, f64, f64, f64)> = truths
         .par_iter()
         .zip(meshes.par_iter())
         .map(|(s, m)| {
             let l3 = terramesh_loss::l3(m, &s.target, &L3Options::default())?;
+            let d = tensors::mean_depth(&s.initial.vertices)?;
             match terramesh_loss::l2(m, &s.camera, &s.gt_depth_m) {
-                Ok(l2) => Ok((l2.value, l3.value, l2.coverage)),
+                Ok(l2) => Ok((l2.value, l3.value, l2.coverage, d)),
                 // A mesh that covers none of the valid pixels has no l2.
-                Err(terramesh_loss::LossError::NoOverlap { .. }) => Ok((f64::NAN, l3.value, 0.0)),
+                Err(terramesh_loss::LossError::NoOverlap { .. }) => Ok((f64::NAN, l3.value, 0.0, d)),
                 Err(e) => Err(e.into()),
             }
         })
         .collect::<Result<_>>()?;
     let n = per.len().max(1) as f64;
-    let scored: Vec<f64> = per.iter().map(|p| p.0).filter(|x| !x.is_nan()).collect();
+    let scored: Vec<(f64, f64)> = per.iter().filter(|p| !p.0.is_nan()).map(|p| (p.0, p.0 / p.3)).collect();
+    let mean = |f: fn(&(f64, f64)) -> f64| {
+        if scored.is_empty() { f64::MAX } else { scored.iter().map(f).sum::<f64>() / scored.len() as f64 }
+    };
     Ok(EvalScores {
-        l2: if scored.is_empty() { f64::MAX } else { scored.iter().sum::<f64>() / scored.len() as f64 },
+        l2: mean(|p| p.0),
+        l2_rel: mean(|p| p.1),
         lost: per.len() - scored.len(),
         l3: per.iter().map(|p| p.1).sum::<f64>() / n,
         coverage: per.iter().map(|p| p.2).sum::<f64>() / n,
@@ -577,7 +593,7 @@ pub fn train(
             let stages = refiner.net().forward(&batch, true)?;
             let l3_seed = config.seed.wrapping_mul(1_000_003) ^ ((epoch * 100_000 + step) as u64);
             let (surrogate, total, terms) =
-                batch_loss(&samples, &stages, weights, config.l3_samples, l3_seed, &topology)?;
+                batch_loss(&samples, &stages, weights, config.l3_samples, l3_seed, &topology, config.relative_loss)?;
             surrogate.backward();
             adam.step();
             for (acc, v) in state.sums.iter_mut().zip([terms.total, terms.l2, terms.l3, terms.l_v, terms.l_e]) {
@@ -599,7 +615,8 @@ pub fn train(
         let n = state.count.max(1) as f64;
         let train_means =
             TermMeans { total: state.sums[0] / n, l2: state.sums[1] / n, l3: state.sums[2] / n, l_v: state.sums[3] / n, l_e: state.sums[4] / n };
-        let best = val.lost == 0 && state.best_val_l2.is_none_or(|b| val.l2 < b);
+        let selection = if config.relative_loss { val.l2_rel } else { val.l2 };
+        let best = val.lost == 0 && state.best_val_l2.is_none_or(|b| selection < b);
         let record = EpochRecord {
             epoch,
             lr: state.lr,
@@ -623,7 +640,7 @@ pub fn train(
         };
         refiner.save(&run.last(), Precision::F32, Some(info.clone()))?;
         if best {
-            state.best_val_l2 = Some(val.l2);
+            state.best_val_l2 = Some(selection);
             state.bad_epochs = 0;
             refiner.save(&run.best(), Precision::F32, Some(info))?;
         } else {

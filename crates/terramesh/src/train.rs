@@ -81,6 +81,9 @@ pub struct TrainArgs {
     /// Device: `auto` (CUDA when available), `cpu` or `cuda`.
     #[arg(long, default_value = "auto")]
     device: DeviceArg,
+    /// Score losses in metres (the paper's) instead of relative to each keyframe's depth.
+    #[arg(long)]
+    absolute_loss: bool,
     /// Also write the best checkpoint in half precision here (the form TerraMesh ships).
     #[arg(long, value_name = "PATH")]
     ship: Option<PathBuf>,
@@ -120,14 +123,16 @@ impl TrainProgress for Bars {
             b.finish_and_clear();
         }
         eprintln!(
-            "epoch {:>3}: train loss {:.3} (l2 {:.3}, l3 {:.3}) | val l2 {:.3} l3 {:.3} (initial {:.3} / {:.3}) | lr {:.1e} | {:.0} s{}",
+            "epoch {:>3}: train loss {:.3} (l2 {:.3}, l3 {:.3}) | val l2 {:.3} ({:.3} %) l3 {:.3} (initial {:.3} ({:.3} %) / {:.3}) | lr {:.1e} | {:.0} s{}",
             r.epoch,
             r.train.total,
             r.train.l2,
             r.train.l3,
             r.val.l2,
+            100.0 * r.val.l2_rel,
             r.val.l3,
             r.val_initial.l2,
+            100.0 * r.val_initial.l2_rel,
             r.val_initial.l3,
             r.lr,
             r.duration_secs,
@@ -172,6 +177,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         config.weights[0] = 0.0;
     }
     config.seed = a.seed;
+    config.relative_loss = !a.absolute_loss;
     config.max_train_frames = a.max_train_frames;
     config.max_val_frames = a.max_val_frames;
     config.validate()?;
