@@ -15,11 +15,12 @@ use std::time::Instant;
 use terramesh_mesh::glam::DVec2;
 use terramesh_mesh::{Camera, CamsFile, Pose};
 
+use crate::capture::{CaptureSeeds, CaptureSpec, capture};
 use crate::dsm::{Dsm, DsmMeta};
 use crate::layout::{SPARSE_COUNTS, Sequence, frame_id};
 use crate::noise::derive_seed;
-use crate::render::{RenderSettings, render_frame, view_rect};
-use crate::sfm::{SfmConfig, SfmEvent, SfmJob, SfmOutput};
+use crate::render::{RenderSettings, SceneMotion, render_frame_moving, view_rect};
+use crate::sfm::{ExtraNoise, SfmConfig, SfmEvent, SfmJob, SfmOutput};
 use crate::sparse::{Dropped, Measurement, NoiseStats, pair_up, random_pixels, select};
 use crate::trajectory::{Trajectory, TrajectorySpec};
 use crate::world::{Rect, SceneKind, World, WorldParams};
@@ -27,11 +28,11 @@ use crate::{DataError, Result};
 
 /// Bumped whenever generated content changes for the same parameters (it is part of every
 /// fingerprint, so a re-run after such a change regenerates instead of mixing versions).
-pub const GENERATOR_VERSION: u32 = 1;
+pub const GENERATOR_VERSION: u32 = 2;
 
 /// Dataset sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum Preset {
     /// Tests and the demo: 2 sequences of 3 x 3 keyframes at 256 x 256 (under a minute with SfM).
     Tiny,
@@ -39,6 +40,15 @@ pub enum Preset {
     Small,
     /// The paper: 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512, WHU-like camera.
     Paper,
+    /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100), gimbal
+    /// jitter and the drone capture model (sensor degradations, JPEG, photogrammetric holes).
+    Sensat,
+    /// `sensat` with two sequences (train, test) of 3 x 3 keyframes: tests and quick looks.
+    SensatTiny,
+    /// CPU training data mixing both camera models at 256 x 256 (SensatUrban-like f = 256 at 50-80 m,
+    /// WHU-like f = 1280 at ~500 m), one depth scale (100), the drone capture model: 16 sequences
+    /// (10 / 2 / 4) of 6 x 5 keyframes, every split holding both cameras.
+    TrainCpu,
 }
 
 impl Preset {
@@ -48,6 +58,9 @@ impl Preset {
             Preset::Tiny => "tiny",
             Preset::Small => "small",
             Preset::Paper => "paper",
+            Preset::Sensat => "sensat",
+            Preset::SensatTiny => "sensat-tiny",
+            Preset::TrainCpu => "train-cpu",
         }
     }
 }
@@ -65,17 +78,43 @@ pub struct CameraSpec {
     pub altitude_m: f64,
     /// 16-bit depth values per metre.
     pub depth_scale: f64,
+    /// Each sequence flies at a height drawn uniformly from this range (metres) instead of
+    /// `altitude_m`; `None` flies every sequence at `altitude_m`.
+    #[serde(default)]
+    pub altitude_range_m: Option<[f64; 2]>,
 }
 
 impl CameraSpec {
     /// WHU-like: 512 x 512, f = 2560 px, ~500 m depth, depth scale 64 (1/64 m steps, at most 1024 m).
     pub fn whu() -> Self {
-        Self { width: 512, height: 512, focal_px: 2560.0, altitude_m: 500.0, depth_scale: 64.0 }
+        Self { width: 512, height: 512, focal_px: 2560.0, altitude_m: 500.0, depth_scale: 64.0, altitude_range_m: None }
     }
 
     /// SensatUrban-like: 512 x 512, f = 512 px, ~65 m depth, depth scale 100.
     pub fn sensat() -> Self {
-        Self { width: 512, height: 512, focal_px: 512.0, altitude_m: 65.0, depth_scale: 100.0 }
+        Self { width: 512, height: 512, focal_px: 512.0, altitude_m: 65.0, depth_scale: 100.0, altitude_range_m: None }
+    }
+
+    /// Flying heights of the sequences: `altitude_range_m`, else `altitude_m` alone.
+    pub fn altitude_bounds_m(&self) -> [f64; 2] {
+        self.altitude_range_m.unwrap_or([self.altitude_m, self.altitude_m])
+    }
+
+    /// This camera with its flying height fixed for one sequence (drawn from `altitude_range_m` with
+    /// `seed`).
+    pub fn for_sequence(&self, seed: u64) -> Self {
+        match self.altitude_range_m {
+            Some([lo, hi]) => {
+                let t = crate::noise::unit(crate::noise::mix64(seed));
+                Self { altitude_m: lo + t * (hi - lo), altitude_range_m: None, ..*self }
+            }
+            None => *self,
+        }
+    }
+
+    /// A short name of the intrinsics (`f512_512x512`), used to group statistics by camera model.
+    pub fn model_name(&self) -> String {
+        format!("f{}_{}x{}", self.focal_px, self.width, self.height)
     }
 
     /// The same field of view at another image size (focal length scaled with the width).
@@ -113,8 +152,16 @@ pub struct GenConfig {
     pub splits: Vec<SplitSpec>,
     /// Scene kinds, cycled over the sequences (sequence i gets kinds[i % len]).
     pub scene_kinds: Vec<SceneKind>,
-    /// Camera and depth encoding.
+    /// Camera and depth encoding. Its depth scale is the dataset's (one for all sequences).
     pub camera: CameraSpec,
+    /// Camera models cycled over the sequences of each split (the `j`-th sequence of a split gets
+    /// `camera_mix[j % len]`, so every split with two or more sequences holds both of two models);
+    /// empty: every sequence uses `camera`. All must have `camera`'s depth scale.
+    #[serde(default)]
+    pub camera_mix: Vec<CameraSpec>,
+    /// What the camera and the photogrammetric pipeline do to the clean renderings.
+    #[serde(default = "CaptureSpec::clean")]
+    pub capture: CaptureSpec,
     /// Trajectory shape and noise.
     pub trajectory: TrajectorySpec,
     /// Sparse-depth sizes N (`Pcds_N`, `Pcds_N_gt`).
@@ -150,6 +197,8 @@ impl GenConfig {
                 render: RenderSettings { supersample: 2, shadow_map_px: 1024, parallel: true },
                 sfm: Some(SfmConfig { image_scale: 2, ..SfmConfig::default() }),
                 write_meshes: false,
+                camera_mix: Vec::new(),
+                capture: CaptureSpec::clean(),
             },
             // `small` is `tiny` with more, and more varied, sequences of longer sweeps.
             Preset::Small => Self {
@@ -170,7 +219,46 @@ impl GenConfig {
                 render: RenderSettings { supersample: 2, shadow_map_px: 2048, parallel: true },
                 sfm: Some(SfmConfig::default()),
                 write_meshes: false,
+                camera_mix: Vec::new(),
+                capture: CaptureSpec::clean(),
             },
+            Preset::Sensat => Self {
+                seed: 0,
+                splits: vec![split("train", 14), split("val", 2), split("test", 4)],
+                scene_kinds: SceneKind::ALL.to_vec(),
+                camera: CameraSpec { altitude_range_m: Some([50.0, 90.0]), ..CameraSpec::sensat() },
+                trajectory: TrajectorySpec { attitude_noise_deg: 2.5, ..paper },
+                sparse_counts: SPARSE_COUNTS.to_vec(),
+                terrain_spacing_m: 0.5,
+                dsm_resolution_m: 0.1,
+                render: RenderSettings { supersample: 2, shadow_map_px: 2048, parallel: true },
+                sfm: Some(SfmConfig { extra_noise: Some(ExtraNoise::sensat()), ..SfmConfig::drone() }),
+                write_meshes: false,
+                camera_mix: Vec::new(),
+                capture: CaptureSpec::drone(),
+            },
+            Preset::SensatTiny => Self {
+                splits: vec![split("train", 1), split("test", 1)],
+                scene_kinds: vec![SceneKind::Urban, SceneKind::Suburban],
+                trajectory: TrajectorySpec { per_row: 3, rows: 3, ..Self::preset(Preset::Sensat).trajectory },
+                ..Self::preset(Preset::Sensat)
+            },
+            Preset::TrainCpu => {
+                let sensat = CameraSpec { altitude_range_m: Some([50.0, 80.0]), ..CameraSpec::sensat() }.resized(256, 256);
+                let whu = CameraSpec { depth_scale: 100.0, ..CameraSpec::whu() }.resized(256, 256);
+                Self {
+                    splits: vec![split("train", 10), split("val", 2), split("test", 4)],
+                    scene_kinds: SceneKind::ALL.to_vec(),
+                    camera: sensat,
+                    camera_mix: vec![sensat, whu],
+                    trajectory: TrajectorySpec { per_row: 6, rows: 5, ..Self::preset(Preset::Sensat).trajectory },
+                    terrain_spacing_m: 1.0,
+                    dsm_resolution_m: 0.25,
+                    render: RenderSettings { supersample: 2, shadow_map_px: 1024, parallel: true },
+                    sfm: Some(SfmConfig { image_scale: 2, extra_noise: Some(ExtraNoise::sensat()), ..SfmConfig::drone() }),
+                    ..Self::preset(Preset::Sensat)
+                }
+            }
         }
     }
 
@@ -178,18 +266,24 @@ impl GenConfig {
     pub fn validate(&self) -> Result<()> {
         self.trajectory.validate()?;
         self.render.validate()?;
-        self.camera.camera()?;
+        self.capture.validate()?;
         crate::image_io::check_scale(self.camera.depth_scale)?;
-        let c = &self.camera;
-        if !(c.altitude_m > 5.0 && c.altitude_m.is_finite()) {
-            return Err(DataError::bad_parameter("altitude_m", c.altitude_m, "must be finite and > 5 m"));
-        }
-        if (c.altitude_m + 40.0) * c.depth_scale > 65535.0 {
-            return Err(DataError::bad_parameter(
-                "altitude_m",
-                c.altitude_m,
-                "altitude + 40 m of relief must fit in 16 bits at the depth scale (65535 / scale metres)",
-            ));
+        for c in std::iter::once(&self.camera).chain(&self.camera_mix) {
+            c.camera()?;
+            let [lo, hi] = c.altitude_bounds_m();
+            if !(c.altitude_m > 5.0 && c.altitude_m.is_finite() && lo > 5.0 && hi >= lo && hi.is_finite()) {
+                return Err(DataError::bad_parameter("altitude_m", format!("{} in {:?}", c.altitude_m, c.altitude_range_m), "must be finite and > 5 m"));
+            }
+            if (c.altitude_m.max(hi) + 40.0) * c.depth_scale > 65535.0 {
+                return Err(DataError::bad_parameter(
+                    "altitude_m",
+                    c.altitude_m.max(hi),
+                    "altitude + 40 m of relief must fit in 16 bits at the depth scale (65535 / scale metres)",
+                ));
+            }
+            if c.depth_scale != self.camera.depth_scale {
+                return Err(DataError::bad_parameter("camera_mix depth_scale", c.depth_scale, "every camera of a dataset must use the dataset's depth scale (camera.depth_scale)"));
+            }
         }
         if self.splits.is_empty() || self.splits.iter().all(|s| s.sequences == 0) {
             return Err(DataError::bad_parameter("splits", format!("{:?}", self.splits), "need at least one sequence"));
@@ -212,6 +306,9 @@ impl GenConfig {
             if sfm.max_alignment_rms_ratio.is_nan() || sfm.max_alignment_rms_ratio <= 0.0 || sfm.max_attempts == 0 {
                 return Err(DataError::bad_parameter("sfm", format!("{sfm:?}"), "needs max_alignment_rms_ratio > 0 and max_attempts >= 1"));
             }
+            if let Some(extra) = &sfm.extra_noise {
+                extra.validate()?;
+            }
         }
         if !(self.terrain_spacing_m >= 0.1 && self.terrain_spacing_m <= 20.0) {
             return Err(DataError::bad_parameter("terrain_spacing_m", self.terrain_spacing_m, "must be in [0.1, 20] m"));
@@ -226,25 +323,25 @@ impl GenConfig {
     pub fn sequences(&self) -> Vec<SequencePlan> {
         let mut out = Vec::new();
         for split in &self.splits {
-            for _ in 0..split.sequences {
+            for j in 0..split.sequences {
                 let index = out.len();
                 let kind = self.scene_kinds[index % self.scene_kinds.len()];
+                let world_seed = derive_seed(self.seed, 1000 + index as u64);
+                let model = if self.camera_mix.is_empty() { self.camera } else { self.camera_mix[j % self.camera_mix.len()] };
                 out.push(SequencePlan {
                     index,
                     split: split.name.clone(),
                     name: format!("{index:03}_{}", kind.name()),
                     kind,
-                    world_seed: derive_seed(self.seed, 1000 + index as u64),
+                    world_seed,
+                    camera: model.for_sequence(derive_seed(world_seed, 4)),
                 });
             }
         }
         out
     }
 
-    /// Tallest building allowed: well below the camera.
-    fn max_building_m(&self) -> f64 {
-        (0.4 * self.camera.altitude_m).min(60.0)
-    }
+
 }
 
 /// One sequence to generate.
@@ -260,6 +357,15 @@ pub struct SequencePlan {
     pub kind: SceneKind,
     /// Seed of its world, trajectory and sampling.
     pub world_seed: u64,
+    /// Its camera, flying height fixed (see [`CameraSpec::for_sequence`]).
+    pub camera: CameraSpec,
+}
+
+impl SequencePlan {
+    /// Tallest building allowed: well below the camera.
+    fn max_building_m(&self) -> f64 {
+        (0.4 * self.camera.altitude_m).min(60.0)
+    }
 }
 
 /// What the generator reports while it works (all methods default to doing nothing).
@@ -324,6 +430,10 @@ pub struct SfmRecord {
     /// Noise of all triangulated keyframe points after the centre similarity alone, against the
     /// ground truth at their pixels (what [`crate::sfm::Alignment::Centres`] would have written).
     pub centres_only_noise: Option<NoiseStats>,
+    /// Noise of all triangulated keyframe points as aligned, before any [`ExtraNoise`] top-up:
+    /// what the pipeline alone measured.
+    #[serde(default)]
+    pub pipeline_noise: Option<NoiseStats>,
     /// The rigid correction of the depth refinement: translation (metres) and rotation (degrees).
     pub refinement: Option<[f64; 2]>,
 }
@@ -412,6 +522,25 @@ pub struct SequenceManifest {
     /// Median over the keyframes of their median |error| after the centre similarity alone, metres
     /// (see [`SfmRecord::centres_only_noise`]; `None` without SfM).
     pub centres_only_median_abs_error_m: Option<f64>,
+    /// Fraction of the keyframes' pixels without data (depth 0, black RGB), as written.
+    #[serde(default)]
+    pub hole_fraction: f64,
+    /// What the pipeline alone measured, before any [`ExtraNoise`] top-up (see
+    /// [`SfmRecord::pipeline_noise`]): median over keyframes of their median relative error, and
+    /// the fraction of all their points more than 5 % off. `None` without SfM.
+    #[serde(default)]
+    pub pipeline_noise: Option<PipelineNoise>,
+}
+
+/// Summary of [`SfmRecord::pipeline_noise`] over a sequence.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PipelineNoise {
+    /// Median over keyframes of the median relative error.
+    pub median_rel_error: f64,
+    /// Fraction of all triangulated points more than 5 % off.
+    pub outlier_fraction: f64,
+    /// Points-weighted mean of the keyframes' mean / median absolute error.
+    pub mean_over_median: f64,
 }
 
 /// `manifest.json` at the dataset root.
@@ -431,6 +560,23 @@ pub struct Manifest {
     pub sequences: Vec<SequenceManifest>,
     /// Noise over all sequences per N (empty without SfM).
     pub noise_total: BTreeMap<usize, NoiseStats>,
+    /// The same per camera model ([`CameraSpec::model_name`]) and split: `"<split>/<model>"`.
+    #[serde(default)]
+    pub noise_by_split_and_camera: BTreeMap<String, BTreeMap<usize, NoiseStats>>,
+    /// Fraction of all keyframe pixels without data.
+    #[serde(default)]
+    pub hole_fraction: f64,
+    /// The depth scale of every depth PNG of the dataset (values per metre).
+    #[serde(default)]
+    pub depth_scale: f64,
+}
+
+impl Manifest {
+    /// The depth scale of the dataset's PNGs (manifests written before the field existed keep it in
+    /// `config.camera.depth_scale`).
+    pub fn dataset_depth_scale(&self) -> f64 {
+        if self.depth_scale > 0.0 { self.depth_scale } else { self.config.camera.depth_scale }
+    }
 }
 
 /// Wall-clock seconds per stage of a sequence (not deterministic; kept out of the manifest).
@@ -498,7 +644,11 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
         outlier_rule: format!("|noisy - gt| / gt > {}", crate::sparse::OUTLIER_REL_ERROR),
         sequences: Vec::new(),
         noise_total: BTreeMap::new(),
+        noise_by_split_and_camera: BTreeMap::new(),
+        hole_fraction: 0.0,
+        depth_scale: config.camera.depth_scale,
     };
+    let mut by_group: BTreeMap<String, BTreeMap<usize, Vec<(f64, f64)>>> = BTreeMap::new();
     let mut timing = Vec::new();
     let mut all_pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
     for plan in config.sequences() {
@@ -506,13 +656,20 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
         manifest.sequences.push(entry);
         timing.push(t);
         progress.sequence_done(&plan.name);
+        let group = format!("{}/{}", plan.split, plan.camera.model_name());
         for (n, p) in pairs {
+            by_group.entry(group.clone()).or_default().entry(n).or_default().extend(p.iter().copied());
             all_pairs.entry(n).or_default().extend(p);
         }
         if config.sfm.is_some() {
-            manifest.noise_total =
-                all_pairs.iter().map(|(n, p)| (*n, NoiseStats::from_pairs(p.iter().copied()))).collect();
+            let stats = |m: &BTreeMap<usize, Vec<(f64, f64)>>| -> BTreeMap<usize, NoiseStats> {
+                m.iter().map(|(n, p)| (*n, NoiseStats::from_pairs(p.iter().copied()))).collect()
+            };
+            manifest.noise_total = stats(&all_pairs);
+            manifest.noise_by_split_and_camera = by_group.iter().map(|(g, m)| (g.clone(), stats(m))).collect();
         }
+        let frames: usize = manifest.sequences.iter().map(|s| s.frames).sum();
+        manifest.hole_fraction = manifest.sequences.iter().map(|s| s.hole_fraction * s.frames as f64).sum::<f64>() / frames.max(1) as f64;
         // Written after every sequence so an interrupted run still documents what exists.
         write_json(&out_dir.join("manifest.json"), &manifest)?;
         write_json(&out_dir.join("timing.json"), &timing)?;
@@ -531,7 +688,7 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
 type SequenceOutcome = (SequenceManifest, SequenceTiming, BTreeMap<usize, Vec<(f64, f64)>>);
 
 fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, progress: &dyn Progress) -> Result<SequenceOutcome> {
-    let camera = config.camera.camera()?;
+    let camera = plan.camera.camera()?;
     let scale = config.camera.depth_scale;
     let seq = Sequence::create(out_dir, &plan.split, &plan.name, scale)?;
     let state_path = seq.dir().join("generation.json");
@@ -539,7 +696,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
     let mut timing = SequenceTiming { name: plan.name.clone(), ..Default::default() };
 
     let t = Instant::now();
-    let trajectory = Trajectory::sweep(&config.trajectory, &camera, DVec2::ZERO, config.camera.altitude_m, derive_seed(plan.world_seed, 1))?;
+    let trajectory = Trajectory::sweep(&config.trajectory, &camera, DVec2::ZERO, plan.camera.altitude_m, derive_seed(plan.world_seed, 1))?;
     // The terrain never goes below -20 m (its relief amplitude is at most 16 m), so footprints on a
     // plane further down hold every view, with room for tilted corner rays.
     let extent = trajectory.ground_extent(&camera, -40.0)?.expand(20.0);
@@ -548,7 +705,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         seed: plan.world_seed,
         extent,
         terrain_spacing_m: config.terrain_spacing_m,
-        max_building_m: config.max_building_m(),
+        max_building_m: plan.max_building_m(),
     })?;
     timing.world_s = t.elapsed().as_secs_f64();
 
@@ -556,13 +713,20 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         "generator_version": GENERATOR_VERSION,
         "seed": config.seed,
         "plan": to_json(plan),
-        "camera": to_json(&config.camera),
+        "camera": to_json(&plan.camera),
+        "depth_scale": scale,
+        "capture": to_json(&config.capture),
         "trajectory": to_json(&config.trajectory),
         "terrain_spacing_m": config.terrain_spacing_m,
         "render": {"supersample": config.render.supersample, "shadow_map_px": config.render.shadow_map_px},
         "write_meshes": config.write_meshes,
     });
     let ids: Vec<String> = trajectory.keyframes.iter().map(|k| frame_id(k.index)).collect();
+    let motion = |k: usize| {
+        (config.capture.canopy_sway_m > 0.0)
+            .then(|| SceneMotion { seed: derive_seed(plan.world_seed, 30_000 + k as u64), canopy_sway_m: config.capture.canopy_sway_m })
+    };
+    let capture_seeds = |k: usize| CaptureSeeds { frame: derive_seed(plan.world_seed, 20_000 + k as u64), world: derive_seed(plan.world_seed, 3) };
     let render_fp: Vec<String> =
         ids.iter().map(|id| fingerprint(&serde_json::json!({"base": base, "frame": id}))).collect();
 
@@ -577,10 +741,11 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         }
         let done = state.frames.get(id).is_some_and(|r| r.render_fingerprint == render_fp[k]) && files.iter().all(|p| p.is_file());
         if !done {
-            let frame = render_frame(&world, &camera, &key.world_from_camera, &config.render)?;
+            let frame = render_frame_moving(&world, &camera, &key.world_from_camera, &config.render, motion(k))?;
+            let shot = capture(&config.capture, &frame, &camera, &key.world_from_camera, 1.0, capture_seeds(k))?;
             seq.write_cams(id, &CamsFile { camera, world_from_camera: key.world_from_camera })?;
-            seq.write_image(id, &frame.rgb)?;
-            seq.write_depth(id, &frame.depth)?;
+            seq.write_image(id, &shot.rgb)?;
+            seq.write_depth(id, &shot.depth)?;
             if config.write_meshes {
                 let path = seq.mesh_path(id, "ply");
                 if let Some(dir) = path.parent() {
@@ -670,8 +835,10 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
                     for k in needed {
                         let path = dir.join(format!("{}.png", ids[k]));
                         if !path.is_file() {
-                            let frame = render_frame(&world, &sharp, &trajectory.keyframes[k].world_from_camera, &config.render)?;
-                            crate::image_io::write_rgb_png(&path, &frame.rgb)?;
+                            let pose = &trajectory.keyframes[k].world_from_camera;
+                            let frame = render_frame_moving(&world, &sharp, pose, &config.render, motion(k))?;
+                            let shot = capture(&config.capture, &frame, &sharp, pose, k_img as f64, capture_seeds(k))?;
+                            crate::image_io::write_rgb_png(&path, &shot.rgb)?;
                         }
                         progress.advance(1);
                     }
@@ -742,6 +909,12 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
     // Summaries from the files as written (frames skipped by a resume count too).
     let mut sparse = BTreeMap::new();
     let mut pairs_by_n = BTreeMap::new();
+    let mut empty_px = 0usize;
+    for id in &ids {
+        let d = seq.read_depth(id)?;
+        empty_px += d.depth_m.len() - d.valid_count();
+    }
+    let hole_fraction = empty_px as f64 / (ids.len() * (camera.width * camera.height) as usize).max(1) as f64;
     for &n in &config.sparse_counts {
         let mut s = SparseSummary { min_points: usize::MAX, ..Default::default() };
         let mut pairs = Vec::new();
@@ -783,6 +956,18 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         .collect();
     frame_medians.sort_by(f64::total_cmp);
     let centres_only_median_abs_error_m = (!frame_medians.is_empty()).then(|| frame_medians[frame_medians.len() / 2]);
+    let pipeline: Vec<NoiseStats> = state.frames.values().filter_map(|r| r.sfm.as_ref()?.pipeline_noise).filter(|n| n.points > 0).collect();
+    let pipeline_noise = (!pipeline.is_empty()).then(|| {
+        let mut med: Vec<f64> = pipeline.iter().map(|n| n.median_rel_error).collect();
+        med.sort_by(f64::total_cmp);
+        let points: usize = pipeline.iter().map(|n| n.points).sum();
+        let weighted = |f: &dyn Fn(&NoiseStats) -> f64| pipeline.iter().map(|n| f(n) * n.points as f64).sum::<f64>() / points as f64;
+        PipelineNoise {
+            median_rel_error: med[med.len() / 2],
+            outlier_fraction: weighted(&|n| n.outlier_fraction),
+            mean_over_median: weighted(&|n| n.mean_abs_error_m / n.median_abs_error_m.max(1e-9)),
+        }
+    });
     let to_sun = world.light.to_sun;
     let entry = SequenceManifest {
         plan: plan.clone(),
@@ -801,6 +986,8 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         sfm_failed,
         sparse,
         centres_only_median_abs_error_m,
+        hole_fraction,
+        pipeline_noise,
     };
     Ok((entry, timing, pairs_by_n))
 }
@@ -857,16 +1044,18 @@ impl SparseWriter<'_> {
 
     fn write_sfm_frame(&mut self, k: usize, out: &SfmOutput, sfm: &SfmConfig, progress: &dyn Progress) -> Result<()> {
         let gt = self.gt_depth(k)?;
-        let camera = self.config.camera.camera()?;
+        let camera = self.plan.camera.camera()?;
         let aligned = crate::sfm::align(out, self.poses, sfm, &camera, &gt);
-        let centres_only_noise = aligned.as_ref().ok().map(|a| {
-            NoiseStats::from_pairs(a.centres_only.iter().filter_map(|m| {
+        let against_gt = |ms: &[crate::sparse::Measurement]| {
+            NoiseStats::from_pairs(ms.iter().filter_map(|m| {
                 let (col, row) = (m.uv.x.floor(), m.uv.y.floor());
                 let inside = col >= 0.0 && row >= 0.0 && col < gt.width as f64 && row < gt.height as f64;
                 let g = if inside { gt.get(row as u32, col as u32) } else { 0.0 };
                 (g > 0.0).then_some((m.depth_m, g))
             }))
-        });
+        };
+        let centres_only_noise = aligned.as_ref().ok().map(|a| against_gt(&a.centres_only));
+        let pipeline_noise = aligned.as_ref().ok().map(|a| against_gt(&a.measurements));
         let refinement = aligned.as_ref().ok().and_then(|a| a.refinement).map(|r| {
             let angle = ((r.rotation.x_axis.x + r.rotation.y_axis.y + r.rotation.z_axis.z - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
             [r.translation.length(), angle.to_degrees()]
@@ -879,10 +1068,16 @@ impl SparseWriter<'_> {
             triangulated: out.points.len(),
             centre_rms_m: aligned.as_ref().ok().map(|a| a.centre_rms_m),
             centres_only_noise,
+            pipeline_noise,
             refinement,
         };
         match aligned {
-            Ok(a) => self.write_pairs(k, &a.measurements, true, Some(record)),
+            Ok(mut a) => {
+                if let Some(extra) = &sfm.extra_noise {
+                    extra.apply(&mut a.measurements, derive_seed(self.frame_seed(k), 7));
+                }
+                self.write_pairs(k, &a.measurements, true, Some(record))
+            }
             Err(reason) => {
                 // Reported, not faked: the frame gets empty sparse depth files.
                 progress.note(&format!("{} frame {}: structure from motion failed: {reason}", self.plan.name, self.ids[k]));

@@ -9,6 +9,7 @@
 //! and knows nothing of libtorch; its only external program is the Python SfM script it ships.
 
 pub mod align;
+pub mod capture;
 pub mod dsm;
 pub mod edt;
 mod error;
@@ -16,6 +17,7 @@ pub mod generate;
 pub mod image_io;
 pub mod layout;
 pub mod noise;
+pub mod preview;
 pub mod render;
 pub mod sfm;
 pub mod sparse;

@@ -13,7 +13,7 @@ use terramesh_render::{Fragments, RasterOptions};
 
 use crate::image_io::{DepthImage, RgbImage};
 use crate::trajectory::footprint;
-use crate::world::{Rect, World};
+use crate::world::{Rect, Surface, World};
 use crate::{DataError, Result};
 
 /// How to render a keyframe.
@@ -53,6 +53,8 @@ pub struct RenderedFrame {
     pub rgb: RgbImage,
     /// Camera z of the visible surface at each pixel centre, metres (0 = nothing hit).
     pub depth: DepthImage,
+    /// What each pixel centre hits (`None`: nothing).
+    pub surfaces: Vec<Option<Surface>>,
     /// The ground-truth surface the keyframe sees, in its camera frame: every world face that some
     /// pixel centre hits, with its vertices (unused ones dropped).
     pub visible_mesh: TriMesh,
@@ -76,8 +78,41 @@ pub fn view_rect(world: &World, camera: &Camera, world_from_camera: &Pose) -> Re
     Ok(r)
 }
 
-/// Renders the keyframe seen by `camera` at `world_from_camera`.
+/// What moves in the world between exposures (a keyframe's own draw of it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SceneMotion {
+    /// Seed of this exposure's draw.
+    pub seed: u64,
+    /// Standard deviation of each tree's horizontal foliage displacement (wind), metres: the canopy's
+    /// texture moves, its shape (and so the ground-truth depth) does not.
+    pub canopy_sway_m: f64,
+}
+
+impl SceneMotion {
+    /// The foliage displacement of tree `tree` in this exposure.
+    fn sway(&self, tree: u32) -> DVec3 {
+        let g = |axis: i64| {
+            let u = crate::noise::unit(crate::noise::hash3(self.seed, tree as i64, axis, 0)).max(1e-12);
+            let v = crate::noise::unit(crate::noise::hash3(self.seed, tree as i64, axis, 1));
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        DVec3::new(g(0), g(1), 0.0) * self.canopy_sway_m
+    }
+}
+
+/// Renders the keyframe seen by `camera` at `world_from_camera` (a still world).
 pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, settings: &RenderSettings) -> Result<RenderedFrame> {
+    render_frame_moving(world, camera, world_from_camera, settings, None)
+}
+
+/// [`render_frame`] with the world's moving parts drawn by `motion`.
+pub fn render_frame_moving(
+    world: &World,
+    camera: &Camera,
+    world_from_camera: &Pose,
+    settings: &RenderSettings,
+    motion: Option<SceneMotion>,
+) -> Result<RenderedFrame> {
     settings.validate()?;
     let rect = view_rect(world, camera, world_from_camera)?;
     let view = world.mesh_in(rect);
@@ -88,6 +123,7 @@ pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, se
     let coarse = terramesh_render::rasterize_with(&mesh_cam, camera, &opts).map_err(|e| render_error("keyframe depth", e))?;
     let depth_m = coarse.depth().to_vec();
     let visible_mesh = compact(&mesh_cam, coarse.face_ids());
+    let surfaces = coarse.face_ids().iter().map(|&f| (f != terramesh_render::NO_FACE).then(|| view.surfaces[f as usize])).collect();
 
     let ss = settings.supersample;
     let fine = camera.scaled(ss as f64).map_err(|e| DataError::mesh("<camera>", e))?;
@@ -114,7 +150,11 @@ pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, se
             n = -n;
         }
         let surface = view.surfaces[f as usize];
-        let albedo = world.albedo(surface, p, n);
+        let p_texture = match (surface, &motion) {
+            (Surface::Canopy(t), Some(m)) if m.canopy_sway_m > 0.0 => p + m.sway(t),
+            _ => p,
+        };
+        let albedo = world.albedo(surface, p_texture, n);
         let lit = shadow.as_ref().map_or(1.0, |s| s.sunlit(p, n));
         world.shade(albedo, n, lit)
     };
@@ -142,6 +182,7 @@ pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, se
     Ok(RenderedFrame {
         rgb: RgbImage::new(camera.width, camera.height, pixels)?,
         depth: DepthImage::new(camera.width, camera.height, depth_m)?,
+        surfaces,
         visible_mesh,
     })
 }

@@ -71,6 +71,69 @@ pub struct SfmConfig {
     /// pixels than the network input; feature positions are scaled back to the keyframe's pixels.
     /// Small images (256 px) give SIFT too few features for 1000-2000 points otherwise.
     pub image_scale: u32,
+    /// A top-up of the reconstruction's noise to the statistics of real photogrammetric sparse depth
+    /// (see [`ExtraNoise`]); `None` (the default) writes what COLMAP measured.
+    #[serde(default)]
+    pub extra_noise: Option<ExtraNoise>,
+}
+
+/// An extra-noise model applied to every aligned SfM depth, fitted to a real SensatUrban-derived
+/// keyframe's statistics (median relative error 0.52 %, 17 % of the points more than 5 % off,
+/// mean / median absolute error 5.7). It exists because the synthetic worlds, however degraded their
+/// capture, give COLMAP an easier job than real ones do (on `sensat-tiny`: median relative error
+/// 0.09-0.18 %, 0.1 % of the points more than 5 % off), and a model trained on that learns that sparse
+/// depths are nearly exact. Two parts, each seeded per keyframe:
+/// - Gaussian relative noise, depth *= 1 + `relative_sigma` * N(0, 1) (feature localisation and
+///   triangulation at real image quality);
+/// - with probability `outlier_probability`, depth *= 1 +- r with r log-uniform in
+///   `outlier_relative_range` (points on the wrong side of a depth edge, mismatches on repetitive
+///   texture and foliage, which real reconstructions have in these proportions).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ExtraNoise {
+    /// Standard deviation of the multiplicative Gaussian part.
+    pub relative_sigma: f64,
+    /// Fraction of the points made outliers.
+    pub outlier_probability: f64,
+    /// Smallest and largest relative error of an outlier.
+    pub outlier_relative_range: [f64; 2],
+}
+
+impl ExtraNoise {
+    /// Fitted to the real SensatUrban-derived keyframe (see the type's documentation): with 16 % of
+    /// the points outliers, the median of all errors is the 60th percentile of the inliers', so
+    /// 0.52 % / 0.84 (|N(0,1)| at 0.595) gives sigma 0.6 %; outliers of 5-30 % (mean 14 %) at 16 %
+    /// give mean / median near 5.5.
+    pub fn sensat() -> Self {
+        Self { relative_sigma: 0.006, outlier_probability: 0.16, outlier_relative_range: [0.05, 0.3] }
+    }
+
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        let [lo, hi] = self.outlier_relative_range;
+        if !((0.0..=0.2).contains(&self.relative_sigma) && (0.0..=1.0).contains(&self.outlier_probability) && lo > 0.0 && hi >= lo && hi < 0.9) {
+            return Err(DataError::bad_parameter("extra_noise", format!("{self:?}"), "needs sigma in [0, 0.2], probability in [0, 1], 0 < lo <= hi < 0.9"));
+        }
+        Ok(())
+    }
+
+    /// Applies the model to `measurements` with `seed`.
+    pub fn apply(&self, measurements: &mut [Measurement], seed: u64) {
+        use rand::Rng;
+        use rand_chacha::rand_core::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let [lo, hi] = self.outlier_relative_range;
+        for m in measurements {
+            let u: f64 = rng.random();
+            let v: f64 = rng.random();
+            let gaussian = (-2.0 * (1.0 - u).ln()).sqrt() * (std::f64::consts::TAU * v).cos();
+            let mut factor = 1.0 + self.relative_sigma * gaussian;
+            if rng.random::<f64>() < self.outlier_probability {
+                let r = lo * (hi / lo).powf(rng.random::<f64>());
+                factor *= if rng.random::<bool>() { 1.0 + r } else { 1.0 - r };
+            }
+            m.depth_m *= factor;
+        }
+    }
 }
 
 impl Default for SfmConfig {
@@ -86,7 +149,19 @@ impl Default for SfmConfig {
             max_alignment_rms_ratio: 0.25,
             alignment: Alignment::CentresThenDepth,
             image_scale: 1,
+            extra_noise: None,
         }
+    }
+}
+
+impl SfmConfig {
+    /// For the degraded drone capture: COLMAP's own mapper and filtering thresholds except the initial
+    /// pair's triangulation angle (4 degrees: neighbouring nadir views are 10-15 degrees apart at best,
+    /// never COLMAP's 16); two-view tracks kept, as COLMAP keeps them; SIFT's peak threshold lowered
+    /// to 0.002 (COLMAP's 0.0067 finds only 250-450 points per noisy 256-512 px keyframe, short of
+    /// the 1000 the layout wants).
+    pub fn drone() -> Self {
+        Self { peak_threshold: 0.002, max_num_features: 8192, init_min_tri_angle_deg: 4.0, ..Self::default() }
     }
 }
 

@@ -6,6 +6,7 @@ use std::sync::Mutex;
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use terramesh_data::capture::CaptureSpec;
 use terramesh_data::generate::{CameraSpec, GenConfig, Preset, Progress, SplitSpec, Stage};
 use terramesh_data::sfm::{Alignment, default_python};
 use terramesh_data::world::SceneKind;
@@ -18,6 +19,23 @@ enum PresetArg {
     Small,
     /// The paper's 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512.
     Paper,
+    /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100) and
+    /// the drone capture model (noise, blur, vignetting, exposure, JPEG 90, photogrammetric holes).
+    Sensat,
+    /// `sensat` with 2 sequences (train, test) of 3 x 3 keyframes.
+    SensatTiny,
+    /// CPU training: 16 sequences (10 / 2 / 4) of 6 x 5 keyframes at 256 x 256, SensatUrban-like and
+    /// WHU-like cameras mixed in every split, depth scale 100, the drone capture model.
+    TrainCpu,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum CaptureArg {
+    /// The rendering as it is (no noise, blur, JPEG or holes).
+    Clean,
+    /// A small drone camera and a photogrammetric render (noise, blur, vignetting, exposure and white
+    /// balance jitter, JPEG 90, holes).
+    Drone,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -124,6 +142,18 @@ struct Args {
     /// refinement against the ground-truth depth (as the paper's pipeline did with coloured ICP).
     #[arg(long, value_enum)]
     sfm_alignment: Option<AlignArg>,
+    /// Capture model (the preset's by default).
+    #[arg(long, value_enum)]
+    capture: Option<CaptureArg>,
+    /// No photogrammetric holes (keeps the rest of the capture model).
+    #[arg(long)]
+    no_holes: bool,
+    /// Also write one contact sheet PNG per sequence (preview/<split>_<seq>.png in the output folder).
+    #[arg(long)]
+    preview: bool,
+    /// No extra-noise top-up of the SfM depths (write what COLMAP measured).
+    #[arg(long)]
+    no_extra_noise: bool,
     /// Print the configuration as JSON and exit.
     #[arg(long)]
     print_config: bool,
@@ -134,6 +164,9 @@ fn config(args: &Args) -> GenConfig {
         PresetArg::Tiny => Preset::Tiny,
         PresetArg::Small => Preset::Small,
         PresetArg::Paper => Preset::Paper,
+        PresetArg::Sensat => Preset::Sensat,
+        PresetArg::SensatTiny => Preset::SensatTiny,
+        PresetArg::TrainCpu => Preset::TrainCpu,
     };
     let mut c = GenConfig::preset(preset);
     if let Some(s) = args.seed {
@@ -146,15 +179,32 @@ fn config(args: &Args) -> GenConfig {
             CameraArg::Sensat => CameraSpec::sensat(),
         }
         .resized(size, size);
+        // One named camera replaces a preset's mix.
+        c.camera_mix.clear();
     }
     if let Some(size) = args.size {
         c.camera = c.camera.resized(size, size);
+        for m in &mut c.camera_mix {
+            *m = m.resized(size, size);
+        }
+    }
+    if let Some(cap) = args.capture {
+        c.capture = match cap {
+            CaptureArg::Clean => CaptureSpec::clean(),
+            CaptureArg::Drone => CaptureSpec::drone(),
+        };
+    }
+    if args.no_holes {
+        c.capture.holes = None;
     }
     if let Some(a) = args.altitude {
         c.camera.altitude_m = a;
     }
     if let Some(s) = args.depth_scale {
         c.camera.depth_scale = s;
+        for m in &mut c.camera_mix {
+            m.depth_scale = s;
+        }
     }
     for (name, n) in [("train", args.train), ("val", args.val), ("test", args.test)] {
         if let Some(n) = n {
@@ -197,6 +247,9 @@ fn config(args: &Args) -> GenConfig {
         s.python = args.python.clone().unwrap_or_else(default_python);
         if let Some(t) = args.sfm_threads {
             s.num_threads = t;
+        }
+        if args.no_extra_noise {
+            s.extra_noise = None;
         }
         if let Some(k) = args.sfm_image_scale {
             s.image_scale = k;
@@ -278,9 +331,22 @@ fn main() -> anyhow::Result<()> {
     }
     for (n, s) in &report.manifest.noise_total {
         println!(
-            "  N = {n:>5}: {} points, median |error| {:.3} m, mean |error| {:.3} m, median rel {:.4}, outliers (>5 %) {:.3}",
-            s.points, s.median_abs_error_m, s.mean_abs_error_m, s.median_rel_error, s.outlier_fraction
+            "  N = {n:>5}: {} points, median |error| {:.3} m, mean |error| {:.3} m (mean/median {:.2}), median rel {:.4}, outliers (>5 %) {:.3}",
+            s.points,
+            s.median_abs_error_m,
+            s.mean_abs_error_m,
+            s.mean_abs_error_m / s.median_abs_error_m,
+            s.median_rel_error,
+            s.outlier_fraction
         );
+    }
+    println!("  pixels without data: {:.2} %", 100.0 * report.manifest.hole_fraction);
+    if args.preview {
+        let written = terramesh_data::preview::write_previews(&args.out, &report.manifest)
+            .with_context(|| format!("writing contact sheets in {}", args.out.display()))?;
+        for p in written {
+            println!("  preview {}", p.display());
+        }
     }
     Ok(())
 }
