@@ -66,3 +66,44 @@ fn tiny_preset_with_pycolmap_gives_plausible_sfm_noise() {
     assert!(m.noise_total[&1000].points == stats.points);
     assert!(m.sequences.iter().all(|s| s.centres_only_median_abs_error_m.is_some()));
 }
+
+/// `sensat-tiny` through real COLMAP: the drone capture (holes, noise, blur, JPEG) still reconstructs,
+/// the pipeline's own noise is SfM-like, and with the fitted top-up the sparse depths land on the real
+/// SensatUrban statistics. The bands are wider than the targets (median relative error
+/// 0.3-0.8 %, 8-25 % of the points more than 5 % off, mean / median >= 3) only where 18 keyframes
+/// cannot pin a number down: median 0.25-0.9 %, 8-25 %, mean / median >= 3.
+#[test]
+fn sensat_tiny_with_pycolmap_lands_on_the_real_noise_statistics() {
+    let Ok(python) = std::env::var("TERRAMESH_PYTHON") else {
+        println!("skipped: set TERRAMESH_PYTHON to a Python with pycolmap 4.2.1 to run the SfM test");
+        return;
+    };
+    if let Err(e) = pycolmap_version(&python) {
+        println!("skipped: {e}");
+        return;
+    }
+    let mut cfg = GenConfig::preset(Preset::SensatTiny);
+    if let Some(s) = cfg.sfm.as_mut() {
+        s.python = python;
+    }
+    assert!(cfg.sfm.as_ref().unwrap().extra_noise.is_some() && cfg.capture.holes.is_some());
+    let dir = tempfile::tempdir().unwrap();
+    let report = generate_dataset(&cfg, dir.path(), &NoProgress).unwrap();
+    let m = &report.manifest;
+    let ok: usize = m.sequences.iter().map(|s| s.sfm_succeeded).sum();
+    assert!(ok >= 15, "SfM succeeded on only {ok} of 18 keyframes: {:?}", m.sequences.iter().map(|s| &s.sfm_failed).collect::<Vec<_>>());
+    let stats = m.noise_total[&1000];
+    println!("sensat-tiny noise (N = 1000): {stats:?}");
+    for s in &m.sequences {
+        println!("{}: holes {:.2} %, pipeline alone {:?}", s.plan.name, 100.0 * s.hole_fraction, s.pipeline_noise);
+        // What COLMAP measured before the top-up: not exact, not wild.
+        let p = s.pipeline_noise.unwrap();
+        assert!((2e-4..0.005).contains(&p.median_rel_error), "pipeline median relative error {}", p.median_rel_error);
+        assert!((0.02..0.10).contains(&s.hole_fraction), "{:.3} of the pixels are holes", s.hole_fraction);
+    }
+    assert!((0.0025..0.009).contains(&stats.median_rel_error), "median relative error {}", stats.median_rel_error);
+    assert!((0.08..0.25).contains(&stats.outlier_fraction), "outlier fraction {}", stats.outlier_fraction);
+    let ratio = stats.mean_abs_error_m / stats.median_abs_error_m;
+    assert!(ratio >= 3.0, "mean / median absolute error {ratio}");
+    assert!(stats.points > 18 * 300, "only {} points", stats.points);
+}

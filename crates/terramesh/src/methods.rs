@@ -2,7 +2,7 @@
 
 use anyhow::{Result, bail};
 use terramesh_data::SparseDepth as SparseImage;
-use terramesh_init::{DataLoss, InitConfig, Initializer, SmoothnessNorm, SparseDepth, sd_tri};
+use terramesh_init::{DataLoss, DataUnits, InitConfig, Initializer, SmoothnessNorm, SparseDepth, sd_tri};
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
 
 /// A reconstruction method.
@@ -53,6 +53,21 @@ pub struct InitArgs {
     /// IRLS reweighting iterations after the first solve (robust losses only) [default: the initialiser's].
     #[arg(long)]
     pub irls_iterations: Option<usize>,
+    /// Huber threshold in robust residual scales (with `--data-loss huber`) [default: 1.345].
+    #[arg(long)]
+    pub huber_k: Option<f64>,
+    /// Units of the data residual: `inverse-depth` or `depth` [default: the initialiser's].
+    #[arg(long)]
+    pub units: Option<UnitsArg>,
+}
+
+/// `--units` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum UnitsArg {
+    /// Inverse-depth residuals scaled by one reference depth squared.
+    InverseDepth,
+    /// First-order depth residuals.
+    Depth,
 }
 
 /// `--data-loss` values.
@@ -82,7 +97,7 @@ impl InitArgs {
         if let Some(d) = self.data_loss {
             c.data_loss = match d {
                 DataLossArg::L1 => DataLoss::L1,
-                DataLossArg::Huber => DataLoss::Huber { k: 1.345 },
+                DataLossArg::Huber => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
                 DataLossArg::Squared => DataLoss::Squared,
             };
         }
@@ -90,6 +105,12 @@ impl InitArgs {
             c.smoothness = match n {
                 SmoothnessArg::Squared => SmoothnessNorm::Squared,
                 SmoothnessArg::L21 => SmoothnessNorm::L21,
+            };
+        }
+        if let Some(u) = self.units {
+            c.units = match u {
+                UnitsArg::InverseDepth => DataUnits::InverseDepth,
+                UnitsArg::Depth => DataUnits::Depth,
             };
         }
         if let Some(w) = self.w_laplacian {
