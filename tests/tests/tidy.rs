@@ -41,7 +41,7 @@ fn dependencies() -> BTreeMap<String, Vec<String>> {
 #[test]
 fn heavy_libraries_enter_through_one_crate_each() {
     let deps = dependencies();
-    for k in ["mesh", "render", "loss", "init", "data", "refine", "terramesh"] {
+    for k in ["mesh", "render", "loss", "init", "data", "synth", "refine", "terramesh"] {
         assert!(deps.contains_key(k), "crate `{k}` of DESIGN.md is missing, found {:?}", deps.keys());
     }
     for (krate, list) in &deps {
@@ -68,6 +68,7 @@ fn dependencies_point_down() {
         ("loss", &["mesh", "render"][..]),
         ("init", &["mesh", "render", "loss"][..]),
         ("data", &["mesh", "render"][..]),
+        ("synth", &["mesh", "render", "data"][..]),
         ("map", &["mesh", "render"][..]),
         ("refine", &["mesh", "render", "loss", "init", "data"][..]),
         ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map"][..]),

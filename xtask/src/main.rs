@@ -119,7 +119,7 @@ fn gen_dataset(args: &[String]) -> Result<()> {
     let env = setup::setup(&[])?;
     run_checked(
         cargo(&env)
-            .args(["run", "--quiet", "--release", "-p", "terramesh-data", "--bin", "terramesh-gen-dataset", "--"])
+            .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
             .args(args),
         "terramesh-gen-dataset",
     )
@@ -140,7 +140,7 @@ fn demo(args: &[String]) -> Result<()> {
     let data = out.join("data");
     run_checked(
         cargo(&env)
-            .args(["run", "--quiet", "--release", "-p", "terramesh-data", "--bin", "terramesh-gen-dataset", "--"])
+            .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
             .args(["--preset", "tiny", "--out"])
             .arg(&data),
         "terramesh-gen-dataset --preset tiny",
@@ -179,7 +179,7 @@ fn bench(args: &[String]) -> Result<()> {
         .unwrap_or_else(|| workspace_root().join("out/datasets").join(&preset));
     run_checked(
         cargo(&env)
-            .args(["run", "--quiet", "--release", "-p", "terramesh-data", "--bin", "terramesh-gen-dataset", "--"])
+            .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
             .args(["--preset", &preset, "--out"])
             .arg(&data),
         "terramesh-gen-dataset",

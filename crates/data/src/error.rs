@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-/// Everything that can go wrong reading, writing or generating a dataset.
+/// Everything that can go wrong reading or writing a dataset.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     /// A file that was asked for (by path or by the dataset layout) is not there.
@@ -99,14 +99,6 @@ pub enum DataError {
         /// What was wrong.
         message: String,
     },
-    /// The renderer rejected a mesh or camera.
-    #[error("rendering {what}: {message}")]
-    Render {
-        /// What was being rendered.
-        what: String,
-        /// The renderer's message.
-        message: String,
-    },
     /// A dataset folder that does not follow the layout.
     #[error("{path}: {message}")]
     Layout {
@@ -115,8 +107,8 @@ pub enum DataError {
         /// What is wrong with it.
         message: String,
     },
-    /// A generator parameter outside its valid range.
-    #[error("generator parameter `{name}` = {value}: {rule}")]
+    /// A parameter outside its valid range.
+    #[error("parameter `{name}` = {value}: {rule}")]
     BadParameter {
         /// Parameter name.
         name: &'static str,
@@ -124,22 +116,6 @@ pub enum DataError {
         value: String,
         /// The rule it breaks.
         rule: &'static str,
-    },
-    /// A JSON file (manifest, DSM metadata, SfM output) that cannot be parsed or written.
-    #[error("{path}: JSON: {message}")]
-    Json {
-        /// The file.
-        path: PathBuf,
-        /// Parser message.
-        message: String,
-    },
-    /// The structure-from-motion helper could not be run at all (interpreter, pycolmap import).
-    #[error("structure from motion with `{python}`: {message}")]
-    Sfm {
-        /// The Python interpreter used.
-        python: String,
-        /// What went wrong.
-        message: String,
     },
 }
 
@@ -150,10 +126,6 @@ impl DataError {
             return Self::Missing { path };
         }
         Self::Io { path, source }
-    }
-
-    pub(crate) fn json(path: impl Into<PathBuf>, message: impl ToString) -> Self {
-        Self::Json { path: path.into(), message: message.to_string() }
     }
 
     pub(crate) fn bad_parameter(name: &'static str, value: impl ToString, rule: &'static str) -> Self {

@@ -94,7 +94,7 @@ impl SparsePoint {
 
 /// A sparse depth image: at most one measurement per pixel, listed in row-major pixel order.
 #[derive(Clone, Debug, PartialEq)]
-pub struct SparseDepth {
+pub struct SparseDepthImage {
     /// Width in pixels.
     pub width: u32,
     /// Height in pixels.
@@ -103,7 +103,7 @@ pub struct SparseDepth {
     pub points: Vec<SparsePoint>,
 }
 
-impl SparseDepth {
+impl SparseDepthImage {
     /// The non-zero pixels of a depth image.
     pub fn from_image(image: &DepthImage) -> Self {
         let points = image
@@ -231,7 +231,8 @@ fn encode_png(path: &Path, bytes: &[u8], width: u32, height: u32, color: image::
     Ok(out)
 }
 
-pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+/// Writes `bytes` to `path` atomically (written aside, then renamed into place), creating its folder.
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     }
@@ -287,11 +288,11 @@ pub fn write_depth_png(path: &Path, image: &DepthImage, scale: f64) -> Result<()
 }
 
 /// Reads a sparse depth PNG (0 = no measurement) at `scale`.
-pub fn read_sparse_png(path: &Path, scale: f64) -> Result<SparseDepth> {
-    Ok(SparseDepth::from_image(&read_depth_png(path, scale)?))
+pub fn read_sparse_png(path: &Path, scale: f64) -> Result<SparseDepthImage> {
+    Ok(SparseDepthImage::from_image(&read_depth_png(path, scale)?))
 }
 
 /// Writes a sparse depth PNG at `scale`.
-pub fn write_sparse_png(path: &Path, sparse: &SparseDepth, scale: f64) -> Result<()> {
+pub fn write_sparse_png(path: &Path, sparse: &SparseDepthImage, scale: f64) -> Result<()> {
     write_depth_png(path, &sparse.to_image(), scale)
 }

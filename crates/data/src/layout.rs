@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use terramesh_mesh::{Camera, CamsFile, Pose};
 
-use crate::image_io::{self, DepthImage, RgbImage, SparseDepth};
+use crate::image_io::{self, DepthImage, RgbImage, SparseDepthImage};
 use crate::{DataError, Result};
 
 /// The sparse-depth sizes the published data provides (`Pcds_500`, `Pcds_1000`, `Pcds_2000`).
@@ -272,7 +272,7 @@ impl Sequence {
     }
 
     /// Reads the sparse depth with `n` points, noisy (SfM) or noiseless.
-    pub fn read_sparse(&self, id: &str, n: usize, noisy: bool) -> Result<SparseDepth> {
+    pub fn read_sparse(&self, id: &str, n: usize, noisy: bool) -> Result<SparseDepthImage> {
         image_io::read_sparse_png(&self.sparse_path(id, n, noisy), self.depth_scale)
     }
 
@@ -294,7 +294,7 @@ impl Sequence {
     }
 
     /// Writes `Pcds_<n>[_gt]/<id>.png` at the sequence's scale.
-    pub fn write_sparse(&self, id: &str, n: usize, noisy: bool, sparse: &SparseDepth) -> Result<()> {
+    pub fn write_sparse(&self, id: &str, n: usize, noisy: bool, sparse: &SparseDepthImage) -> Result<()> {
         image_io::write_sparse_png(&self.sparse_path(id, n, noisy), sparse, self.depth_scale)
     }
 
@@ -361,7 +361,7 @@ pub struct Sample {
     /// Dense ground-truth depth in metres (0 = none).
     pub depth: DepthImage,
     /// Sparse depth (noisy or noiseless); may hold fewer than `n_requested` points.
-    pub sparse: SparseDepth,
+    pub sparse: SparseDepthImage,
     /// The N of the `Pcds_N` folder it came from.
     pub n_requested: usize,
     /// Whether it is the noisy (SfM) sparse depth.

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use terramesh_data::image_io::{read_depth_png, write_depth_png};
 use terramesh_data::layout::{Dataset, Sequence, sparse_dir_name};
-use terramesh_data::{DataError, DepthImage, RgbImage, SparseDepth, SparsePoint};
+use terramesh_data::{DataError, DepthImage, RgbImage, SparseDepthImage, SparsePoint};
 use terramesh_mesh::glam::{DMat3, DVec3};
 use terramesh_mesh::{Camera, CamsFile, Pose};
 
@@ -27,13 +27,13 @@ fn depth(w: u32, h: u32) -> DepthImage {
     DepthImage::new(w, h, v).unwrap()
 }
 
-fn sparse(w: u32, h: u32) -> SparseDepth {
+fn sparse(w: u32, h: u32) -> SparseDepthImage {
     let pts = vec![
         SparsePoint { row: 0, col: 0, depth_m: 451.25 },
         SparsePoint { row: 23, col: 31, depth_m: 1023.984375 },
         SparsePoint { row: 7, col: 3, depth_m: 1.0 / 64.0 },
     ];
-    SparseDepth::from_points(w, h, pts).unwrap()
+    SparseDepthImage::from_points(w, h, pts).unwrap()
 }
 
 fn write_sequence(root: &Path) -> Sequence {

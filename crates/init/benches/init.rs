@@ -8,7 +8,7 @@ use std::time::Duration;
 use criterion::{BenchmarkId, Criterion};
 use terramesh_init::synthetic::{NoiseModel, SyntheticScene};
 use terramesh_init::{
-    Factorization, FillOrdering, GradientDescentConfig, InitConfig, Initializer, SolverOptions, SparseDepth,
+    Factorization, FillOrdering, GradientDescentConfig, InitConfig, Initializer, SolverOptions, DepthMeasurement,
     gradient_descent_init, sd_tri,
 };
 use terramesh_mesh::{Camera, GridMesh};
@@ -21,7 +21,7 @@ fn camera() -> Camera {
 }
 
 /// A city scene (step edges) sampled with SfM-like noise and 10% gross outliers.
-fn frame(points: usize) -> Vec<SparseDepth> {
+fn frame(points: usize) -> Vec<DepthMeasurement> {
     SyntheticScene::city(camera(), 100.0, 10, 7).sample(points, &NoiseModel::sfm_like(), 11)
 }
 

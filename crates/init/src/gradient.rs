@@ -5,7 +5,7 @@ use terramesh_loss::{L3Options, LossWeights, Objective};
 use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
 
-use crate::{InitError, Rejections, Result, SparseDepth, depth_image_from_sparse};
+use crate::{InitError, Rejections, Result, DepthMeasurement, depth_image_from_sparse};
 
 /// Settings of the gradient-descent reference (paper Sec. VI-B: 100 Adam iterations, weights [1, 0, 0.5, 0]).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -73,7 +73,7 @@ pub fn paper_objective(
     grid: &GridMesh,
     camera: &Camera,
     depths_m: &[f64],
-    sparse: &[SparseDepth],
+    sparse: &[DepthMeasurement],
     w2: f64,
     w_v: f64,
 ) -> Result<f64> {
@@ -86,7 +86,7 @@ pub fn paper_objective_and_gradient(
     grid: &GridMesh,
     camera: &Camera,
     depths_m: &[f64],
-    sparse: &[SparseDepth],
+    sparse: &[DepthMeasurement],
     w2: f64,
     w_v: f64,
 ) -> Result<(f64, Vec<f64>)> {
@@ -138,7 +138,7 @@ fn objective<'a>(
 pub fn gradient_descent_init(
     grid: &GridMesh,
     camera: &Camera,
-    sparse: &[SparseDepth],
+    sparse: &[DepthMeasurement],
     config: &GradientDescentConfig,
 ) -> Result<GradientDescentResult> {
     config.validate()?;

@@ -11,13 +11,13 @@
 //! read datasets (`terramesh-data`).
 //!
 //! ```
-//! use terramesh_init::{InitConfig, Initializer, SparseDepth};
+//! use terramesh_init::{InitConfig, Initializer, DepthMeasurement};
 //! use terramesh_mesh::{Camera, GridMesh};
 //!
 //! let camera = Camera::new(2560.0, 2560.0, 256.0, 256.0, 512, 512)?;
 //! let mut init = Initializer::new(GridMesh::new(32, 512, 512)?, camera)?;
-//! let sparse: Vec<SparseDepth> =
-//!     (0..400).map(|i| SparseDepth::at_pixel(12 + 25 * (i / 20), 12 + 25 * (i % 20), 100.0)).collect();
+//! let sparse: Vec<DepthMeasurement> =
+//!     (0..400).map(|i| DepthMeasurement::at_pixel(12 + 25 * (i / 20), 12 + 25 * (i % 20), 100.0)).collect();
 //! let result = init.initialize(&sparse, &InitConfig::default())?;
 //! assert!(result.depths_m.iter().all(|d| (d - 100.0).abs() < 1e-6));
 //! # Ok::<(), Box<dyn std::error::Error>>(())
@@ -40,4 +40,4 @@ pub use sdtri::{SdTriDiagnostics, SdTriResult, sd_tri};
 pub use solver::{
     Factorization, FillOrdering, InitDiagnostics, InitResult, Initializer, SolverOptions, interpolate_depth,
 };
-pub use sparse_depth::{Rejection, Rejections, SparseDepth, depth_image_from_sparse, sparse_from_depth_image};
+pub use sparse_depth::{Rejection, Rejections, DepthMeasurement, depth_image_from_sparse, sparse_from_depth_image};

@@ -5,7 +5,7 @@ use spade::{DelaunayTriangulation, HasPosition, Point2, Triangulation};
 use terramesh_mesh::glam::{DVec2, DVec3};
 use terramesh_mesh::{Camera, TriMesh};
 
-use crate::{InitError, Rejections, Result, SparseDepth};
+use crate::{InitError, Rejections, Result, DepthMeasurement};
 
 /// What SD-tri did with the measurements.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -47,7 +47,7 @@ impl HasPosition for SdVertex {
 /// Invalid measurements (non-finite, depth <= 0, outside the image) are skipped and counted; repeated
 /// positions become one vertex with the mean depth. Fewer than three distinct positions, or positions on
 /// one line, are errors. Faces are wound so that their normals point back at the camera, like the grid's.
-pub fn sd_tri(sparse: &[SparseDepth], camera: &Camera) -> Result<SdTriResult> {
+pub fn sd_tri(sparse: &[DepthMeasurement], camera: &Camera) -> Result<SdTriResult> {
     camera.validate()?;
     let mut rejected = Rejections::default();
     // Keyed by the bit patterns of (u, v): both are >= 0 here (adding 0.0 turns -0.0 into +0.0), and the

@@ -14,7 +14,7 @@ use faer::sparse::{SparseColMat, SparseColMatRef, SymbolicSparseColMat, Triplet}
 use faer::{Conj, MatMut, Par, Side};
 use terramesh_mesh::{Camera, CsrMatrix, GridMesh, TriMesh};
 
-use crate::{DataLoss, DataUnits, InitConfig, InitError, Rejection, Rejections, Result, SmoothnessNorm, SparseDepth};
+use crate::{DataLoss, DataUnits, InitConfig, InitError, Rejection, Rejections, Result, SmoothnessNorm, DepthMeasurement};
 
 /// Consistency factor that turns a median absolute deviation into a Gaussian standard deviation.
 const MAD_TO_SIGMA: f64 = 1.4826;
@@ -441,17 +441,17 @@ impl Initializer {
     }
 
     /// Initialises the mesh from sparse depths (eq. (8)); invalid measurements are skipped and counted.
-    pub fn initialize(&mut self, sparse: &[SparseDepth], config: &InitConfig) -> Result<InitResult> {
+    pub fn initialize(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
         self.run(sparse, config, Assembly::Cached)
     }
 
     /// The same computation with a fresh symbolic factorisation of each frame's own normal matrix, assembled
     /// independently from triplets: the slow reference that the cached path is checked against.
-    pub fn initialize_uncached(&mut self, sparse: &[SparseDepth], config: &InitConfig) -> Result<InitResult> {
+    pub fn initialize_uncached(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
         self.run(sparse, config, Assembly::Fresh)
     }
 
-    fn run(&mut self, sparse: &[SparseDepth], config: &InitConfig, assembly: Assembly) -> Result<InitResult> {
+    fn run(&mut self, sparse: &[DepthMeasurement], config: &InitConfig, assembly: Assembly) -> Result<InitResult> {
         config.validate()?;
         let system = &*self.system;
         let ws = &mut self.ws;

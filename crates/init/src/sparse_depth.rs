@@ -9,7 +9,7 @@ use crate::{InitError, Result};
 ///
 /// Pixel (row i, col j) has its centre at (u, v) = (j + 0.5, i + 0.5) (DESIGN.md conventions).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SparseDepth {
+pub struct DepthMeasurement {
     /// Horizontal image coordinate, pixels.
     pub u: f64,
     /// Vertical image coordinate (down), pixels.
@@ -18,7 +18,7 @@ pub struct SparseDepth {
     pub depth_m: f64,
 }
 
-impl SparseDepth {
+impl DepthMeasurement {
     /// A measurement at (u, v) with depth `depth_m` (not validated; the initialisers skip bad ones).
     pub fn new(u: f64, v: f64, depth_m: f64) -> Self {
         Self { u, v, depth_m }
@@ -92,7 +92,7 @@ impl Rejections {
 ///
 /// Every non-zero entry becomes a measurement at its pixel centre, including NaN, infinite or
 /// negative ones: the initialisers skip and count those, so the caller sees how many were bad.
-pub fn sparse_from_depth_image(depth_m: &[f64], width: u32, height: u32) -> Result<Vec<SparseDepth>> {
+pub fn sparse_from_depth_image(depth_m: &[f64], width: u32, height: u32) -> Result<Vec<DepthMeasurement>> {
     let expected = width as usize * height as usize;
     if depth_m.len() != expected {
         return Err(InitError::DepthImageSize { width, height, expected, got: depth_m.len() });
@@ -102,14 +102,14 @@ pub fn sparse_from_depth_image(depth_m: &[f64], width: u32, height: u32) -> Resu
         .iter()
         .enumerate()
         .filter(|&(_, &d)| d != 0.0)
-        .map(|(i, &d)| SparseDepth::at_pixel(i / w, i % w, d))
+        .map(|(i, &d)| DepthMeasurement::at_pixel(i / w, i % w, d))
         .collect())
 }
 
 /// The inverse of [`sparse_from_depth_image`]: a W x H image with each measurement's depth at the pixel
 /// that contains it (later measurements overwrite earlier ones) and 0 elsewhere. Invalid measurements are
 /// left out.
-pub fn depth_image_from_sparse(sparse: &[SparseDepth], camera: &Camera) -> Vec<f64> {
+pub fn depth_image_from_sparse(sparse: &[DepthMeasurement], camera: &Camera) -> Vec<f64> {
     let (w, h) = (camera.width as usize, camera.height as usize);
     let mut image = vec![0.0; w * h];
     for s in sparse.iter().filter(|s| s.check(camera).is_none()) {

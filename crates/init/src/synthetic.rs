@@ -9,7 +9,7 @@ use rand_distr::{Distribution, StudentT};
 use terramesh_mesh::glam::DVec2;
 use terramesh_mesh::{Camera, GridMesh};
 
-use crate::{SparseDepth, interpolate_depth};
+use crate::{DepthMeasurement, interpolate_depth};
 
 /// An axis-aligned box building in image coordinates.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -160,7 +160,7 @@ impl SyntheticScene {
     }
 
     /// `count` measurements at distinct random pixel centres, with noise.
-    pub fn sample(&self, count: usize, noise: &NoiseModel, seed: u64) -> Vec<SparseDepth> {
+    pub fn sample(&self, count: usize, noise: &NoiseModel, seed: u64) -> Vec<DepthMeasurement> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (w, h) = (self.camera.width as usize, self.camera.height as usize);
         let pixels = index::sample(&mut rng, w * h, count.min(w * h));
@@ -175,13 +175,13 @@ impl SyntheticScene {
                 } else {
                     d + noise.scale_m * t.sample(&mut rng)
                 };
-                SparseDepth::at_pixel(row, col, noisy.max(1e-3 * d))
+                DepthMeasurement::at_pixel(row, col, noisy.max(1e-3 * d))
             })
             .collect()
     }
 
     /// Exact measurements at `count` distinct random pixel centres.
-    pub fn sample_exact(&self, count: usize, seed: u64) -> Vec<SparseDepth> {
+    pub fn sample_exact(&self, count: usize, seed: u64) -> Vec<DepthMeasurement> {
         self.sample(count, &NoiseModel::EXACT, seed)
     }
 

@@ -1,7 +1,7 @@
 //! Bad input gets a typed error or is skipped and counted; never a panic or a NaN mesh.
 
 use terramesh_init::{
-    InitConfig, InitError, Initializer, Rejections, SparseDepth, depth_image_from_sparse, sd_tri,
+    InitConfig, InitError, Initializer, Rejections, DepthMeasurement, depth_image_from_sparse, sd_tri,
     sparse_from_depth_image,
 };
 use terramesh_mesh::{Camera, GridMesh};
@@ -14,17 +14,17 @@ fn initializer() -> Initializer {
     Initializer::new(GridMesh::new(16, 512, 512).unwrap(), camera()).unwrap()
 }
 
-fn bad_measurements() -> Vec<SparseDepth> {
+fn bad_measurements() -> Vec<DepthMeasurement> {
     vec![
-        SparseDepth::new(10.5, 10.5, f64::NAN),
-        SparseDepth::new(11.5, 10.5, f64::INFINITY),
-        SparseDepth::new(f64::NAN, 10.5, 50.0),
-        SparseDepth::new(12.5, f64::NEG_INFINITY, 50.0),
-        SparseDepth::new(13.5, 10.5, 0.0),
-        SparseDepth::new(14.5, 10.5, -3.0),
-        SparseDepth::new(-0.5, 10.5, 50.0),
-        SparseDepth::new(512.0, 10.5, 50.0),
-        SparseDepth::new(10.5, 600.0, 50.0),
+        DepthMeasurement::new(10.5, 10.5, f64::NAN),
+        DepthMeasurement::new(11.5, 10.5, f64::INFINITY),
+        DepthMeasurement::new(f64::NAN, 10.5, 50.0),
+        DepthMeasurement::new(12.5, f64::NEG_INFINITY, 50.0),
+        DepthMeasurement::new(13.5, 10.5, 0.0),
+        DepthMeasurement::new(14.5, 10.5, -3.0),
+        DepthMeasurement::new(-0.5, 10.5, 50.0),
+        DepthMeasurement::new(512.0, 10.5, 50.0),
+        DepthMeasurement::new(10.5, 600.0, 50.0),
     ]
 }
 
@@ -53,7 +53,7 @@ fn only_invalid_measurements_is_an_error_that_counts_them() {
 #[test]
 fn invalid_measurements_are_skipped_and_counted() {
     let mut sparse = bad_measurements();
-    sparse.extend((0..50).map(|i| SparseDepth::at_pixel(5 * i + 3, 7 * i + 2, 40.0)));
+    sparse.extend((0..50).map(|i| DepthMeasurement::at_pixel(5 * i + 3, 7 * i + 2, 40.0)));
     for config in [InitConfig::default(), InitConfig::least_squares()] {
         let r = initializer().initialize(&sparse, &config).unwrap();
         assert_eq!(r.diagnostics.measurements_given, 59);
@@ -72,7 +72,7 @@ fn grid_and_camera_of_different_sizes_are_rejected() {
 
 #[test]
 fn invalid_configurations_are_rejected() {
-    let sparse = [SparseDepth::at_pixel(10, 10, 50.0)];
+    let sparse = [DepthMeasurement::at_pixel(10, 10, 50.0)];
     let cases = [
         ("w2", InitConfig { w2: 0.0, ..InitConfig::default() }),
         ("w2", InitConfig { w2: f64::NAN, ..InitConfig::default() }),
@@ -94,10 +94,10 @@ fn invalid_configurations_are_rejected() {
 #[test]
 fn extreme_but_valid_depths_give_a_finite_mesh() {
     let sparse = [
-        SparseDepth::at_pixel(100, 100, 1e-3),
-        SparseDepth::at_pixel(100, 400, 1e6),
-        SparseDepth::at_pixel(400, 100, 5.0),
-        SparseDepth::at_pixel(400, 400, 5e4),
+        DepthMeasurement::at_pixel(100, 100, 1e-3),
+        DepthMeasurement::at_pixel(100, 400, 1e6),
+        DepthMeasurement::at_pixel(400, 100, 5.0),
+        DepthMeasurement::at_pixel(400, 400, 5e4),
     ];
     for config in [InitConfig::default(), InitConfig::least_squares(), InitConfig::original()] {
         match initializer().initialize(&sparse, &config) {
@@ -121,8 +121,8 @@ fn dense_depth_images_convert_to_measurements_and_back() {
     image[11] = f64::NAN; // row 2, col 3: kept so that the initialiser counts it
     let sparse = sparse_from_depth_image(&image, 4, 3).unwrap();
     assert_eq!(sparse.len(), 3);
-    assert_eq!(sparse[0], SparseDepth::new(1.5, 0.5, 5.0));
-    assert_eq!(sparse[1], SparseDepth::new(2.5, 1.5, 7.5));
+    assert_eq!(sparse[0], DepthMeasurement::new(1.5, 0.5, 5.0));
+    assert_eq!(sparse[1], DepthMeasurement::new(2.5, 1.5, 7.5));
     assert!(sparse[2].depth_m.is_nan());
     let back = depth_image_from_sparse(&sparse, &cam);
     assert_eq!(back[1], 5.0);
@@ -138,10 +138,10 @@ fn sd_tri_rejects_too_few_and_collinear_points() {
     let cam = camera();
     let err = sd_tri(&[], &cam).unwrap_err();
     assert!(matches!(err, InitError::TooFewPoints { distinct: 0 }), "{err}");
-    let two = [SparseDepth::at_pixel(1, 1, 5.0), SparseDepth::at_pixel(1, 1, 6.0), SparseDepth::at_pixel(3, 9, 5.0)];
+    let two = [DepthMeasurement::at_pixel(1, 1, 5.0), DepthMeasurement::at_pixel(1, 1, 6.0), DepthMeasurement::at_pixel(3, 9, 5.0)];
     let err = sd_tri(&two, &cam).unwrap_err();
     assert!(matches!(err, InitError::TooFewPoints { distinct: 2 }), "{err}");
-    let line: Vec<_> = (0..10).map(|i| SparseDepth::at_pixel(2 * i, 3 * i, 5.0)).collect();
+    let line: Vec<_> = (0..10).map(|i| DepthMeasurement::at_pixel(2 * i, 3 * i, 5.0)).collect();
     let err = sd_tri(&line, &cam).unwrap_err();
     assert!(matches!(err, InitError::Collinear { points: 10 }), "{err}");
     let err = sd_tri(&bad_measurements(), &cam).unwrap_err();
@@ -173,7 +173,7 @@ fn option_names_parse_and_print_back() {
 #[test]
 fn a_numerically_failing_solve_is_a_typed_error() {
     // 1 / 1e-320 overflows to infinity: the depth is valid (finite, > 0) but the system is not.
-    let sparse = [SparseDepth::at_pixel(100, 100, 1e-320), SparseDepth::at_pixel(300, 300, 50.0)];
+    let sparse = [DepthMeasurement::at_pixel(100, 100, 1e-320), DepthMeasurement::at_pixel(300, 300, 50.0)];
     for config in [InitConfig::default(), InitConfig::least_squares(), InitConfig::original()] {
         let err = initializer().initialize(&sparse, &config).unwrap_err();
         assert!(matches!(err, InitError::Factorization { .. } | InitError::NonFiniteSolution { .. }), "{err}");

@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use terramesh_init::synthetic::SyntheticScene;
 use terramesh_init::{
-    GradientDescentConfig, InitConfig, InitError, Initializer, SparseDepth, gradient_descent_init, interpolate_depth,
+    GradientDescentConfig, InitConfig, InitError, Initializer, DepthMeasurement, gradient_descent_init, interpolate_depth,
     paper_objective, paper_objective_and_gradient,
 };
 use terramesh_mesh::{Camera, GridMesh};
@@ -87,7 +87,7 @@ fn linear_solution_beats_100_adam_steps_on_the_paper_objective() {
 #[test]
 fn gradient_descent_rejects_bad_input() {
     let grid = GridMesh::new(8, 512, 512).unwrap();
-    let bad = [SparseDepth::new(1.5, 1.5, f64::NAN), SparseDepth::new(-3.0, 1.5, 10.0)];
+    let bad = [DepthMeasurement::new(1.5, 1.5, f64::NAN), DepthMeasurement::new(-3.0, 1.5, 10.0)];
     let err = gradient_descent_init(&grid, &camera(), &bad, &GradientDescentConfig::default()).unwrap_err();
     match err {
         InitError::NoValidMeasurement { given: 2, rejected } => {
@@ -96,13 +96,13 @@ fn gradient_descent_rejects_bad_input() {
         other => panic!("unexpected {other}"),
     }
     let config = GradientDescentConfig { learning_rate_m: 0.0, ..GradientDescentConfig::default() };
-    let err = gradient_descent_init(&grid, &camera(), &[SparseDepth::at_pixel(3, 3, 9.0)], &config).unwrap_err();
+    let err = gradient_descent_init(&grid, &camera(), &[DepthMeasurement::at_pixel(3, 3, 9.0)], &config).unwrap_err();
     assert!(matches!(err, InitError::BadConfig { field: "learning_rate_m", .. }), "{err}");
     let other = GridMesh::new(8, 256, 256).unwrap();
     let err = gradient_descent_init(
         &other,
         &camera(),
-        &[SparseDepth::at_pixel(3, 3, 9.0)],
+        &[DepthMeasurement::at_pixel(3, 3, 9.0)],
         &GradientDescentConfig::default(),
     )
     .unwrap_err();

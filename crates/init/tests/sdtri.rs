@@ -1,7 +1,7 @@
 //! SD-tri: Delaunay triangulation of the sparse pixels lifted with their depths.
 
 use terramesh_init::synthetic::{NoiseModel, SyntheticScene};
-use terramesh_init::{SparseDepth, sd_tri};
+use terramesh_init::{DepthMeasurement, sd_tri};
 use terramesh_mesh::Camera;
 use terramesh_mesh::glam::DVec2;
 
@@ -30,7 +30,7 @@ fn vertices_reproduce_the_input_depths_exactly() {
 #[test]
 fn faces_cover_the_convex_hull_and_face_the_camera() {
     let corners = [(0, 0), (0, 511), (511, 0), (511, 511)];
-    let mut sparse: Vec<SparseDepth> = corners.iter().map(|&(r, c)| SparseDepth::at_pixel(r, c, 50.0)).collect();
+    let mut sparse: Vec<DepthMeasurement> = corners.iter().map(|&(r, c)| DepthMeasurement::at_pixel(r, c, 50.0)).collect();
     sparse.extend(SyntheticScene::plane(camera(), 50.0, 0.3, 0.1).sample_exact(300, 3));
     let r = sd_tri(&sparse, &camera()).unwrap();
     let n = r.mesh.vertices.len();
@@ -60,15 +60,15 @@ fn faces_cover_the_convex_hull_and_face_the_camera() {
 #[test]
 fn duplicates_are_merged_and_invalid_points_counted() {
     let sparse = vec![
-        SparseDepth::at_pixel(10, 10, 20.0),
-        SparseDepth::at_pixel(10, 10, 30.0),
-        SparseDepth::at_pixel(10, 10, 40.0),
-        SparseDepth::at_pixel(10, 200, 20.0),
-        SparseDepth::at_pixel(200, 10, 20.0),
-        SparseDepth::at_pixel(200, 200, 20.0),
-        SparseDepth::new(5.5, 5.5, f64::NAN),
-        SparseDepth::new(5.5, 5.5, -1.0),
-        SparseDepth::new(-5.5, 5.5, 10.0),
+        DepthMeasurement::at_pixel(10, 10, 20.0),
+        DepthMeasurement::at_pixel(10, 10, 30.0),
+        DepthMeasurement::at_pixel(10, 10, 40.0),
+        DepthMeasurement::at_pixel(10, 200, 20.0),
+        DepthMeasurement::at_pixel(200, 10, 20.0),
+        DepthMeasurement::at_pixel(200, 200, 20.0),
+        DepthMeasurement::new(5.5, 5.5, f64::NAN),
+        DepthMeasurement::new(5.5, 5.5, -1.0),
+        DepthMeasurement::new(-5.5, 5.5, 10.0),
     ];
     let r = sd_tri(&sparse, &camera()).unwrap();
     assert_eq!(r.mesh.vertices.len(), 4);

@@ -4,7 +4,7 @@
 use terramesh_init::synthetic::{NoiseModel, SyntheticScene};
 use terramesh_init::{
     DataLoss, DataUnits, Factorization, FillOrdering, InitConfig, Initializer, SmoothnessNorm, SolverOptions,
-    SparseDepth, interpolate_depth,
+    DepthMeasurement, interpolate_depth,
 };
 use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, GridMesh};
@@ -18,7 +18,7 @@ fn initializer(n: usize) -> Initializer {
 }
 
 /// Mean |rendered - measured| / mean measured depth at the measurements.
-fn relative_fit(grid: &GridMesh, depths: &[f64], sparse: &[SparseDepth]) -> f64 {
+fn relative_fit(grid: &GridMesh, depths: &[f64], sparse: &[DepthMeasurement]) -> f64 {
     let (mut err, mut sum) = (0.0, 0.0);
     for s in sparse {
         let r = interpolate_depth(grid, depths, s.uv()).unwrap();
@@ -89,7 +89,7 @@ fn mesh_vertices_lie_on_their_rays_at_the_solved_depths() {
 fn a_single_measurement_gives_a_fronto_parallel_mesh_at_its_depth() {
     let mut init = initializer(32);
     for config in all_configs() {
-        let r = init.initialize(&[SparseDepth::new(100.25, 300.75, 87.5)], &config).unwrap();
+        let r = init.initialize(&[DepthMeasurement::new(100.25, 300.75, 87.5)], &config).unwrap();
         for &d in &r.depths_m {
             assert!((d - 87.5).abs() < 1e-6 * 87.5, "{config:?}: vertex depth {d}");
         }
@@ -216,8 +216,8 @@ fn depth_units_weight_far_points_more() {
     // far cluster's error more weight than inverse-depth units do.
     let mut sparse = Vec::new();
     for i in 0..20 {
-        sparse.push(SparseDepth::at_pixel(100 + i, 250, 50.0));
-        sparse.push(SparseDepth::at_pixel(100 + i, 262, 200.0));
+        sparse.push(DepthMeasurement::at_pixel(100 + i, 250, 50.0));
+        sparse.push(DepthMeasurement::at_pixel(100 + i, 262, 200.0));
     }
     let mut init = initializer(8);
     let mut far_error = |units| {

@@ -1,8 +1,8 @@
 //! The reconstruction methods the tool offers, behind one interface.
 
 use anyhow::{Result, bail};
-use terramesh_data::SparseDepth as SparseImage;
-use terramesh_init::{DataLoss, DataUnits, InitConfig, Initializer, SmoothnessNorm, SparseDepth, sd_tri};
+use terramesh_data::SparseDepthImage;
+use terramesh_init::{DataLoss, DataUnits, InitConfig, Initializer, SmoothnessNorm, DepthMeasurement, sd_tri};
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
 
 /// A reconstruction method.
@@ -124,8 +124,8 @@ impl InitArgs {
 }
 
 /// The measurements of a sparse depth image, at their pixel centres.
-pub fn measurements(sparse: &SparseImage) -> Vec<SparseDepth> {
-    sparse.points.iter().map(|p| SparseDepth::new(p.uv().x, p.uv().y, p.depth_m)).collect()
+pub fn measurements(sparse: &SparseDepthImage) -> Vec<DepthMeasurement> {
+    sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect()
 }
 
 /// A reconstructed mesh and what to say about it.
@@ -174,7 +174,7 @@ impl Reconstructor {
     }
 
     /// Builds the mesh from one keyframe's measurements.
-    pub fn reconstruct(&mut self, measurements: &[SparseDepth]) -> Result<Reconstruction> {
+    pub fn reconstruct(&mut self, measurements: &[DepthMeasurement]) -> Result<Reconstruction> {
         match &mut self.initializer {
             None => {
                 let r = sd_tri(measurements, &self.camera)?;

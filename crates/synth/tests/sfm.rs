@@ -1,11 +1,11 @@
 //! The real structure-from-motion path on the tiny preset (COLMAP through pycolmap), when the
 //! interpreter named by `TERRAMESH_PYTHON` has pycolmap; skipped with a message otherwise.
 
-use terramesh_data::generate::{GenConfig, Preset};
+use terramesh_synth::generate::{GenConfig, Preset};
 use terramesh_data::layout::Dataset;
-use terramesh_data::sfm::{Alignment, pycolmap_version};
-use terramesh_data::sparse::{NoiseStats, pair_up};
-use terramesh_data::{NoProgress, generate_dataset};
+use terramesh_synth::sfm::{Alignment, pycolmap_version};
+use terramesh_synth::sparse::{NoiseStats, pair_up};
+use terramesh_synth::{NoProgress, generate_dataset};
 
 #[test]
 fn tiny_preset_with_pycolmap_gives_plausible_sfm_noise() {

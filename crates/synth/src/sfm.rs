@@ -12,9 +12,9 @@ use terramesh_mesh::glam::{DMat3, DVec2, DVec3};
 use terramesh_mesh::{Camera, Pose};
 
 use crate::align::{Similarity, rigid, umeyama};
-use crate::image_io::DepthImage;
+use terramesh_data::image_io::DepthImage;
 use crate::sparse::Measurement;
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// The SfM script, shipped inside the library so a binary needs no source tree.
 pub const SFM_SCRIPT: &str = include_str!("../python/sfm_keyframe.py");
@@ -111,7 +111,7 @@ impl ExtraNoise {
     pub fn validate(&self) -> Result<()> {
         let [lo, hi] = self.outlier_relative_range;
         if !((0.0..=0.2).contains(&self.relative_sigma) && (0.0..=1.0).contains(&self.outlier_probability) && lo > 0.0 && hi >= lo && hi < 0.9) {
-            return Err(DataError::bad_parameter("extra_noise", format!("{self:?}"), "needs sigma in [0, 0.2], probability in [0, 1], 0 < lo <= hi < 0.9"));
+            return Err(SynthError::bad_parameter("extra_noise", format!("{self:?}"), "needs sigma in [0, 0.2], probability in [0, 1], 0 < lo <= hi < 0.9"));
         }
         Ok(())
     }
@@ -170,11 +170,11 @@ pub fn pycolmap_version(python: &str) -> Result<String> {
     let out = Command::new(python)
         .args(["-c", "import pycolmap; print(pycolmap.__version__)"])
         .output()
-        .map_err(|e| DataError::Sfm { python: python.to_string(), message: format!("cannot run the interpreter: {e}") })?;
+        .map_err(|e| SynthError::Sfm { python: python.to_string(), message: format!("cannot run the interpreter: {e}") })?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         let last = err.lines().last().unwrap_or("").to_string();
-        return Err(DataError::Sfm { python: python.to_string(), message: format!("cannot import pycolmap: {last}") });
+        return Err(SynthError::Sfm { python: python.to_string(), message: format!("cannot import pycolmap: {last}") });
     }
     Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
@@ -245,8 +245,8 @@ impl SfmOutput {
 
     /// Reads a result file.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-        serde_json::from_str(&text).map_err(|e| DataError::json(path, e))
+        let text = std::fs::read_to_string(path).map_err(|e| SynthError::io(path, e))?;
+        serde_json::from_str(&text).map_err(|e| SynthError::json(path, e))
     }
 }
 
@@ -300,10 +300,10 @@ pub fn run_jobs(
     if jobs.is_empty() {
         return Ok(());
     }
-    std::fs::create_dir_all(work_dir).map_err(|e| DataError::io(work_dir, e))?;
-    let abs = |p: &Path| std::path::absolute(p).map_err(|e| DataError::io(p, e));
+    std::fs::create_dir_all(work_dir).map_err(|e| SynthError::io(work_dir, e))?;
+    let abs = |p: &Path| std::path::absolute(p).map_err(|e| SynthError::io(p, e));
     let script = work_dir.join("sfm_keyframe.py");
-    crate::image_io::write_file(&script, SFM_SCRIPT.as_bytes())?;
+    terramesh_data::image_io::write_file(&script, SFM_SCRIPT.as_bytes())?;
     let spec = serde_json::json!({
         "image_dir": abs(image_dir)?,
         "work_dir": abs(work_dir)?,
@@ -321,12 +321,12 @@ pub fn run_jobs(
         }))).collect::<Result<Vec<_>>>()?,
     });
     let jobs_path = work_dir.join("jobs.json");
-    let text = serde_json::to_string_pretty(&spec).map_err(|e| DataError::json(&jobs_path, e))?;
-    crate::image_io::write_file(&jobs_path, text.as_bytes())?;
+    let text = serde_json::to_string_pretty(&spec).map_err(|e| SynthError::json(&jobs_path, e))?;
+    terramesh_data::image_io::write_file(&jobs_path, text.as_bytes())?;
     let log_path = work_dir.join("sfm.log");
-    let log = std::fs::File::create(&log_path).map_err(|e| DataError::io(&log_path, e))?;
+    let log = std::fs::File::create(&log_path).map_err(|e| SynthError::io(&log_path, e))?;
     let python = config.python.clone();
-    let sfm_err = |message: String| DataError::Sfm { python: python.clone(), message };
+    let sfm_err = |message: String| SynthError::Sfm { python: python.clone(), message };
     let mut child = Command::new(&config.python)
         .arg(&script)
         .arg(&jobs_path)

@@ -4,10 +4,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use terramesh_data::generate::{GenConfig, Preset, SplitSpec, read_manifest};
+use terramesh_synth::generate::{GenConfig, Preset, SplitSpec, read_manifest};
 use terramesh_data::layout::Dataset;
-use terramesh_data::trajectory::TrajectorySpec;
-use terramesh_data::{NoProgress, generate_dataset};
+use terramesh_synth::trajectory::TrajectorySpec;
+use terramesh_synth::{NoProgress, generate_dataset};
 
 /// A small, SfM-free configuration: 2 sequences of 3 x 2 keyframes at 96 x 96.
 fn config() -> GenConfig {
@@ -116,7 +116,7 @@ fn noiseless_sparse_depth_equals_the_dense_depth_at_its_pixels() {
             assert!(!mesh.faces.is_empty() && mesh.vertices.iter().all(|v| v.z > 300.0));
             frames += 1;
         }
-        let dsm = terramesh_data::dsm::Dsm::read(seq.dir(), "dsm").unwrap();
+        let dsm = terramesh_synth::dsm::Dsm::read(seq.dir(), "dsm").unwrap();
         assert!(dsm.heights.iter().all(|h| h.is_finite()));
     }
     assert_eq!(frames, 12);
@@ -129,9 +129,9 @@ fn bad_configurations_are_rejected_before_any_work() {
         GenConfig { sparse_counts: vec![], ..config() },
         GenConfig { splits: vec![], ..config() },
         GenConfig { dsm_resolution_m: 0.0, ..config() },
-        GenConfig { camera: terramesh_data::generate::CameraSpec { altitude_m: 2000.0, ..config().camera }, ..config() },
+        GenConfig { camera: terramesh_synth::generate::CameraSpec { altitude_m: 2000.0, ..config().camera }, ..config() },
     ] {
-        assert!(matches!(generate_dataset(&bad, dir.path(), &NoProgress), Err(terramesh_data::DataError::BadParameter { .. })));
+        assert!(matches!(generate_dataset(&bad, dir.path(), &NoProgress), Err(terramesh_synth::SynthError::BadParameter { .. })));
     }
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
 }

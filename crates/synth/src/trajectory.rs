@@ -9,7 +9,7 @@ use terramesh_mesh::glam::{DMat3, DVec2, DVec3};
 use terramesh_mesh::{Camera, Pose};
 
 use crate::world::Rect;
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// Shape and noise of a sweep.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -47,11 +47,11 @@ impl TrajectorySpec {
     /// Checks the ranges.
     pub fn validate(&self) -> Result<()> {
         if self.per_row < 1 || self.rows < 1 || self.per_row * self.rows < 2 {
-            return Err(DataError::bad_parameter("trajectory", format!("{} x {}", self.per_row, self.rows), "needs at least two keyframes"));
+            return Err(SynthError::bad_parameter("trajectory", format!("{} x {}", self.per_row, self.rows), "needs at least two keyframes"));
         }
         for (name, v) in [("row_overlap", self.row_overlap), ("column_overlap", self.column_overlap)] {
             if !(0.0..0.99).contains(&v) {
-                return Err(DataError::bad_parameter(name, v, "overlap must be in [0, 0.99)"));
+                return Err(SynthError::bad_parameter(name, v, "overlap must be in [0, 0.99)"));
             }
         }
         for (name, v) in [
@@ -60,11 +60,11 @@ impl TrajectorySpec {
             ("altitude_noise_m", self.altitude_noise_m),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(DataError::bad_parameter(name, v, "noise must be finite and >= 0"));
+                return Err(SynthError::bad_parameter(name, v, "noise must be finite and >= 0"));
             }
         }
         if self.attitude_noise_deg > 10.0 {
-            return Err(DataError::bad_parameter("attitude_noise_deg", self.attitude_noise_deg, "near-nadir views need <= 10 degrees"));
+            return Err(SynthError::bad_parameter("attitude_noise_deg", self.attitude_noise_deg, "near-nadir views need <= 10 degrees"));
         }
         Ok(())
     }
@@ -113,9 +113,9 @@ impl Trajectory {
     /// turn, stepping north. Overlaps are measured on the footprint at `altitude_m` depth.
     pub fn sweep(spec: &TrajectorySpec, camera: &Camera, centre: DVec2, altitude_m: f64, seed: u64) -> Result<Self> {
         spec.validate()?;
-        camera.validate().map_err(|e| DataError::mesh("<camera>", e))?;
+        camera.validate().map_err(|e| SynthError::mesh("<camera>", e))?;
         if !(altitude_m > 0.0 && altitude_m.is_finite()) {
-            return Err(DataError::bad_parameter("altitude_m", altitude_m, "must be finite and > 0"));
+            return Err(SynthError::bad_parameter("altitude_m", altitude_m, "must be finite and > 0"));
         }
         let footprint = DVec2::new(camera.width as f64 / camera.fx, camera.height as f64 / camera.fy) * altitude_m;
         let row_step_m = (1.0 - spec.row_overlap) * footprint.x;
@@ -142,7 +142,7 @@ impl Trajectory {
                     DMat3::IDENTITY
                 };
                 let world_from_camera = Pose::new(nadir_rotation() * noise, nominal_centre + jitter)
-                    .map_err(|e| DataError::mesh("<trajectory>", e))?;
+                    .map_err(|e| SynthError::mesh("<trajectory>", e))?;
                 keyframes.push(Keyframe { index: keyframes.len(), row, col, nominal_centre, world_from_camera });
             }
         }
@@ -185,7 +185,7 @@ pub fn footprint(camera: &Camera, world_from_camera: &Pose, z_lo: f64, z_hi: f64
         for z in [z_lo, z_hi] {
             let t = (z - centre.z) / dir.z;
             if !(dir.z < 0.0 && t > 0.0 && t.is_finite()) {
-                return Err(DataError::bad_parameter(
+                return Err(SynthError::bad_parameter(
                     "camera pose",
                     format!("centre {centre}, corner ray {dir}"),
                     "every image corner ray must point down at the ground, from above it",
@@ -248,6 +248,6 @@ mod tests {
     #[test]
     fn upward_rays_are_rejected() {
         let up = Pose::new(DMat3::IDENTITY, DVec3::new(0.0, 0.0, 100.0)).unwrap();
-        assert!(matches!(footprint(&camera(), &up, 0.0, 10.0), Err(DataError::BadParameter { .. })));
+        assert!(matches!(footprint(&camera(), &up, 0.0, 10.0), Err(SynthError::BadParameter { .. })));
     }
 }

@@ -1,10 +1,10 @@
 //! Rendered depth is the world's surface: at sampled pixels it equals an exact ray cast against the
 //! whole world mesh, and the ground-truth DSM agrees with the unprojected depth.
 
-use terramesh_data::dsm::Dsm;
-use terramesh_data::render::{RenderSettings, render_frame};
-use terramesh_data::trajectory::{Trajectory, TrajectorySpec, footprint};
-use terramesh_data::world::{SceneKind, World, WorldParams};
+use terramesh_synth::dsm::Dsm;
+use terramesh_synth::render::{RenderSettings, render_frame};
+use terramesh_synth::trajectory::{Trajectory, TrajectorySpec, footprint};
+use terramesh_synth::world::{SceneKind, World, WorldParams};
 use terramesh_mesh::Camera;
 use terramesh_mesh::glam::{DVec2, DVec3};
 

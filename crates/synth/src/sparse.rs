@@ -7,8 +7,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use terramesh_mesh::glam::DVec2;
 
-use crate::image_io::{DepthImage, SparseDepth, SparsePoint, depth_to_u16};
-use crate::{DataError, Result};
+use terramesh_data::image_io::{DepthImage, SparseDepthImage, SparsePoint, depth_to_u16};
+use crate::{SynthError, Result};
 
 /// A depth measured at a continuous image position (a triangulated feature, or a sampled pixel).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -28,9 +28,9 @@ pub struct SparsePair {
     /// Requested N.
     pub n: usize,
     /// Measured depth at the chosen pixels (as stored: quantised to the depth scale).
-    pub noisy: SparseDepth,
+    pub noisy: SparseDepthImage,
     /// Ground-truth depth at the same pixels (as stored in `Depths/`).
-    pub gt: SparseDepth,
+    pub gt: SparseDepthImage,
 }
 
 /// Why measurements were dropped before subsampling.
@@ -56,7 +56,7 @@ pub fn select(
     counts: &[usize],
     seed: u64,
 ) -> Result<(Vec<SparsePair>, Dropped)> {
-    crate::image_io::check_scale(scale)?;
+    terramesh_data::image_io::check_scale(scale)?;
     let (w, h) = (gt_depth.width, gt_depth.height);
     let mut dropped = Dropped::default();
     let mut kept: Vec<(u32, u32, f64, f64, usize)> = Vec::with_capacity(measurements.len());
@@ -85,12 +85,12 @@ pub fn select(
     let mut pairs = Vec::with_capacity(counts.len());
     for &n in counts {
         if n == 0 {
-            return Err(DataError::bad_parameter("sparse count", n, "must be > 0"));
+            return Err(SynthError::bad_parameter("sparse count", n, "must be > 0"));
         }
         let chosen = &kept[..n.min(kept.len())];
         let noisy = chosen.iter().map(|&(row, col, d, _, _)| SparsePoint { row, col, depth_m: d }).collect();
         let gt = chosen.iter().map(|&(row, col, _, _, _)| SparsePoint { row, col, depth_m: gt_depth.get(row, col) }).collect();
-        pairs.push(SparsePair { n, noisy: SparseDepth::from_points(w, h, noisy)?, gt: SparseDepth::from_points(w, h, gt)? });
+        pairs.push(SparsePair { n, noisy: SparseDepthImage::from_points(w, h, noisy)?, gt: SparseDepthImage::from_points(w, h, gt)? });
     }
     Ok((pairs, dropped))
 }
@@ -183,17 +183,17 @@ impl NoiseStats {
 
     /// Statistics of a noisy sparse depth against the ground truth at the same pixels. Fails when the
     /// two do not hold the same pixels.
-    pub fn from_sparse(noisy: &SparseDepth, gt: &SparseDepth) -> Result<Self> {
+    pub fn from_sparse(noisy: &SparseDepthImage, gt: &SparseDepthImage) -> Result<Self> {
         Ok(Self::from_pairs(pair_up(noisy, gt)?))
     }
 }
 
 /// The (noisy, gt) depth pairs of two sparse depths over the same pixels.
-pub fn pair_up(noisy: &SparseDepth, gt: &SparseDepth) -> Result<Vec<(f64, f64)>> {
+pub fn pair_up(noisy: &SparseDepthImage, gt: &SparseDepthImage) -> Result<Vec<(f64, f64)>> {
     let same = noisy.points.len() == gt.points.len()
         && noisy.points.iter().zip(&gt.points).all(|(a, b)| (a.row, a.col) == (b.row, b.col));
     if !same {
-        return Err(DataError::bad_parameter(
+        return Err(SynthError::bad_parameter(
             "sparse depth pair",
             format!("{} vs {} points", noisy.points.len(), gt.points.len()),
             "noisy and noiseless sparse depth must hold the same pixels",
@@ -233,7 +233,7 @@ mod tests {
                 assert!(a.depth_m < 999.0, "the duplicate with the larger error must lose");
             }
         }
-        let px = |s: &SparseDepth| s.points.iter().map(|p| (p.row, p.col)).collect::<std::collections::BTreeSet<_>>();
+        let px = |s: &SparseDepthImage| s.points.iter().map(|p| (p.row, p.col)).collect::<std::collections::BTreeSet<_>>();
         assert!(px(&pairs[0].noisy).is_subset(&px(&pairs[1].noisy)));
         assert!(px(&pairs[1].noisy).is_subset(&px(&pairs[2].noisy)));
         let again = select(&ms, &gt, 64.0, &[10, 40, 500], 9).unwrap().0;

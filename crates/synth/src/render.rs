@@ -11,10 +11,10 @@ use terramesh_mesh::glam::{DMat3, DVec2, DVec3};
 use terramesh_mesh::{Camera, Pose, TriMesh};
 use terramesh_render::{Fragments, RasterOptions};
 
-use crate::image_io::{DepthImage, RgbImage};
+use terramesh_data::image_io::{DepthImage, RgbImage};
 use crate::trajectory::footprint;
 use crate::world::{Rect, Surface, World};
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// How to render a keyframe.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -37,10 +37,10 @@ impl RenderSettings {
     /// Checks the ranges.
     pub fn validate(&self) -> Result<()> {
         if !(1..=4).contains(&self.supersample) {
-            return Err(DataError::bad_parameter("supersample", self.supersample, "must be 1, 2, 3 or 4"));
+            return Err(SynthError::bad_parameter("supersample", self.supersample, "must be 1, 2, 3 or 4"));
         }
         if self.shadow_map_px > 8192 {
-            return Err(DataError::bad_parameter("shadow_map_px", self.shadow_map_px, "must be at most 8192"));
+            return Err(SynthError::bad_parameter("shadow_map_px", self.shadow_map_px, "must be at most 8192"));
         }
         Ok(())
     }
@@ -60,8 +60,8 @@ pub struct RenderedFrame {
     pub visible_mesh: TriMesh,
 }
 
-fn render_error(what: &str, e: terramesh_render::RenderError) -> DataError {
-    DataError::Render { what: what.to_string(), message: e.to_string() }
+fn render_error(what: &str, e: terramesh_render::RenderError) -> SynthError {
+    SynthError::Render { what: what.to_string(), message: e.to_string() }
 }
 
 /// The part of the world a camera can see (with a margin), checked to lie inside the world.
@@ -69,7 +69,7 @@ pub fn view_rect(world: &World, camera: &Camera, world_from_camera: &Pose) -> Re
     let (z_lo, z_hi) = world.z_range();
     let r = footprint(camera, world_from_camera, z_lo - 0.5, z_hi + 0.5)?.expand(3.0);
     if !world.terrain.extent().contains_rect(&r) {
-        return Err(DataError::bad_parameter(
+        return Err(SynthError::bad_parameter(
             "world extent",
             format!("{:?} does not hold the view {:?}", world.terrain.extent(), r),
             "the world must cover everything every keyframe sees",
@@ -126,7 +126,7 @@ pub fn render_frame_moving(
     let surfaces = coarse.face_ids().iter().map(|&f| (f != terramesh_render::NO_FACE).then(|| view.surfaces[f as usize])).collect();
 
     let ss = settings.supersample;
-    let fine = camera.scaled(ss as f64).map_err(|e| DataError::mesh("<camera>", e))?;
+    let fine = camera.scaled(ss as f64).map_err(|e| SynthError::mesh("<camera>", e))?;
     let frags = terramesh_render::rasterize_with(&mesh_cam, &fine, &opts).map_err(|e| render_error("keyframe colour", e))?;
     // World position (relative to the view centre, for f32 precision) and normal at every subpixel.
     let origin = rect.centre().extend(0.0);
@@ -248,11 +248,11 @@ impl ShadowMap {
         let x_axis = z_axis.cross(DVec3::Z).normalize_or(DVec3::X);
         let y_axis = z_axis.cross(x_axis);
         let world_from_sun = Pose::new(DMat3::from_cols(x_axis, y_axis, z_axis), centre + to_sun * distance)
-            .map_err(|e| DataError::mesh("<sun camera>", e))?;
+            .map_err(|e| SynthError::mesh("<sun camera>", e))?;
         let size = settings.shadow_map_px;
         let f = 0.5 * size as f64 * distance / radius;
         let camera = Camera::new(f, f, 0.5 * size as f64, 0.5 * size as f64, size, size)
-            .map_err(|e| DataError::mesh("<sun camera>", e))?;
+            .map_err(|e| SynthError::mesh("<sun camera>", e))?;
         let sun_from_world = world_from_sun.inverse();
         let opts = RasterOptions { near_m: 1e-3, parallel: settings.parallel };
         let fragments = terramesh_render::rasterize_with(&mesh.mesh.transformed(&sun_from_world), &camera, &opts)

@@ -18,11 +18,11 @@ use rand_chacha::rand_core::SeedableRng;
 use terramesh_mesh::glam::DVec2;
 use terramesh_mesh::{Camera, Pose};
 
-use crate::image_io::{DepthImage, RgbImage};
+use terramesh_data::image_io::{DepthImage, RgbImage};
 use crate::noise::{derive_seed, fbm2, hash3, unit};
 use crate::render::RenderedFrame;
 use crate::world::Surface;
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// Sensor and encoding degradations of one image.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -125,13 +125,13 @@ impl CaptureSpec {
         ];
         for (name, v, max) in nonneg {
             if !(v >= 0.0 && v <= max) {
-                return Err(DataError::bad_parameter(name, v, "capture parameter out of its range [0, max]"));
+                return Err(SynthError::bad_parameter(name, v, "capture parameter out of its range [0, max]"));
             }
         }
         if let Some(q) = self.jpeg_quality
             && !(1..=100).contains(&q)
         {
-            return Err(DataError::bad_parameter("jpeg_quality", q, "must be in 1..=100"));
+            return Err(SynthError::bad_parameter("jpeg_quality", q, "must be in 1..=100"));
         }
         if let Some(h) = &self.holes {
             for (name, v) in [
@@ -140,11 +140,11 @@ impl CaptureSpec {
                 ("canopy_edge_probability", h.canopy_edge_probability),
             ] {
                 if !(0.0..=1.0).contains(&v) {
-                    return Err(DataError::bad_parameter(name, v, "must be a probability in [0, 1]"));
+                    return Err(SynthError::bad_parameter(name, v, "must be a probability in [0, 1]"));
                 }
             }
             if !(h.dropout_scale_m > 0.0 && h.canopy_edge_jump_m > 0.0 && h.canopy_edge_px >= 0.0 && h.canopy_edge_px <= 8.0) {
-                return Err(DataError::bad_parameter("holes", format!("{h:?}"), "needs scale and jump > 0 and edge width in [0, 8] px"));
+                return Err(SynthError::bad_parameter("holes", format!("{h:?}"), "needs scale and jump > 0 and edge width in [0, 8] px"));
             }
         }
         Ok(())
@@ -400,9 +400,9 @@ pub fn jpeg_round_trip(pixels: &[[u8; 3]], width: u32, height: u32, quality: u8)
     let mut bytes = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality)
         .write_image(&raw, width, height, image::ExtendedColorType::Rgb8)
-        .map_err(|source| DataError::Image { path: "<jpeg round trip>".into(), source })?;
+        .map_err(|source| SynthError::Image { what: "jpeg round trip", source })?;
     let decoded = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg)
-        .map_err(|source| DataError::Image { path: "<jpeg round trip>".into(), source })?
+        .map_err(|source| SynthError::Image { what: "jpeg round trip", source })?
         .to_rgb8();
     Ok(decoded.pixels().map(|p| p.0).collect())
 }

@@ -21,7 +21,7 @@ use self::roads::RoadNetwork;
 use self::scene::PatternSeeds;
 use self::terrain::Heightfield;
 use crate::noise;
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// An axis-aligned rectangle in the ground plane (world x, y in metres).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -211,19 +211,19 @@ impl World {
         let WorldParams { kind, seed, extent, terrain_spacing_m, max_building_m } = *params;
         let size = extent.max - extent.min;
         if !(size.x > 0.0 && size.y > 0.0 && size.is_finite()) {
-            return Err(DataError::bad_parameter("world extent", format!("{extent:?}"), "must be a finite, non-empty rectangle"));
+            return Err(SynthError::bad_parameter("world extent", format!("{extent:?}"), "must be a finite, non-empty rectangle"));
         }
         if !(terrain_spacing_m > 0.0 && terrain_spacing_m.is_finite())
             || (size.x / terrain_spacing_m + 2.0) * (size.y / terrain_spacing_m + 2.0) > MAX_TERRAIN_VERTICES
         {
-            return Err(DataError::bad_parameter(
+            return Err(SynthError::bad_parameter(
                 "terrain_spacing_m",
                 terrain_spacing_m,
                 "must be > 0 and give at most 5e7 terrain vertices over the world",
             ));
         }
         if !(max_building_m > 2.0 && max_building_m.is_finite()) {
-            return Err(DataError::bad_parameter("max_building_m", max_building_m, "must be a finite height above 2 m"));
+            return Err(SynthError::bad_parameter("max_building_m", max_building_m, "must be a finite height above 2 m"));
         }
         let terrain_seed = noise::derive_seed(seed, 1);
         let terrain = Heightfield::sample(extent.expand(2.0 * terrain_spacing_m), terrain_spacing_m, |p| {
@@ -374,9 +374,9 @@ mod tests {
     #[test]
     fn bad_parameters_are_typed_errors() {
         let p = WorldParams { terrain_spacing_m: 0.0, ..params(SceneKind::Rural) };
-        assert!(matches!(World::generate(&p), Err(DataError::BadParameter { name: "terrain_spacing_m", .. })));
+        assert!(matches!(World::generate(&p), Err(SynthError::BadParameter { name: "terrain_spacing_m", .. })));
         let p = WorldParams { extent: Rect::new(DVec2::ZERO, DVec2::new(0.0, 5.0)), ..params(SceneKind::Rural) };
-        assert!(matches!(World::generate(&p), Err(DataError::BadParameter { .. })));
+        assert!(matches!(World::generate(&p), Err(SynthError::BadParameter { .. })));
     }
 
     #[test]

@@ -8,9 +8,9 @@
 use std::path::{Path, PathBuf};
 
 use crate::generate::Manifest;
-use crate::image_io::RgbImage;
-use crate::layout::Sequence;
-use crate::{DataError, Result};
+use terramesh_data::image_io::RgbImage;
+use terramesh_data::layout::Sequence;
+use crate::{SynthError, Result};
 
 /// Keyframes per contact sheet at most (spread evenly over the sequence).
 pub const PREVIEW_FRAMES: usize = 4;
@@ -23,13 +23,13 @@ const GAP: usize = 6;
 /// and returns their paths.
 pub fn write_previews(dataset_dir: &Path, manifest: &Manifest) -> Result<Vec<PathBuf>> {
     let dir = dataset_dir.join("preview");
-    std::fs::create_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
+    std::fs::create_dir_all(&dir).map_err(|e| SynthError::io(&dir, e))?;
     let mut out = Vec::new();
     for s in &manifest.sequences {
         let seq = Sequence::open(dataset_dir.join(&s.plan.split).join(&s.plan.name), manifest.dataset_depth_scale())?;
         let sheet = contact_sheet(&seq)?;
         let path = dir.join(format!("{}_{}.png", s.plan.split, s.plan.name));
-        crate::image_io::write_rgb_png(&path, &sheet)?;
+        terramesh_data::image_io::write_rgb_png(&path, &sheet)?;
         out.push(path);
     }
     Ok(out)
@@ -39,7 +39,7 @@ pub fn write_previews(dataset_dir: &Path, manifest: &Manifest) -> Result<Vec<Pat
 pub fn contact_sheet(seq: &Sequence) -> Result<RgbImage> {
     let ids = seq.frame_ids()?;
     if ids.is_empty() {
-        return Err(DataError::bad_parameter("sequence", seq.dir().display(), "has no keyframes to preview"));
+        return Err(SynthError::bad_parameter("sequence", seq.dir().display(), "has no keyframes to preview"));
     }
     let picks: Vec<&String> = if ids.len() <= PREVIEW_FRAMES {
         ids.iter().collect()
@@ -49,7 +49,7 @@ pub fn contact_sheet(seq: &Sequence) -> Result<RgbImage> {
     let n_sparse = seq.sparse_counts(true)?.into_iter().filter(|&n| n <= 1000).max();
     let first = seq.read_image(picks[0])?;
     let t = first.width.max(first.height).min(256) as usize;
-    let depths: Vec<_> = picks.iter().map(|id| seq.read_depth(id)).collect::<Result<_>>()?;
+    let depths: Vec<_> = picks.iter().map(|id| seq.read_depth(id)).collect::<std::result::Result<_, _>>()?;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for d in &depths {
         for &v in d.depth_m.iter().filter(|&&v| v > 0.0) {
@@ -117,7 +117,7 @@ pub fn contact_sheet(seq: &Sequence) -> Result<RgbImage> {
         }
         sheet.text(x_rgb + 2, y0 + 2, id, [255, 255, 255]);
     }
-    RgbImage::new(width as u32, height as u32, sheet.pixels)
+    Ok(RgbImage::new(width as u32, height as u32, sheet.pixels)?)
 }
 
 /// Green (0) through yellow (0.5) to red (1 and above).

@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use terramesh_data::capture::CaptureSpec;
-use terramesh_data::generate::{GenConfig, Preset, read_manifest};
+use terramesh_synth::capture::CaptureSpec;
+use terramesh_synth::generate::{GenConfig, Preset, read_manifest};
 use terramesh_data::layout::Dataset;
-use terramesh_data::{NoProgress, generate_dataset};
+use terramesh_synth::{NoProgress, generate_dataset};
 
 /// Every file under `dir` (relative path -> bytes), except the run's timings.
 fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {

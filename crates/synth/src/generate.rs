@@ -17,14 +17,14 @@ use terramesh_mesh::{Camera, CamsFile, Pose};
 
 use crate::capture::{CaptureSeeds, CaptureSpec, capture};
 use crate::dsm::{Dsm, DsmMeta};
-use crate::layout::{SPARSE_COUNTS, Sequence, frame_id};
+use terramesh_data::layout::{SPARSE_COUNTS, Sequence, frame_id};
 use crate::noise::derive_seed;
 use crate::render::{RenderSettings, SceneMotion, render_frame_moving, view_rect};
 use crate::sfm::{ExtraNoise, SfmConfig, SfmEvent, SfmJob, SfmOutput};
 use crate::sparse::{Dropped, Measurement, NoiseStats, pair_up, random_pixels, select};
 use crate::trajectory::{Trajectory, TrajectorySpec};
 use crate::world::{Rect, SceneKind, World, WorldParams};
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// Bumped whenever generated content changes for the same parameters (it is part of every
 /// fingerprint, so a re-run after such a change regenerates instead of mixing versions).
@@ -125,7 +125,7 @@ impl CameraSpec {
     /// The pinhole camera.
     pub fn camera(&self) -> Result<Camera> {
         Camera::new(self.focal_px, self.focal_px, self.width as f64 / 2.0, self.height as f64 / 2.0, self.width, self.height)
-            .map_err(|e| DataError::mesh("<camera>", e))
+            .map_err(|e| SynthError::mesh("<camera>", e))
     }
 
     /// Metres on the ground per pixel at the nominal depth.
@@ -267,54 +267,54 @@ impl GenConfig {
         self.trajectory.validate()?;
         self.render.validate()?;
         self.capture.validate()?;
-        crate::image_io::check_scale(self.camera.depth_scale)?;
+        terramesh_data::image_io::check_scale(self.camera.depth_scale)?;
         for c in std::iter::once(&self.camera).chain(&self.camera_mix) {
             c.camera()?;
             let [lo, hi] = c.altitude_bounds_m();
             if !(c.altitude_m > 5.0 && c.altitude_m.is_finite() && lo > 5.0 && hi >= lo && hi.is_finite()) {
-                return Err(DataError::bad_parameter("altitude_m", format!("{} in {:?}", c.altitude_m, c.altitude_range_m), "must be finite and > 5 m"));
+                return Err(SynthError::bad_parameter("altitude_m", format!("{} in {:?}", c.altitude_m, c.altitude_range_m), "must be finite and > 5 m"));
             }
             if (c.altitude_m.max(hi) + 40.0) * c.depth_scale > 65535.0 {
-                return Err(DataError::bad_parameter(
+                return Err(SynthError::bad_parameter(
                     "altitude_m",
                     c.altitude_m.max(hi),
                     "altitude + 40 m of relief must fit in 16 bits at the depth scale (65535 / scale metres)",
                 ));
             }
             if c.depth_scale != self.camera.depth_scale {
-                return Err(DataError::bad_parameter("camera_mix depth_scale", c.depth_scale, "every camera of a dataset must use the dataset's depth scale (camera.depth_scale)"));
+                return Err(SynthError::bad_parameter("camera_mix depth_scale", c.depth_scale, "every camera of a dataset must use the dataset's depth scale (camera.depth_scale)"));
             }
         }
         if self.splits.is_empty() || self.splits.iter().all(|s| s.sequences == 0) {
-            return Err(DataError::bad_parameter("splits", format!("{:?}", self.splits), "need at least one sequence"));
+            return Err(SynthError::bad_parameter("splits", format!("{:?}", self.splits), "need at least one sequence"));
         }
         for s in &self.splits {
             if s.name.is_empty() || s.name.contains(['/', '\\']) || s.name.starts_with('.') {
-                return Err(DataError::bad_parameter("split name", &s.name, "must be a plain folder name"));
+                return Err(SynthError::bad_parameter("split name", &s.name, "must be a plain folder name"));
             }
         }
         if self.scene_kinds.is_empty() {
-            return Err(DataError::bad_parameter("scene_kinds", "[]", "need at least one scene kind"));
+            return Err(SynthError::bad_parameter("scene_kinds", "[]", "need at least one scene kind"));
         }
         if self.sparse_counts.is_empty() || self.sparse_counts.contains(&0) {
-            return Err(DataError::bad_parameter("sparse_counts", format!("{:?}", self.sparse_counts), "need one or more N > 0"));
+            return Err(SynthError::bad_parameter("sparse_counts", format!("{:?}", self.sparse_counts), "need one or more N > 0"));
         }
         if let Some(sfm) = &self.sfm {
             if !(1..=4).contains(&sfm.image_scale) {
-                return Err(DataError::bad_parameter("sfm image_scale", sfm.image_scale, "must be 1, 2, 3 or 4"));
+                return Err(SynthError::bad_parameter("sfm image_scale", sfm.image_scale, "must be 1, 2, 3 or 4"));
             }
             if sfm.max_alignment_rms_ratio.is_nan() || sfm.max_alignment_rms_ratio <= 0.0 || sfm.max_attempts == 0 {
-                return Err(DataError::bad_parameter("sfm", format!("{sfm:?}"), "needs max_alignment_rms_ratio > 0 and max_attempts >= 1"));
+                return Err(SynthError::bad_parameter("sfm", format!("{sfm:?}"), "needs max_alignment_rms_ratio > 0 and max_attempts >= 1"));
             }
             if let Some(extra) = &sfm.extra_noise {
                 extra.validate()?;
             }
         }
         if !(self.terrain_spacing_m >= 0.1 && self.terrain_spacing_m <= 20.0) {
-            return Err(DataError::bad_parameter("terrain_spacing_m", self.terrain_spacing_m, "must be in [0.1, 20] m"));
+            return Err(SynthError::bad_parameter("terrain_spacing_m", self.terrain_spacing_m, "must be in [0.1, 20] m"));
         }
         if !(self.dsm_resolution_m >= 0.02 && self.dsm_resolution_m <= 50.0) {
-            return Err(DataError::bad_parameter("dsm_resolution_m", self.dsm_resolution_m, "must be in [0.02, 50] m"));
+            return Err(SynthError::bad_parameter("dsm_resolution_m", self.dsm_resolution_m, "must be in [0.02, 50] m"));
         }
         Ok(())
     }
@@ -620,8 +620,8 @@ fn to_json<T: serde::Serialize>(v: &T) -> serde_json::Value {
 }
 
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| DataError::json(path, e))?;
-    crate::image_io::write_file(path, text.as_bytes())
+    let text = serde_json::to_string_pretty(value).map_err(|e| SynthError::json(path, e))?;
+    Ok(terramesh_data::image_io::write_file(path, text.as_bytes())?)
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Option<T> {
@@ -631,7 +631,7 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Option<T> {
 /// Generates (or completes) the dataset of `config` in `out_dir`.
 pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progress) -> Result<GenReport> {
     config.validate()?;
-    std::fs::create_dir_all(out_dir).map_err(|e| DataError::io(out_dir, e))?;
+    std::fs::create_dir_all(out_dir).map_err(|e| SynthError::io(out_dir, e))?;
     let pycolmap_version = match &config.sfm {
         Some(sfm) => Some(crate::sfm::pycolmap_version(&sfm.python)?),
         None => None,
@@ -749,10 +749,10 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
             if config.write_meshes {
                 let path = seq.mesh_path(id, "ply");
                 if let Some(dir) = path.parent() {
-                    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+                    std::fs::create_dir_all(dir).map_err(|e| SynthError::io(dir, e))?;
                 }
                 terramesh_mesh::io::write_ply(&path, &frame.visible_mesh, terramesh_mesh::io::PlyFormat::BinaryLittleEndian)
-                    .map_err(|e| DataError::mesh(&path, e))?;
+                    .map_err(|e| SynthError::mesh(&path, e))?;
             }
             state.frames.insert(
                 id.clone(),
@@ -823,11 +823,11 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
                     .collect();
                 let k_img = sfm.image_scale;
                 let (image_dir, sfm_camera) = if k_img == 1 {
-                    (seq.dir().join(crate::layout::dirs::IMAGES), camera)
+                    (seq.dir().join(terramesh_data::layout::dirs::IMAGES), camera)
                 } else {
                     // Sharper renderings of the keyframes the jobs need, for SfM only.
                     let dir = work.join("images");
-                    let sharp = camera.scaled(k_img as f64).map_err(|e| DataError::mesh("<camera>", e))?;
+                    let sharp = camera.scaled(k_img as f64).map_err(|e| SynthError::mesh("<camera>", e))?;
                     let mut needed: Vec<usize> = jobs.iter().flat_map(|j| j.images.iter()).filter_map(|n| ids.iter().position(|id| format!("{id}.png") == *n)).collect();
                     needed.sort_unstable();
                     needed.dedup();
@@ -838,7 +838,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
                             let pose = &trajectory.keyframes[k].world_from_camera;
                             let frame = render_frame_moving(&world, &sharp, pose, &config.render, motion(k))?;
                             let shot = capture(&config.capture, &frame, &sharp, pose, k_img as f64, capture_seeds(k))?;
-                            crate::image_io::write_rgb_png(&path, &shot.rgb)?;
+                            terramesh_data::image_io::write_rgb_png(&path, &shot.rgb)?;
                         }
                         progress.advance(1);
                     }
@@ -852,7 +852,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
                     match ev {
                         SfmEvent::Extracted { .. } | SfmEvent::Matched { .. } => progress.advance(1),
                         SfmEvent::Job { id, .. } => {
-                            let k = ids.iter().position(|x| *x == id).ok_or_else(|| DataError::bad_parameter("sfm job id", &id, "unknown frame"))?;
+                            let k = ids.iter().position(|x| *x == id).ok_or_else(|| SynthError::bad_parameter("sfm job id", &id, "unknown frame"))?;
                             let mut out = SfmOutput::read(&outputs[&id])?;
                             out.scale_image_positions(1.0 / k_img as f64);
                             writer.write_sfm_frame(k, &out, sfm, progress)?;
@@ -1009,9 +1009,9 @@ impl SparseWriter<'_> {
         derive_seed(self.plan.world_seed, 10_000 + k as u64)
     }
 
-    fn gt_depth(&self, k: usize) -> Result<crate::image_io::DepthImage> {
+    fn gt_depth(&self, k: usize) -> Result<terramesh_data::image_io::DepthImage> {
         // As stored: exactly what a reader of Depths/ gets.
-        self.seq.read_depth(&self.ids[k])
+        Ok(self.seq.read_depth(&self.ids[k])?)
     }
 
     fn write_pairs(&mut self, k: usize, measurements: &[Measurement], noisy: bool, sfm: Option<SfmRecord>) -> Result<()> {
@@ -1027,7 +1027,7 @@ impl SparseWriter<'_> {
             self.seq.write_sparse(&id, p.n, false, &p.gt)?;
             counts.insert(p.n, p.gt.len());
         }
-        let record = self.state.frames.get_mut(&id).ok_or_else(|| DataError::bad_parameter("frame", &id, "rendered before its sparse depth"))?;
+        let record = self.state.frames.get_mut(&id).ok_or_else(|| SynthError::bad_parameter("frame", &id, "rendered before its sparse depth"))?;
         record.sparse_fingerprint = Some(self.sparse_fp[k].clone());
         record.sfm = sfm;
         record.counts = counts;
@@ -1090,6 +1090,6 @@ impl SparseWriter<'_> {
 /// Reads `manifest.json` of a generated dataset.
 pub fn read_manifest(dataset_dir: &Path) -> Result<Manifest> {
     let path = dataset_dir.join("manifest.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| DataError::json(&path, e))
+    let text = std::fs::read_to_string(&path).map_err(|e| SynthError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| SynthError::json(&path, e))
 }

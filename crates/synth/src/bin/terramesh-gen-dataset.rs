@@ -6,10 +6,10 @@ use std::sync::Mutex;
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
-use terramesh_data::capture::CaptureSpec;
-use terramesh_data::generate::{CameraSpec, GenConfig, Preset, Progress, SplitSpec, Stage};
-use terramesh_data::sfm::{Alignment, default_python};
-use terramesh_data::world::SceneKind;
+use terramesh_synth::capture::CaptureSpec;
+use terramesh_synth::generate::{CameraSpec, GenConfig, Preset, Progress, SplitSpec, Stage};
+use terramesh_synth::sfm::{Alignment, default_python};
+use terramesh_synth::world::SceneKind;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum PresetArg {
@@ -319,7 +319,7 @@ fn main() -> anyhow::Result<()> {
     overall.set_message("dataset");
     let bars = Bars { multi, overall: overall.clone(), current: Mutex::new(None) };
     let start = std::time::Instant::now();
-    let report = terramesh_data::generate_dataset(&config, &args.out, &bars)
+    let report = terramesh_synth::generate_dataset(&config, &args.out, &bars)
         .with_context(|| format!("generating the dataset in {}", args.out.display()))?;
     overall.finish();
     println!("wrote {} sequences to {} in {:.1} s", report.manifest.sequences.len(), args.out.display(), start.elapsed().as_secs_f64());
@@ -342,7 +342,7 @@ fn main() -> anyhow::Result<()> {
     }
     println!("  pixels without data: {:.2} %", 100.0 * report.manifest.hole_fraction);
     if args.preview {
-        let written = terramesh_data::preview::write_previews(&args.out, &report.manifest)
+        let written = terramesh_synth::preview::write_previews(&args.out, &report.manifest)
             .with_context(|| format!("writing contact sheets in {}", args.out.display()))?;
         for p in written {
             println!("  preview {}", p.display());

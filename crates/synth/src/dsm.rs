@@ -12,9 +12,10 @@ use std::path::Path;
 use terramesh_mesh::TriMesh;
 use terramesh_mesh::glam::DVec2;
 
-use crate::image_io::{read_u16_png, write_u16_png};
+use terramesh_data::DataError;
+use terramesh_data::image_io::{read_u16_png, write_u16_png};
 use crate::world::Rect;
-use crate::{DataError, Result};
+use crate::{SynthError, Result};
 
 /// A north-up height grid, heights in metres (`NaN` = no surface).
 #[derive(Clone, Debug, PartialEq)]
@@ -65,7 +66,7 @@ impl Dsm {
         let size = (area.max - area.min) / resolution_m;
         let valid = resolution_m > 0.0 && resolution_m.is_finite() && size.x >= 1.0 && size.y >= 1.0;
         if !valid || size.x * size.y > 1e9 {
-            return Err(DataError::bad_parameter(
+            return Err(SynthError::bad_parameter(
                 "dsm resolution_m",
                 resolution_m,
                 "must be > 0 and give between 1 and 1e9 cells over the area",
@@ -137,7 +138,7 @@ impl Dsm {
     /// Writes `dir/<stem>.png` and `dir/<stem>.json` (heights stored at `height_scale` values per
     /// metre above an offset 1 m below the lowest surface).
     pub fn write(&self, dir: &Path, stem: &str, height_scale: f64) -> Result<DsmMeta> {
-        crate::image_io::check_scale(height_scale)?;
+        terramesh_data::image_io::check_scale(height_scale)?;
         let lowest = self.heights.iter().copied().filter(|h| !h.is_nan()).fold(f64::INFINITY, f64::min);
         let offset = if lowest.is_finite() { lowest.floor() - 1.0 } else { 0.0 };
         let png = dir.join(format!("{stem}.png"));
@@ -153,7 +154,7 @@ impl Dsm {
                 if (1.0..=65535.0).contains(&v) {
                     Ok(v as u16)
                 } else {
-                    Err(DataError::DepthOutOfRange { path: png.clone(), depth_m: h - offset, pixel, scale: height_scale })
+                    Err(SynthError::Data(DataError::DepthOutOfRange { path: png.clone(), depth_m: h - offset, pixel, scale: height_scale }))
                 }
             })
             .collect::<Result<_>>()?;
@@ -170,21 +171,21 @@ impl Dsm {
             png: format!("{stem}.png"),
         };
         let json_path = dir.join(format!("{stem}.json"));
-        let text = serde_json::to_string_pretty(&meta).map_err(|e| DataError::json(&json_path, e))?;
-        terramesh_mesh::io::write_atomic(&json_path, text.as_bytes()).map_err(|e| DataError::mesh(&json_path, e))?;
+        let text = serde_json::to_string_pretty(&meta).map_err(|e| SynthError::json(&json_path, e))?;
+        terramesh_mesh::io::write_atomic(&json_path, text.as_bytes()).map_err(|e| SynthError::mesh(&json_path, e))?;
         Ok(meta)
     }
 
     /// Reads `dir/<stem>.json` and the PNG it names.
     pub fn read(dir: &Path, stem: &str) -> Result<Self> {
         let json_path = dir.join(format!("{stem}.json"));
-        let text = std::fs::read_to_string(&json_path).map_err(|e| DataError::io(&json_path, e))?;
-        let meta: DsmMeta = serde_json::from_str(&text).map_err(|e| DataError::json(&json_path, e))?;
-        crate::image_io::check_scale(meta.height_scale)?;
+        let text = std::fs::read_to_string(&json_path).map_err(|e| SynthError::io(&json_path, e))?;
+        let meta: DsmMeta = serde_json::from_str(&text).map_err(|e| SynthError::json(&json_path, e))?;
+        terramesh_data::image_io::check_scale(meta.height_scale)?;
         let png = dir.join(&meta.png);
         let (w, h, values) = read_u16_png(&png)?;
         if (w, h) != (meta.width, meta.height) {
-            return Err(DataError::SizeMismatch { path: png, got_w: w, got_h: h, want_w: meta.width, want_h: meta.height });
+            return Err(SynthError::Data(DataError::SizeMismatch { path: png, got_w: w, got_h: h, want_w: meta.width, want_h: meta.height }));
         }
         let heights = values
             .iter()

@@ -2,10 +2,10 @@
 //! shadow map) and 512 x 512 (the paper preset: 2x supersampling, 2048 px shadow map), suburban scene.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use terramesh_data::generate::CameraSpec;
-use terramesh_data::render::{RenderSettings, render_frame};
-use terramesh_data::trajectory::{Trajectory, TrajectorySpec};
-use terramesh_data::world::{SceneKind, World, WorldParams};
+use terramesh_synth::generate::CameraSpec;
+use terramesh_synth::render::{RenderSettings, render_frame};
+use terramesh_synth::trajectory::{Trajectory, TrajectorySpec};
+use terramesh_synth::world::{SceneKind, World, WorldParams};
 use terramesh_mesh::glam::DVec2;
 
 fn bench(c: &mut Criterion) {
