@@ -11,7 +11,7 @@
 //! read datasets (`terramesh-data`).
 //!
 //! ```
-//! use terramesh_init::{InitConfig, Initializer, DepthMeasurement};
+//! use terramesh_init::{DepthMeasurement, InitConfig, Initializer};
 //! use terramesh_mesh::{Camera, GridMesh};
 //!
 //! let camera = Camera::new(2560.0, 2560.0, 256.0, 256.0, 512, 512)?;
@@ -40,4 +40,4 @@ pub use sdtri::{SdTriDiagnostics, SdTriResult, sd_tri};
 pub use solver::{
     Factorization, FillOrdering, InitDiagnostics, InitResult, Initializer, SolverOptions, interpolate_depth,
 };
-pub use sparse_depth::{Rejection, Rejections, DepthMeasurement, depth_image_from_sparse, sparse_from_depth_image};
+pub use sparse_depth::{DepthMeasurement, Rejection, Rejections, depth_image_from_sparse, sparse_from_depth_image};

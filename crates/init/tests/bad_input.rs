@@ -1,7 +1,7 @@
 //! Bad input gets a typed error or is skipped and counted; never a panic or a NaN mesh.
 
 use terramesh_init::{
-    InitConfig, InitError, Initializer, Rejections, DepthMeasurement, depth_image_from_sparse, sd_tri,
+    DepthMeasurement, InitConfig, InitError, Initializer, Rejections, depth_image_from_sparse, sd_tri,
     sparse_from_depth_image,
 };
 use terramesh_mesh::{Camera, GridMesh};

@@ -5,8 +5,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use terramesh_init::synthetic::SyntheticScene;
 use terramesh_init::{
-    GradientDescentConfig, InitConfig, InitError, Initializer, DepthMeasurement, gradient_descent_init, interpolate_depth,
-    paper_objective, paper_objective_and_gradient,
+    DataLoss, DepthMeasurement, GradientDescentConfig, InitConfig, InitError, Initializer, gradient_descent_init,
+    interpolate_depth, paper_objective, paper_objective_and_gradient,
 };
 use terramesh_mesh::{Camera, GridMesh};
 
@@ -72,7 +72,10 @@ fn linear_solution_beats_100_adam_steps_on_the_paper_objective() {
         assert_eq!(gd.measurements_used, 500);
         let gd_objective = *gd.objective_history.last().unwrap();
         assert!(gd_objective < 0.2 * gd.objective_history[0], "Adam made no progress: {:?}", gd.objective_history);
-        for config in [InitConfig::default(), InitConfig::least_squares()] {
+        // The paper's objective is an L1 data term with the l2,1 Laplacian: solve that one (the default's
+        // Huber data term minimises a different objective), and plain least squares.
+        let paper = InitConfig { data_loss: DataLoss::L1, ..InitConfig::default() };
+        for config in [paper, InitConfig::least_squares()] {
             let linear = init.initialize(&sparse, &config).unwrap();
             let linear_objective = paper_objective(&grid, &camera(), &linear.depths_m, &sparse, 1.0, 0.5).unwrap();
             assert!(

@@ -42,9 +42,10 @@ fn tilted_plane_is_reproduced_by_every_configuration() {
         let fit = relative_fit(init.grid(), &r.depths_m, &sparse);
         assert!(fit < 1e-3, "{config:?}: relative l2 at the sparse pixels {fit:e}");
         // Inverse depth is linear in (u, v) on a plane, so the interior Laplacian term is zero and only the
-        // border rows (and, for the L1 term, the smoothing of |e| below epsilon sigma) keep the fit from
-        // being exact: far below the 1e-3 requirement.
-        assert!(fit < 1e-4, "{config:?}: relative l2 {fit:e}");
+        // border rows (and, for the robust terms, the smoothing of |e| below epsilon sigma or the linear
+        // Huber tail beyond k sigma, which with the default's k = 0.5 holds half the residuals) keep the fit
+        // from being exact: well below the 1e-3 requirement.
+        assert!(fit < 2e-4, "{config:?}: relative l2 {fit:e}");
         assert_eq!(r.diagnostics.measurements_used, 1000);
         assert_eq!(r.diagnostics.clamped_vertices, 0);
         let error = scene.grid_error(init.grid(), &r.depths_m);

@@ -628,10 +628,34 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Option<T> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
 }
 
+/// Removes the temporary files (`.<name>.tmp<pid>-<n>`, see `terramesh_mesh::io::write_atomic`) that a
+/// run killed in the middle of a write leaves in a sequence folder and its layout folders, so a resumed
+/// run ends with exactly the files of an uninterrupted one.
+fn remove_stale_temporaries(seq_dir: &Path) {
+    remove_stale_temporaries_in(seq_dir);
+    for e in std::fs::read_dir(seq_dir).into_iter().flatten().flatten() {
+        if e.path().is_dir() {
+            remove_stale_temporaries_in(&e.path());
+        }
+    }
+}
+
+/// The same for the files directly in `dir`.
+fn remove_stale_temporaries_in(dir: &Path) {
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        let temporary = p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with('.') && n.contains(".tmp"));
+        if temporary && p.is_file() {
+            let _ = std::fs::remove_file(&p);
+        }
+    }
+}
+
 /// Generates (or completes) the dataset of `config` in `out_dir`.
 pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progress) -> Result<GenReport> {
     config.validate()?;
     std::fs::create_dir_all(out_dir).map_err(|e| SynthError::io(out_dir, e))?;
+    remove_stale_temporaries_in(out_dir);
     let pycolmap_version = match &config.sfm {
         Some(sfm) => Some(crate::sfm::pycolmap_version(&sfm.python)?),
         None => None,
@@ -692,6 +716,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
     let scale = config.camera.depth_scale;
     let seq = Sequence::create(out_dir, &plan.split, &plan.name, scale)?;
     let state_path = seq.dir().join("generation.json");
+    remove_stale_temporaries(seq.dir());
     let mut state: SequenceState = read_json(&state_path).unwrap_or_default();
     let mut timing = SequenceTiming { name: plan.name.clone(), ..Default::default() };
 

@@ -10,7 +10,8 @@ use terramesh_mesh::{Camera, GridMesh, TriMesh};
 pub enum Method {
     /// The paper's baseline: Delaunay triangulation of the sparse pixels, lifted with their depths.
     Sdtri,
-    /// The fast initialiser with the options given (default: robust L1 data term, the benchmark's best).
+    /// The fast initialiser with the options given (default: the initialiser's, Huber k = 0.5 with the
+    /// l2,1 Laplacian, chosen on generated data with real SfM noise statistics).
     Init,
     /// The fast initialiser, plain least squares in depth units (one Cholesky solve).
     InitLs,
@@ -40,7 +41,7 @@ pub struct InitArgs {
     #[arg(long, default_value_t = 32)]
     pub grid: usize,
     /// Penalty on the depth residuals: `l1` (the paper's mean absolute error, by IRLS), `huber`, `squared`
-    /// [default: the initialiser's benchmark-chosen default, l1].
+    /// [default: the initialiser's benchmark-chosen default, huber with k = 0.5].
     #[arg(long)]
     pub data_loss: Option<DataLossArg>,
     /// Norm of the Laplacian term: `squared` or `l21` (eq. (5), tolerates steps) [default: the initialiser's].
@@ -53,7 +54,8 @@ pub struct InitArgs {
     /// IRLS reweighting iterations after the first solve (robust losses only) [default: the initialiser's].
     #[arg(long)]
     pub irls_iterations: Option<usize>,
-    /// Huber threshold in robust residual scales (with `--data-loss huber`) [default: 1.345].
+    /// Huber threshold in robust residual scales [default: 1.345 with `--data-loss huber`, else the
+    /// default loss's own 0.5].
     #[arg(long)]
     pub huber_k: Option<f64>,
     /// Units of the data residual: `inverse-depth` or `depth` [default: the initialiser's].
@@ -100,6 +102,9 @@ impl InitArgs {
                 DataLossArg::Huber => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
                 DataLossArg::Squared => DataLoss::Squared,
             };
+        }
+        if let (None, Some(k), DataLoss::Huber { .. }) = (self.data_loss, self.huber_k, c.data_loss) {
+            c.data_loss = DataLoss::Huber { k };
         }
         if let Some(n) = self.smoothness {
             c.smoothness = match n {
