@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-use terramesh_data::{GenConfig, NoProgress, Preset, generate_dataset};
+use terramesh_synth::{GenConfig, NoProgress, Preset, generate_dataset};
 
 /// The workspace root.
 fn root() -> PathBuf {

@@ -4,7 +4,7 @@
 use terramesh_init::synthetic::{NoiseModel, SyntheticScene};
 use terramesh_init::{
     DataLoss, DataUnits, Factorization, FillOrdering, InitConfig, Initializer, SmoothnessNorm, SolverOptions,
-    SparseDepth, interpolate_depth,
+    DepthMeasurement, interpolate_depth,
 };
 use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, GridMesh};
@@ -18,7 +18,7 @@ fn initializer(n: usize) -> Initializer {
 }
 
 /// Mean |rendered - measured| / mean measured depth at the measurements.
-fn relative_fit(grid: &GridMesh, depths: &[f64], sparse: &[SparseDepth]) -> f64 {
+fn relative_fit(grid: &GridMesh, depths: &[f64], sparse: &[DepthMeasurement]) -> f64 {
     let (mut err, mut sum) = (0.0, 0.0);
     for s in sparse {
         let r = interpolate_depth(grid, depths, s.uv()).unwrap();
@@ -42,9 +42,10 @@ fn tilted_plane_is_reproduced_by_every_configuration() {
         let fit = relative_fit(init.grid(), &r.depths_m, &sparse);
         assert!(fit < 1e-3, "{config:?}: relative l2 at the sparse pixels {fit:e}");
         // Inverse depth is linear in (u, v) on a plane, so the interior Laplacian term is zero and only the
-        // border rows (and, for the L1 term, the smoothing of |e| below epsilon sigma) keep the fit from
-        // being exact: far below the 1e-3 requirement.
-        assert!(fit < 1e-4, "{config:?}: relative l2 {fit:e}");
+        // border rows (and, for the robust terms, the smoothing of |e| below epsilon sigma or the linear
+        // Huber tail beyond k sigma, which with the default's k = 0.5 holds half the residuals) keep the fit
+        // from being exact: well below the 1e-3 requirement.
+        assert!(fit < 2e-4, "{config:?}: relative l2 {fit:e}");
         assert_eq!(r.diagnostics.measurements_used, 1000);
         assert_eq!(r.diagnostics.clamped_vertices, 0);
         let error = scene.grid_error(init.grid(), &r.depths_m);
@@ -89,7 +90,7 @@ fn mesh_vertices_lie_on_their_rays_at_the_solved_depths() {
 fn a_single_measurement_gives_a_fronto_parallel_mesh_at_its_depth() {
     let mut init = initializer(32);
     for config in all_configs() {
-        let r = init.initialize(&[SparseDepth::new(100.25, 300.75, 87.5)], &config).unwrap();
+        let r = init.initialize(&[DepthMeasurement::new(100.25, 300.75, 87.5)], &config).unwrap();
         for &d in &r.depths_m {
             assert!((d - 87.5).abs() < 1e-6 * 87.5, "{config:?}: vertex depth {d}");
         }
@@ -216,8 +217,8 @@ fn depth_units_weight_far_points_more() {
     // far cluster's error more weight than inverse-depth units do.
     let mut sparse = Vec::new();
     for i in 0..20 {
-        sparse.push(SparseDepth::at_pixel(100 + i, 250, 50.0));
-        sparse.push(SparseDepth::at_pixel(100 + i, 262, 200.0));
+        sparse.push(DepthMeasurement::at_pixel(100 + i, 250, 50.0));
+        sparse.push(DepthMeasurement::at_pixel(100 + i, 262, 200.0));
     }
     let mut init = initializer(8);
     let mut far_error = |units| {

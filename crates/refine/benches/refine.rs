@@ -6,7 +6,7 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use terramesh_init::{InitConfig, Initializer, SparseDepth};
+use terramesh_init::{DepthMeasurement, InitConfig, Initializer};
 use terramesh_mesh::{Camera, GridMesh};
 use terramesh_refine::tch::Device;
 use terramesh_refine::{ModelConfig, RefineInput, Refiner};
@@ -16,8 +16,8 @@ fn bench(c: &mut Criterion) {
     let camera = Camera::new(512.0, 512.0, 256.0, 256.0, 512, 512).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let rgb: Vec<[u8; 3]> = (0..512 * 512).map(|_| [rng.random(), rng.random(), rng.random()]).collect();
-    let measurements: Vec<SparseDepth> = (0..1000)
-        .map(|_| SparseDepth::at_pixel(rng.random_range(0..512), rng.random_range(0..512), 60.0 + rng.random_range(-5.0..5.0)))
+    let measurements: Vec<DepthMeasurement> = (0..1000)
+        .map(|_| DepthMeasurement::at_pixel(rng.random_range(0..512), rng.random_range(0..512), 60.0 + rng.random_range(-5.0..5.0)))
         .collect();
     let mut mask = vec![false; 512 * 512];
     for m in &measurements {

@@ -133,9 +133,12 @@ impl ModelConfig {
     }
 
     /// The CPU model: the paper's, with the backbone input reduced to 128 px (a quarter of the
-    /// paper's side; at 32 x 32 vertices the first feature map still has one cell per vertex).
+    /// paper's side; at 32 x 32 vertices the first feature map still has one cell per vertex) and the
+    /// offsets along the camera rays. On `train-cpu` free 3-D offsets lowered the validation l2 as much
+    /// but sent l3 up to 1.7x the initial mesh's (vertices sliding sideways); along the rays both fell
+    /// (docs/MODEL.md).
     pub fn cpu() -> Self {
-        Self { backbone_px: 128, ..Self::paper() }
+        Self { backbone_px: 128, offsets: Offsets::AlongRay, ..Self::paper() }
     }
 
     /// Number of grid vertices.

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 use terramesh_data::{Dataset, Sample};
-use terramesh_init::{InitConfig, Initializer, SparseDepth as Measurement};
+use terramesh_init::{DepthMeasurement as Measurement, InitConfig, Initializer};
 use terramesh_loss::{L3Options, LossWeights, Objective, PointCloud, PseudoGtOptions};
 use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, CsrMatrix, GridMesh, TriMesh};

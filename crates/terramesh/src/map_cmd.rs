@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use terramesh_data::Sequence;
-use terramesh_data::dsm::Dsm;
+use terramesh_synth::dsm::Dsm;
 use terramesh_map::{DsmRaster, ExportOptions, Fusion, Map, MapConfig, write_outputs};
 use terramesh_mesh::io::RgbTexture;
 

@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
 use anyhow::{Context, Result, bail};
-use terramesh_data::SparseDepth as SparseImage;
-use terramesh_init::{DataLoss, InitConfig, Initializer, SmoothnessNorm, SparseDepth, sd_tri};
+use terramesh_data::SparseDepthImage;
+use terramesh_init::{DataLoss, DataUnits, DepthMeasurement, InitConfig, Initializer, SmoothnessNorm, sd_tri};
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
 use terramesh_refine::tch::Device;
 use terramesh_refine::{RefineInput, Refiner};
@@ -15,7 +15,8 @@ use terramesh_refine::{RefineInput, Refiner};
 pub enum Method {
     /// The paper's baseline: Delaunay triangulation of the sparse pixels, lifted with their depths.
     Sdtri,
-    /// The fast initialiser with the options given (default: robust L1 data term, the benchmark's best).
+    /// The fast initialiser with the options given (default: the initialiser's, Huber k = 0.5 with the
+    /// l2,1 Laplacian, chosen on generated data with real SfM noise statistics).
     Init,
     /// The fast initialiser, plain least squares in depth units (one Cholesky solve).
     InitLs,
@@ -55,7 +56,7 @@ pub struct InitArgs {
     #[arg(long, default_value_t = 32)]
     pub grid: usize,
     /// Penalty on the depth residuals: `l1` (the paper's mean absolute error, by IRLS), `huber`, `squared`
-    /// [default: the initialiser's benchmark-chosen default, l1].
+    /// [default: the initialiser's benchmark-chosen default, huber with k = 0.5].
     #[arg(long)]
     pub data_loss: Option<DataLossArg>,
     /// Norm of the Laplacian term: `squared` or `l21` (eq. (5), tolerates steps) [default: the initialiser's].
@@ -68,6 +69,22 @@ pub struct InitArgs {
     /// IRLS reweighting iterations after the first solve (robust losses only) [default: the initialiser's].
     #[arg(long)]
     pub irls_iterations: Option<usize>,
+    /// Huber threshold in robust residual scales [default: 1.345 with `--data-loss huber`, else the
+    /// default loss's own 0.5].
+    #[arg(long)]
+    pub huber_k: Option<f64>,
+    /// Units of the data residual: `inverse-depth` or `depth` [default: the initialiser's].
+    #[arg(long)]
+    pub units: Option<UnitsArg>,
+}
+
+/// `--units` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum UnitsArg {
+    /// Inverse-depth residuals scaled by one reference depth squared.
+    InverseDepth,
+    /// First-order depth residuals.
+    Depth,
 }
 
 /// `--data-loss` values.
@@ -97,14 +114,23 @@ impl InitArgs {
         if let Some(d) = self.data_loss {
             c.data_loss = match d {
                 DataLossArg::L1 => DataLoss::L1,
-                DataLossArg::Huber => DataLoss::Huber { k: 1.345 },
+                DataLossArg::Huber => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
                 DataLossArg::Squared => DataLoss::Squared,
             };
+        }
+        if let (None, Some(k), DataLoss::Huber { .. }) = (self.data_loss, self.huber_k, c.data_loss) {
+            c.data_loss = DataLoss::Huber { k };
         }
         if let Some(n) = self.smoothness {
             c.smoothness = match n {
                 SmoothnessArg::Squared => SmoothnessNorm::Squared,
                 SmoothnessArg::L21 => SmoothnessNorm::L21,
+            };
+        }
+        if let Some(u) = self.units {
+            c.units = match u {
+                UnitsArg::InverseDepth => DataUnits::InverseDepth,
+                UnitsArg::Depth => DataUnits::Depth,
             };
         }
         if let Some(w) = self.w_laplacian {
@@ -198,7 +224,7 @@ pub fn default_method(have_image: bool, model: &ModelArgs) -> Method {
 }
 
 /// The pixel mask of the measurements (for the refiner's distance transform).
-pub fn measurement_mask(measurements: &[SparseDepth], camera: &Camera) -> Vec<bool> {
+pub fn measurement_mask(measurements: &[DepthMeasurement], camera: &Camera) -> Vec<bool> {
     let mut mask = vec![false; camera.width as usize * camera.height as usize];
     for m in measurements {
         let (col, row) = (m.uv().x.floor(), m.uv().y.floor());
@@ -221,8 +247,8 @@ pub fn check_model_file(path: &Path) -> Result<()> {
 }
 
 /// The measurements of a sparse depth image, at their pixel centres.
-pub fn measurements(sparse: &SparseImage) -> Vec<SparseDepth> {
-    sparse.points.iter().map(|p| SparseDepth::new(p.uv().x, p.uv().y, p.depth_m)).collect()
+pub fn measurements(sparse: &SparseDepthImage) -> Vec<DepthMeasurement> {
+    sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect()
 }
 
 /// A reconstructed mesh and what to say about it.
@@ -279,7 +305,7 @@ impl Reconstructor {
 
     /// Builds the mesh from one keyframe's measurements and, for the refiner, its RGB pixels
     /// (row-major, the camera's size).
-    pub fn reconstruct_keyframe(&mut self, measurements: &[SparseDepth], rgb: Option<&[[u8; 3]]>) -> Result<Reconstruction> {
+    pub fn reconstruct_keyframe(&mut self, measurements: &[DepthMeasurement], rgb: Option<&[[u8; 3]]>) -> Result<Reconstruction> {
         if let Some(refiner) = &self.refiner {
             let rgb = rgb.context("the refine method needs the keyframe's RGB image (--image)")?;
             let init = self.initializer.as_mut().expect("refine has an initialiser");

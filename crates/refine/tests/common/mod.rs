@@ -7,7 +7,7 @@ use std::collections::HashMap;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use terramesh_data::{DepthImage, RgbImage, Sample, SparseDepth, SparsePoint};
+use terramesh_data::{DepthImage, RgbImage, Sample, SparseDepthImage, SparsePoint};
 use terramesh_mesh::{Camera, Pose};
 use terramesh_refine::train::{TrainSample, prepare_sample};
 use terramesh_refine::ModelConfig;
@@ -42,7 +42,7 @@ pub fn sample(seed: u64, col0: u32, row0: u32, size: u32, points: usize) -> Samp
         camera,
         world_from_camera: Pose::default(),
         depth: DepthImage::new(SIDE, SIDE, depth).unwrap(),
-        sparse: SparseDepth::from_points(SIDE, SIDE, pts).unwrap(),
+        sparse: SparseDepthImage::from_points(SIDE, SIDE, pts).unwrap(),
         n_requested: points,
         noisy: false,
     }

@@ -11,10 +11,10 @@ use terramesh_mesh::glam::{DMat3, DVec2, DVec3};
 use terramesh_mesh::{Camera, Pose, TriMesh};
 use terramesh_render::{Fragments, RasterOptions};
 
-use crate::image_io::{DepthImage, RgbImage};
+use terramesh_data::image_io::{DepthImage, RgbImage};
 use crate::trajectory::footprint;
-use crate::world::{Rect, World};
-use crate::{DataError, Result};
+use crate::world::{Rect, Surface, World};
+use crate::{SynthError, Result};
 
 /// How to render a keyframe.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -37,10 +37,10 @@ impl RenderSettings {
     /// Checks the ranges.
     pub fn validate(&self) -> Result<()> {
         if !(1..=4).contains(&self.supersample) {
-            return Err(DataError::bad_parameter("supersample", self.supersample, "must be 1, 2, 3 or 4"));
+            return Err(SynthError::bad_parameter("supersample", self.supersample, "must be 1, 2, 3 or 4"));
         }
         if self.shadow_map_px > 8192 {
-            return Err(DataError::bad_parameter("shadow_map_px", self.shadow_map_px, "must be at most 8192"));
+            return Err(SynthError::bad_parameter("shadow_map_px", self.shadow_map_px, "must be at most 8192"));
         }
         Ok(())
     }
@@ -53,13 +53,15 @@ pub struct RenderedFrame {
     pub rgb: RgbImage,
     /// Camera z of the visible surface at each pixel centre, metres (0 = nothing hit).
     pub depth: DepthImage,
+    /// What each pixel centre hits (`None`: nothing).
+    pub surfaces: Vec<Option<Surface>>,
     /// The ground-truth surface the keyframe sees, in its camera frame: every world face that some
     /// pixel centre hits, with its vertices (unused ones dropped).
     pub visible_mesh: TriMesh,
 }
 
-fn render_error(what: &str, e: terramesh_render::RenderError) -> DataError {
-    DataError::Render { what: what.to_string(), message: e.to_string() }
+fn render_error(what: &str, e: terramesh_render::RenderError) -> SynthError {
+    SynthError::Render { what: what.to_string(), message: e.to_string() }
 }
 
 /// The part of the world a camera can see (with a margin), checked to lie inside the world.
@@ -67,7 +69,7 @@ pub fn view_rect(world: &World, camera: &Camera, world_from_camera: &Pose) -> Re
     let (z_lo, z_hi) = world.z_range();
     let r = footprint(camera, world_from_camera, z_lo - 0.5, z_hi + 0.5)?.expand(3.0);
     if !world.terrain.extent().contains_rect(&r) {
-        return Err(DataError::bad_parameter(
+        return Err(SynthError::bad_parameter(
             "world extent",
             format!("{:?} does not hold the view {:?}", world.terrain.extent(), r),
             "the world must cover everything every keyframe sees",
@@ -76,8 +78,41 @@ pub fn view_rect(world: &World, camera: &Camera, world_from_camera: &Pose) -> Re
     Ok(r)
 }
 
-/// Renders the keyframe seen by `camera` at `world_from_camera`.
+/// What moves in the world between exposures (a keyframe's own draw of it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SceneMotion {
+    /// Seed of this exposure's draw.
+    pub seed: u64,
+    /// Standard deviation of each tree's horizontal foliage displacement (wind), metres: the canopy's
+    /// texture moves, its shape (and so the ground-truth depth) does not.
+    pub canopy_sway_m: f64,
+}
+
+impl SceneMotion {
+    /// The foliage displacement of tree `tree` in this exposure.
+    fn sway(&self, tree: u32) -> DVec3 {
+        let g = |axis: i64| {
+            let u = crate::noise::unit(crate::noise::hash3(self.seed, tree as i64, axis, 0)).max(1e-12);
+            let v = crate::noise::unit(crate::noise::hash3(self.seed, tree as i64, axis, 1));
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        DVec3::new(g(0), g(1), 0.0) * self.canopy_sway_m
+    }
+}
+
+/// Renders the keyframe seen by `camera` at `world_from_camera` (a still world).
 pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, settings: &RenderSettings) -> Result<RenderedFrame> {
+    render_frame_moving(world, camera, world_from_camera, settings, None)
+}
+
+/// [`render_frame`] with the world's moving parts drawn by `motion`.
+pub fn render_frame_moving(
+    world: &World,
+    camera: &Camera,
+    world_from_camera: &Pose,
+    settings: &RenderSettings,
+    motion: Option<SceneMotion>,
+) -> Result<RenderedFrame> {
     settings.validate()?;
     let rect = view_rect(world, camera, world_from_camera)?;
     let view = world.mesh_in(rect);
@@ -88,9 +123,10 @@ pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, se
     let coarse = terramesh_render::rasterize_with(&mesh_cam, camera, &opts).map_err(|e| render_error("keyframe depth", e))?;
     let depth_m = coarse.depth().to_vec();
     let visible_mesh = compact(&mesh_cam, coarse.face_ids());
+    let surfaces = coarse.face_ids().iter().map(|&f| (f != terramesh_render::NO_FACE).then(|| view.surfaces[f as usize])).collect();
 
     let ss = settings.supersample;
-    let fine = camera.scaled(ss as f64).map_err(|e| DataError::mesh("<camera>", e))?;
+    let fine = camera.scaled(ss as f64).map_err(|e| SynthError::mesh("<camera>", e))?;
     let frags = terramesh_render::rasterize_with(&mesh_cam, &fine, &opts).map_err(|e| render_error("keyframe colour", e))?;
     // World position (relative to the view centre, for f32 precision) and normal at every subpixel.
     let origin = rect.centre().extend(0.0);
@@ -114,7 +150,11 @@ pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, se
             n = -n;
         }
         let surface = view.surfaces[f as usize];
-        let albedo = world.albedo(surface, p, n);
+        let p_texture = match (surface, &motion) {
+            (Surface::Canopy(t), Some(m)) if m.canopy_sway_m > 0.0 => p + m.sway(t),
+            _ => p,
+        };
+        let albedo = world.albedo(surface, p_texture, n);
         let lit = shadow.as_ref().map_or(1.0, |s| s.sunlit(p, n));
         world.shade(albedo, n, lit)
     };
@@ -142,6 +182,7 @@ pub fn render_frame(world: &World, camera: &Camera, world_from_camera: &Pose, se
     Ok(RenderedFrame {
         rgb: RgbImage::new(camera.width, camera.height, pixels)?,
         depth: DepthImage::new(camera.width, camera.height, depth_m)?,
+        surfaces,
         visible_mesh,
     })
 }
@@ -207,11 +248,11 @@ impl ShadowMap {
         let x_axis = z_axis.cross(DVec3::Z).normalize_or(DVec3::X);
         let y_axis = z_axis.cross(x_axis);
         let world_from_sun = Pose::new(DMat3::from_cols(x_axis, y_axis, z_axis), centre + to_sun * distance)
-            .map_err(|e| DataError::mesh("<sun camera>", e))?;
+            .map_err(|e| SynthError::mesh("<sun camera>", e))?;
         let size = settings.shadow_map_px;
         let f = 0.5 * size as f64 * distance / radius;
         let camera = Camera::new(f, f, 0.5 * size as f64, 0.5 * size as f64, size, size)
-            .map_err(|e| DataError::mesh("<sun camera>", e))?;
+            .map_err(|e| SynthError::mesh("<sun camera>", e))?;
         let sun_from_world = world_from_sun.inverse();
         let opts = RasterOptions { near_m: 1e-3, parallel: settings.parallel };
         let fragments = terramesh_render::rasterize_with(&mesh.mesh.transformed(&sun_from_world), &camera, &opts)
