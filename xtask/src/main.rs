@@ -292,7 +292,7 @@ fn bench(args: &[String]) -> Result<()> {
         cargo(&env)
             .args(["run", "--quiet", "--release", "-p", "terramesh", "--", "evaluate", "--data"])
             .arg(&data)
-            .args(["--split", "test", "--methods", "sdtri,init,init-ls,init-original", "--points", "500,1000,2000"])
+            .args(["--split", "test", "--methods", "sdtri,init,init-ls,init-original,refine", "--points", "500,1000,2000"])
             .args(["--noise", "both"])
             .arg("--table")
             .arg(workspace_root().join(format!("docs/table1-{preset}.md"))),

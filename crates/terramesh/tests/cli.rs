@@ -192,36 +192,47 @@ fn bad_inputs_fail_with_one_line_and_write_nothing() {
     assert_rejected(&e, "grey8.png");
 }
 
-/// The bundled refiner end to end on a held-out keyframe: `--image` without `--method` picks refine,
-/// says so, and the mesh it writes scores a lower l2 than the initialiser's.
+/// The bundled refiner end to end on the held-out fixture keyframes: `--image` without `--method` picks
+/// refine and says so, and the meshes it writes score a lower mean l2 than the initialiser's (a single
+/// keyframe may go either way; the mean over both cameras' test sequences is what the model promises).
 #[test]
 fn reconstruct_with_an_image_refines_with_the_bundled_model() {
     let f = Fixture::new();
-    let seq = Path::new(env!("CARGO_MANIFEST_DIR")).join("../refine/test_data/keyframes/test");
-    let seq = std::fs::read_dir(&seq).unwrap().map(|e| e.unwrap().path()).min().unwrap();
-    let file = |dir: &str, ext: &str| seq.join(dir).join(format!("0000.{ext}"));
-    let image = ["png", "jpg"].iter().map(|e| file("Images", e)).find(|p| p.exists()).unwrap();
-    let cams = file("Cams", "txt");
-    let (sparse, depth) = (file("Pcds_1000", "png"), file("Depths", "png"));
-    let mut l2 = Vec::new();
-    for method in [None, Some("init")] {
-        let out = f.path(&format!("{}.ply", method.unwrap_or("default")));
-        let mut args = vec!["reconstruct", "--sparse", s(&sparse), "--depth-scale", "100", "--camera", s(&cams)];
-        args.extend(["--image", s(&image), "--out", s(&out), "--device", "cpu"]);
-        if let Some(m) = method {
-            args.extend(["--method", m]);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../refine/test_data/keyframes/test");
+    let mut seqs: Vec<PathBuf> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().path()).collect();
+    seqs.sort();
+    let (mut refined, mut initial, mut frames) = (0.0, 0.0, 0);
+    for seq in &seqs {
+        for id in ["0000", "0006"] {
+            let file = |dir: &str, ext: &str| seq.join(dir).join(format!("{id}.{ext}"));
+            let image = ["png", "jpg"].iter().map(|e| file("Images", e)).find(|p| p.exists()).unwrap();
+            let cams = file("Cams", "txt");
+            let (sparse, depth) = (file("Pcds_1000", "png"), file("Depths", "png"));
+            for method in [None, Some("init")] {
+                let out = f.path(&format!("{}.ply", method.unwrap_or("default")));
+                let mut args = vec!["reconstruct", "--sparse", s(&sparse), "--depth-scale", "100", "--camera", s(&cams)];
+                args.extend(["--image", s(&image), "--out", s(&out), "--device", "cpu"]);
+                if let Some(m) = method {
+                    args.extend(["--method", m]);
+                }
+                let o = terramesh(&args);
+                let stderr = String::from_utf8_lossy(&o.stderr);
+                assert!(o.status.success(), "{stderr}");
+                assert!(stderr.starts_with(if method.is_none() { "refine:" } else { "init:" }), "{stderr}");
+                let e = terramesh(&["eval", "--mesh", s(&out), "--gt-depth", s(&depth), "--depth-scale", "100", "--camera", s(&cams), "--json"]);
+                assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+                let v: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();
+                let l2 = v["l2"].as_f64().unwrap();
+                if method.is_none() { refined += l2 } else { initial += l2 }
+            }
+            frames += 1;
         }
-        let o = terramesh(&args);
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        assert!(o.status.success(), "{stderr}");
-        assert!(stderr.starts_with(if method.is_none() { "refine:" } else { "init:" }), "{stderr}");
-        let e = terramesh(&["eval", "--mesh", s(&out), "--gt-depth", s(&depth), "--depth-scale", "100", "--camera", s(&cams), "--json"]);
-        assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();
-        l2.push(v["l2"].as_f64().unwrap());
     }
-    assert!(l2[0] < l2[1], "refined l2 {} m vs initial {} m", l2[0], l2[1]);
-    // Asking for the refiner without an image is a one-line error.
+    assert_eq!(frames, 8);
+    assert!(refined < initial, "mean refined l2 {} m vs initial {} m", refined / 8.0, initial / 8.0);
+    // Asking for the refiner without an image is a one-line error, and nothing is written.
+    let seq = &seqs[0];
+    let (sparse, cams) = (seq.join("Pcds_1000/0000.png"), seq.join("Cams/0000.txt"));
     let o = terramesh(&["reconstruct", "--sparse", s(&sparse), "--depth-scale", "100", "--camera", s(&cams), "--method", "refine", "--out", s(&f.path("x.ply"))]);
     assert_eq!(o.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&o.stderr);
