@@ -180,7 +180,7 @@ fn train(args: &[String]) -> Result<()> {
 const DEMO_HELP: &str = "\
 cargo xtask demo [--out DIR]
 
-Generates the `tiny` synthetic sequence (real COLMAP sparse depth) into DIR/data, reconstructs every
+Generates the `sensat-tiny` synthetic sequences (SensatUrban-like capture, real COLMAP sparse depth) into DIR/data, reconstructs every
 test keyframe with SD-tri, the fast initialiser and the bundled learned refiner, evaluates each mesh against the ground-truth depth
 and prints the l2 / l3 / coverage table. Then fuses the test sequence into the global map (refined meshes) with
 `terramesh map --preview` (DSM GeoTIFF + variance + sidecar, GLB terrain, merged mesh, orthophoto,
@@ -196,9 +196,9 @@ fn demo(args: &[String]) -> Result<()> {
     run_checked(
         cargo(&env)
             .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
-            .args(["--preset", "tiny", "--out"])
+            .args(["--preset", "sensat-tiny", "--out"])
             .arg(&data),
-        "terramesh-gen-dataset --preset tiny",
+        "terramesh-gen-dataset --preset sensat-tiny",
     )?;
     run_checked(
         cargo(&env)
