@@ -284,9 +284,7 @@ pub fn load_split(
     let mut frames = Vec::new();
     for seq in dataset.sequences(split)? {
         for id in seq.frame_ids()? {
-            let path = seq.sparse_path(&id, config.sparse_points, config.noisy);
-            // A keyframe where structure from motion failed has (almost) no sparse depth: no input.
-            if path.exists() && seq.read_sparse(&id, config.sparse_points, config.noisy)?.len() >= MIN_SPARSE {
+            if seq.sparse_path(&id, config.sparse_points, config.noisy).exists() {
                 frames.push((seq.clone(), id));
             }
         }
@@ -300,15 +298,23 @@ pub fn load_split(
     }
     progress.preparing(split, frames.len());
     let model = config.model;
-    frames
+    let prepared: Vec<Option<TrainSample>> = frames
         .par_iter()
         .map_init(HashMap::new, |initialisers, (seq, id)| {
             let sample = seq.sample(id, config.sparse_points, config.noisy)?;
-            let out = prepare_sample(&model, &sample, initialisers)?;
             progress.prepared_one();
-            Ok(out)
+            // A keyframe where structure from motion failed has (almost) no sparse depth: no input.
+            if sample.sparse.len() < MIN_SPARSE {
+                return Ok(None);
+            }
+            prepare_sample(&model, &sample, initialisers).map(Some)
         })
-        .collect()
+        .collect::<Result<_>>()?;
+    let prepared: Vec<TrainSample> = prepared.into_iter().flatten().collect();
+    if prepared.is_empty() {
+        return Err(RefineError::EmptySplit(data.join(split), config.sparse_points));
+    }
+    Ok(prepared)
 }
 
 /// Identifies a camera's intrinsics bit for bit (initialisers are cached per camera).
