@@ -90,10 +90,14 @@ fn reconstruct_every_method_and_format_then_eval() {
     let cams = seq.join("Cams/0004.txt");
     let depth = seq.join("Depths/0004.png");
     let dir = tempfile::tempdir().unwrap();
-    for method in ["sdtri", "init", "init-ls", "init-original", "init-huber"] {
+    let image = seq.join("Images/0004.png");
+    for method in ["sdtri", "init", "init-ls", "init-original", "init-huber", "refine"] {
         for ext in ["obj", "ply", "glb"] {
             let mesh = dir.path().join(format!("{method}.{ext}"));
-            let out = terramesh(&["reconstruct", "--sparse", s(&sparse), "--depth-scale", "64", "--camera", s(&cams), "--method", method, "--out", s(&mesh)]);
+            let mut args = vec!["reconstruct", "--sparse", s(&sparse), "--depth-scale", "64", "--camera", s(&cams), "--method", method, "--out", s(&mesh)];
+            // The refiner (bundled model) also needs the keyframe's image.
+            args.extend(["--image", s(&image), "--device", "cpu"]);
+            let out = terramesh(&args);
             ok(&out, &format!("reconstruct {method} {ext}"));
             let out = terramesh(&["eval", "--mesh", s(&mesh), "--gt-depth", s(&depth), "--depth-scale", "64", "--camera", s(&cams), "--json", "--samples", "2000"]);
             ok(&out, &format!("eval {method} {ext}"));
