@@ -2,8 +2,9 @@
 //! (also after the binary is killed mid-run and resumed), RGB and depth holes that coincide, and
 //! noiseless sparse depth that never samples a hole.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -12,22 +13,8 @@ use terramesh_synth::generate::{GenConfig, Preset, read_manifest};
 use terramesh_data::layout::Dataset;
 use terramesh_synth::{NoProgress, generate_dataset};
 
-/// Every file under `dir` (relative path -> bytes), except the run's timings.
-fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else if p.file_name().unwrap() != "timing.json" {
-                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(dir, dir, &mut out);
-    out
-}
+use common::files;
+
 
 /// The options of a small SfM-free `sensat-tiny` run: 2 sequences of 3 x 2 keyframes at 96 x 96.
 const ARGS: [&str; 14] =

@@ -1,13 +1,16 @@
 //! The generator: layout and manifest, noiseless sparse depth equal to the dense depth, byte-identical
 //! reproduction from the seed, and resuming.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use terramesh_synth::generate::{GenConfig, Preset, SplitSpec, read_manifest};
 use terramesh_data::layout::Dataset;
 use terramesh_synth::trajectory::TrajectorySpec;
 use terramesh_synth::{NoProgress, generate_dataset};
+
+use common::files;
 
 /// A small, SfM-free configuration: 2 sequences of 3 x 2 keyframes at 96 x 96.
 fn config() -> GenConfig {
@@ -25,22 +28,6 @@ fn config() -> GenConfig {
     c
 }
 
-/// Every file under `dir` (relative path -> bytes), except the run's timings.
-fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else if p.file_name().unwrap() != "timing.json" {
-                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(dir, dir, &mut out);
-    out
-}
 
 #[test]
 fn generation_is_reproducible_complete_and_resumable() {
