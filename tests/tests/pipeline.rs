@@ -334,3 +334,88 @@ fn bad_input_gives_one_line_naming_the_file_and_no_output() {
         assert!(left.is_empty(), "{what}: left {left:?}");
     }
 }
+
+/// The bundled model copied under the name of one of the paper's variants.
+fn models_with_one_variant(dir: &Path) -> PathBuf {
+    let models = dir.join("models");
+    let variant = models.join("v1024-rgb-rd-edt");
+    std::fs::create_dir_all(&variant).unwrap();
+    for ext in ["safetensors", "json"] {
+        std::fs::copy(root().join(format!("crates/refine/models/refiner.{ext}")), variant.join(format!("best.{ext}"))).unwrap();
+    }
+    models
+}
+
+#[test]
+fn bench_scores_every_column_and_map_deterministically() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_with_one_variant(dir.path());
+    let run = |out: &Path| {
+        let args = ["bench", "--data", s(dataset()), "--models", s(&models), "--out", s(out), "--points", "1000", "--max-frames", "4", "--skip-timing", "--device", "cpu"];
+        ok(&terramesh(&args), "bench");
+        read_json(&out.join("results.json"))
+    };
+    let (a, b) = (run(&dir.path().join("a")), run(&dir.path().join("b")));
+    // Seeded evaluation: two runs give the same Table I (all but the times) and map rows.
+    let scores = |r: &serde_json::Value| {
+        let mut t = r["table1"].clone();
+        t.as_array_mut().unwrap().iter_mut().for_each(|s| drop(s.as_object_mut().unwrap().remove("millis_median")));
+        t
+    };
+    assert_eq!(scores(&a), scores(&b));
+    assert!(!scores(&a).as_array().unwrap().is_empty());
+    assert_eq!(a["map"], b["map"]);
+    let table = a["table1"].as_array().unwrap();
+    let score = |method: &str, noisy: bool| {
+        table.iter().find(|s| s["method"] == method && s["noisy"] == noisy).unwrap_or_else(|| panic!("no {method} row"))
+    };
+    // This dataset has noiseless sparse depths only (no structure from motion).
+    assert!(table.iter().all(|s| s["noisy"] == false));
+    let noisy = false;
+    // The variant folder holds the shipped model, so its column must equal ours exactly ...
+    assert_eq!(score("v1024-rgb-rd-edt", noisy)["l2"], score("ours-refine", noisy)["l2"]);
+    // ... and every column is a real mesh of this data (4 keyframes of 500 m, metres of error).
+    for method in ["sdtri", "init576", "init1024", "ours-init", "ours-refine"] {
+        let s = score(method, noisy);
+        assert_eq!(s["keyframes"], 4, "{method}");
+        let (l2, cov) = (s["l2"].as_f64().unwrap(), s["coverage"].as_f64().unwrap());
+        assert!(l2 > 0.01 && l2 < 20.0 && cov > 0.5, "{method} noisy={noisy}: l2 {l2} coverage {cov}");
+    }
+    // The five variants without a model are named, not silently dropped.
+    let notes = a["notes"].as_array().unwrap();
+    assert_eq!(notes.iter().filter(|n| n.as_str().unwrap().contains("has no trained model")).count(), 5, "{notes:?}");
+    // Map rows: every picked method, all three fusions; ours beats a flat plane.
+    let map = a["map"].as_array().unwrap();
+    assert_eq!(map.len(), 4, "{map:?}");
+    for row in map.iter().filter(|r| r["method"].as_str().unwrap().starts_with("ours")) {
+        assert_eq!(row["keyframes"], 4, "{row}");
+        let (mae, flat) = (row["robust"]["mae_m"].as_f64().unwrap(), row["robust"]["flat_mae_m"].as_f64().unwrap());
+        assert!(mae < flat, "{row}");
+        assert!(row["merged_mesh"]["coverage"].as_f64().unwrap() > 0.3, "{row}");
+    }
+    let md = std::fs::read_to_string(dir.path().join("a/results.md")).unwrap();
+    assert!(md.contains("## Table I") && md.contains("## The global map"), "{md}");
+    let plot = image::open(dir.path().join("a/l2-vs-points.png")).unwrap();
+    assert!(plot.width() > 500 && plot.height() > 300);
+}
+
+#[test]
+fn bench_times_every_stage_and_the_references() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("t");
+    let args = ["bench", "--skip-accuracy", "--skip-map", "--stage-secs", "0", "--out", s(&out), "--device", "cpu"];
+    ok(&terramesh(&args), "bench timing");
+    let r = read_json(&out.join("results.json"));
+    let stages = r["timings"].as_array().unwrap();
+    for key in [
+        "sdtri", "init_least_squares", "init_original", "init_robust", "ref_dense_lstsq", "ref_adam_100", "render_depth",
+        "render_backward", "chamfer_10k", "edt", "refine_forward_cpu", "refine_forward_paper_cpu", "map_update", "keyframe_total",
+    ] {
+        let st = stages.iter().find(|s| s["key"] == key).unwrap_or_else(|| panic!("no stage {key}"));
+        let ms = st["median_ms"].as_f64().unwrap();
+        assert!(ms.is_finite() && ms > 0.0 && st["runs"].as_u64().unwrap() >= 5, "{st}");
+    }
+    assert_eq!(r["ratios"].as_array().unwrap().len(), 5, "{}", r["ratios"]);
+    assert!(r["table1"].as_array().unwrap().is_empty());
+    assert!(image::open(out.join("timings.png")).is_ok());
+}

@@ -20,7 +20,8 @@ Commands:
   demo          end to end on a tiny generated sequence: reconstruct every keyframe with SD-tri and the
                 fast initialiser, evaluate against ground truth (l2 / l3 table), fuse the test sequence
                 into the map (DSM, GeoTIFF, GLB, orthophoto, hillshade) and draw the Fig. 4 sheet
-  bench         criterion benchmarks of every crate, then the dataset-scale table (see --help)
+  bench         the paper's Table I with every trained variant, the global map and per-stage timings
+                against the references, as docs/results.md / .json and plots (see --help)
 
 Run `cargo xtask <command> --help` for the options of one command.
 
@@ -264,40 +265,99 @@ fn json_number(text: &str, key: &str) -> Option<f64> {
 }
 
 const BENCH_HELP: &str = "\
-cargo xtask bench [--preset small|paper] [--data DIR] [--skip-criterion]
+cargo xtask bench [--preset small|paper] [--data DIR] [--micro] [--epochs N] [--out DIR]
 
-1. Runs every crate's criterion benchmarks (`cargo bench --workspace`); medians land in target/criterion.
-2. Generates (or reuses) a dataset of the preset (default: small) and writes the Table I reproduction
-   (SD-tri, the initialiser and, where a trained checkpoint exists, the refiner; l2 and l3 for 500 / 1000 /
-   2000 sparse points, noiseless and noisy) to docs/table1-<preset>.md (docs/BENCHMARKS.md summarises).
+Where TerraMesh stands, in one report (docs/results.md, docs/results.json, docs/l2-vs-points.png,
+docs/timings.png):
+1. With --micro, first every crate's criterion benchmarks (`cargo bench --workspace`); their medians are
+   collected into the report.
+2. The dataset of the preset (small: `train-cpu`, both camera models, two CPU cores; paper: `paper`) is
+   generated into out/datasets/<name> when missing (resumable, with progress) and reused when present.
+3. The paper's six trained variants (576 vertices RGB+RD and RGB+RD+EDT; 1024 vertices RGB, RGB+RD with
+   the 3D-only loss, RGB+RD with 3D+2D, RGB+RD+EDT; all on the original initialiser's meshes, 1000 noisy
+   points) are trained into out/bench/<preset>/models/<variant> when missing (small: the `cpu` training
+   preset for --epochs 6 each; paper: the `paper` preset), resumed after a kill, reused when done.
+4. `terramesh bench` scores Table I (SD-tri, the paper's columns, ours: robust init and the shipped
+   refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model), the global map per test
+   sequence, and times every stage against the original dense solver and the paper's 100 Adam steps.
 ";
 
+/// The paper's trained variants: run-folder name, grid side, channels, loss.
+const VARIANTS: [(&str, &str, &str, &str); 6] = [
+    ("v576-rgb-rd", "24", "rgb-rd", "both"),
+    ("v576-rgb-rd-edt", "24", "rgb-rd-edt", "both"),
+    ("v1024-rgb", "32", "rgb", "both"),
+    ("v1024-rgb-rd-3d", "32", "rgb-rd", "three-d"),
+    ("v1024-rgb-rd", "32", "rgb-rd", "both"),
+    ("v1024-rgb-rd-edt", "32", "rgb-rd-edt", "both"),
+];
+
 fn bench(args: &[String]) -> Result<()> {
+    let started = std::time::Instant::now();
     let env = setup::setup(&[])?;
-    if !args.iter().any(|a| a == "--skip-criterion") {
+    let preset = flag_value(args, "--preset").unwrap_or("small").to_string();
+    let (data_preset, train_preset, default_epochs) = match preset.as_str() {
+        "small" => ("train-cpu", "cpu", Some("6")),
+        "paper" => ("paper", "paper", None),
+        other => bail!("--preset {other}: expected small or paper"),
+    };
+    let root = workspace_root();
+    let micro = args.iter().any(|a| a == "--micro");
+    if micro {
         run_checked(cargo(&env).args(["bench", "--workspace"]), "cargo bench")?;
     }
-    let preset = flag_value(args, "--preset").unwrap_or("small").to_string();
-    let data = flag_value(args, "--data")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("out/datasets").join(&preset));
-    run_checked(
-        cargo(&env)
-            .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
-            .args(["--preset", &preset, "--out"])
-            .arg(&data),
-        "terramesh-gen-dataset",
-    )?;
-    run_checked(
-        cargo(&env)
-            .args(["run", "--quiet", "--release", "-p", "terramesh", "--", "evaluate", "--data"])
+    let data = match flag_value(args, "--data") {
+        Some(d) => PathBuf::from(d),
+        None => {
+            let data = root.join("out/datasets").join(data_preset);
+            eprintln!("xtask bench: dataset `{data_preset}` in {} (generated when missing, reused when present)", data.display());
+            run_checked(
+                cargo(&env)
+                    .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
+                    .args(["--preset", data_preset, "--out"])
+                    .arg(&data),
+                "terramesh-gen-dataset",
+            )?;
+            data
+        }
+    };
+    let models = root.join("out/bench").join(&preset).join("models");
+    let epochs = flag_value(args, "--epochs").or(default_epochs);
+    for (k, (name, grid, channels, loss)) in VARIANTS.iter().enumerate() {
+        let dir = models.join(name);
+        if dir.join("DONE").exists() {
+            eprintln!("xtask bench: variant {name} is trained ({}), reused", dir.display());
+            continue;
+        }
+        eprintln!("xtask bench: training variant {}/{} `{name}` into {}", k + 1, VARIANTS.len(), dir.display());
+        let mut cmd = cargo(&env);
+        cmd.args(["run", "--quiet", "--release", "-p", "terramesh", "--", "train", "--data"])
             .arg(&data)
-            .args(["--split", "test", "--methods", "sdtri,init,init-ls,init-original,refine", "--points", "500,1000,2000"])
-            .args(["--noise", "both"])
-            .arg("--table")
-            .arg(workspace_root().join(format!("docs/table1-{preset}.md"))),
-        "terramesh evaluate",
-    )
+            .arg("--out")
+            .arg(&dir)
+            .args(["--preset", train_preset, "--initialiser", "original", "--grid", grid, "--channels", channels, "--loss", loss, "--seed", "0"]);
+        if let Some(e) = epochs {
+            cmd.args(["--epochs", e]);
+        }
+        if dir.join("state.json").exists() {
+            cmd.arg("--resume");
+        }
+        run_checked(&mut cmd, "terramesh train")?;
+        std::fs::write(dir.join("DONE"), b"trained by cargo xtask bench\n").with_context(|| format!("cannot mark {} done", dir.display()))?;
+    }
+    let out = flag_value(args, "--out").map(PathBuf::from).unwrap_or_else(|| root.join("docs"));
+    let mut cmd = cargo(&env);
+    cmd.args(["run", "--quiet", "--release", "-p", "terramesh", "--", "bench", "--data"])
+        .arg(&data)
+        .arg("--models")
+        .arg(&models)
+        .arg("--out")
+        .arg(&out)
+        .args(["--preset", &preset, "--elapsed-before-secs", &format!("{:.0}", started.elapsed().as_secs_f64())]);
+    if micro {
+        cmd.arg("--criterion").arg(root.join("target/criterion"));
+    }
+    run_checked(&mut cmd, "terramesh bench")
 }
 
 /// The value after `--name` in `args`.

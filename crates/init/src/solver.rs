@@ -383,6 +383,8 @@ enum Assembly {
     Cached,
     /// From triplets of this frame's own nonzeros, with a fresh symbolic factorisation (the reference path).
     Fresh,
+    /// The original code's solver: the stacked system [B; lambda G⁻¹L] as a dense matrix, solved by QR.
+    Dense,
 }
 
 /// The fast initialiser for one grid and camera (eq. (8) as one sparse linear solve, or a few with IRLS).
@@ -443,6 +445,14 @@ impl Initializer {
     /// Initialises the mesh from sparse depths (eq. (8)); invalid measurements are skipped and counted.
     pub fn initialize(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
         self.run(sparse, config, Assembly::Cached)
+    }
+
+    /// The same computation the way the original code solved it: the stacked least-squares system
+    /// [B; lambda G⁻¹L] w = [1/d; 0] (one row per measurement, one per vertex) as a dense matrix, solved by
+    /// Householder QR. Gives the same mesh as [`Initializer::initialize`] to rounding; it exists as the
+    /// timing reference of `terramesh bench` (O(rows x vertices²) instead of a sparse factorisation).
+    pub fn initialize_dense_reference(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
+        self.run(sparse, config, Assembly::Dense)
     }
 
     /// The same computation with a fresh symbolic factorisation of each frame's own normal matrix, assembled
@@ -805,6 +815,7 @@ fn solve(
             );
         }
         Assembly::Fresh => solve_fresh(system, ws, lam2, uniform_smoothing, iteration)?,
+        Assembly::Dense => solve_dense(system, ws, lambda, uniform_smoothing),
     }
     if let Some(vertex) = ws.w.iter().position(|w| !w.is_finite()) {
         return Err(InitError::NonFiniteSolution { iteration, vertex });
@@ -867,6 +878,33 @@ fn solve_fresh(system: &GridSystem, ws: &mut Workspace, lam2: f64, uniform: bool
         MemStack::new(&mut mem),
     );
     Ok(())
+}
+
+/// The stacked system with weights: rows sqrt(a_k) s_k b_k (rhs sqrt(a_k) s_k / d_k) and lambda sqrt(nu_i) l_i
+/// (rhs 0), dense, least squares by QR.
+fn solve_dense(system: &GridSystem, ws: &mut Workspace, lambda: f64, uniform: bool) {
+    use faer::linalg::solvers::SolveLstsq;
+    let n = system.n();
+    let m = ws.rows.len();
+    let mut a = faer::Mat::<f64>::zeros(m + n, n);
+    let mut rhs = faer::Mat::<f64>::zeros(m + n, 1);
+    for (k, (r, &weight)) in ws.rows.iter().zip(&ws.data_weight).enumerate() {
+        let c = weight.sqrt() * r.scale;
+        for (&v, &b) in r.vertices.iter().zip(&r.barycentric) {
+            a[(k, v as usize)] += c * b;
+        }
+        rhs[(k, 0)] = c * r.inv_depth;
+    }
+    for i in 0..n {
+        let c = lambda * if uniform { 1.0 } else { ws.smooth_weight[i].sqrt() };
+        for (j, v) in system.laplacian.row(i) {
+            a[(m + i, j)] = c * v;
+        }
+    }
+    let w = a.qr().solve_lstsq(&rhs);
+    for (i, x) in ws.w.iter_mut().enumerate() {
+        *x = w[(i, 0)];
+    }
 }
 
 /// Median of a non-empty buffer (reorders it).

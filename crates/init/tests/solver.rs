@@ -133,6 +133,30 @@ fn cached_and_fresh_factorisations_agree() {
 }
 
 #[test]
+fn the_dense_reference_solves_the_same_system() {
+    // The original code's dense QR of the stacked [B; lambda G⁻¹L] system and our sparse Cholesky of its
+    // normal equations must give the same mesh; the grid is small because the dense path is O(m n²).
+    let scene = SyntheticScene::city(camera(), 100.0, 6, 8);
+    let sparse = scene.sample(400, &NoiseModel::sfm_like(), 9);
+    let mut init = Initializer::new(GridMesh::new(16, 512, 512).unwrap(), camera()).unwrap();
+    for config in [InitConfig::original(), InitConfig::least_squares(), InitConfig::default()] {
+        let sparse_solve = init.initialize(&sparse, &config).unwrap();
+        let dense = init.initialize_dense_reference(&sparse, &config).unwrap();
+        assert_eq!(dense.diagnostics.iterations, sparse_solve.diagnostics.iterations, "{config:?}");
+        let worst = sparse_solve
+            .depths_m
+            .iter()
+            .zip(&dense.depths_m)
+            .map(|(a, b)| ((a - b) / a).abs())
+            .fold(0.0f64, f64::max);
+        assert!(worst < 1e-8, "{config:?}: dense and sparse depths differ by {worst:e} (relative)");
+        // And it is a real fit: the depths differ from the flat start by metres.
+        let spread = dense.depths_m.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &d| (lo.min(d), hi.max(d)));
+        assert!(spread.1 - spread.0 > 5.0, "{config:?}: {spread:?}");
+    }
+}
+
+#[test]
 fn cloned_initializers_share_the_grid_system_and_agree() {
     let sparse = SyntheticScene::city(camera(), 100.0, 5, 6).sample(600, &NoiseModel::sfm_like(), 7);
     let mut a = initializer(24);

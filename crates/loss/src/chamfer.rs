@@ -2,12 +2,15 @@
 
 use kiddo::leaf_strategies::FlatVec;
 use kiddo::{Eytzinger, KdTree, SquaredEuclidean};
+use rayon::prelude::*;
 use terramesh_mesh::glam::DVec3;
 
 use crate::{LossError, Result};
 
 /// Leaf size of the kd-trees.
 const BUCKET: usize = 16;
+/// Fewest nearest-neighbour queries per parallel task.
+const QUERY_CHUNK: usize = 1024;
 
 /// kiddo's immutable kd-tree with flat leaves of 16 points: on 10k terrain-like points this answered
 /// nearest-one queries about 1.6x faster than the `ImmutableKdTree` alias's defaults (arena leaves
@@ -60,7 +63,7 @@ impl PointCloud {
     }
 }
 
-fn build_tree(points: &[DVec3], what: &'static str) -> Result<Tree> {
+fn check_points(points: &[DVec3], what: &'static str) -> Result<()> {
     if points.is_empty() {
         return Err(LossError::EmptyPointSet { what });
     }
@@ -70,6 +73,11 @@ fn build_tree(points: &[DVec3], what: &'static str) -> Result<Tree> {
     if points.len() > u32::MAX as usize {
         return Err(LossError::TooManyPoints { what, count: points.len() });
     }
+    Ok(())
+}
+
+fn build_tree(points: &[DVec3], what: &'static str) -> Result<Tree> {
+    check_points(points, what)?;
     let coords: Vec<[f64; 3]> = points.iter().map(|p| p.to_array()).collect();
     Tree::new_from_slice(&coords).map_err(|_| LossError::TooManyPoints { what, count: points.len() })
 }
@@ -119,7 +127,7 @@ pub fn chamfer_distance_pytorch3d(p: &[DVec3], q: &PointCloud) -> Result<Chamfer
 }
 
 fn chamfer_impl(p: &[DVec3], q: &PointCloud, convention: Convention) -> Result<ChamferOutput> {
-    let p_tree = build_tree(p, "chamfer source P")?;
+    check_points(p, "chamfer source P")?;
     let (np, nq) = (p.len() as f64, q.len() as f64);
     let (scale_p, scale_q) = match convention {
         Convention::Paper => (0.5 / np, 0.5 / nq),
@@ -135,19 +143,36 @@ fn chamfer_impl(p: &[DVec3], q: &PointCloud, convention: Convention) -> Result<C
             Convention::PyTorch3d => (diff.length_squared(), diff * (2.0 * scale)),
         }
     };
+    // The queries run in parallel (the P tree is built while P -> Q is queried); sums and the gradient
+    // scatter then run in point order, so the result is bit-identical to a serial run on any number of
+    // threads.
+    let (p_tree, p_terms) = rayon::join(
+        || build_tree(p, "chamfer source P"),
+        || -> Vec<(f64, DVec3)> {
+            p.par_iter().with_min_len(QUERY_CHUNK).map(|&pi| term(pi - q.points[nearest(&q.tree, pi)], scale_p)).collect()
+        },
+    );
+    let p_tree = p_tree?;
+    let q_terms: Vec<(usize, f64, DVec3)> = q
+        .points
+        .par_iter()
+        .with_min_len(QUERY_CHUNK)
+        .map(|&qj| {
+            let i = nearest(&p_tree, qj);
+            let (t, g) = term(p[i] - qj, scale_q);
+            (i, t, g)
+        })
+        .collect();
     let mut sum_pq = 0.0;
-    let mut grad_points: Vec<DVec3> = p
-        .iter()
-        .map(|&pi| {
-            let (t, g) = term(pi - q.points[nearest(&q.tree, pi)], scale_p);
+    let mut grad_points: Vec<DVec3> = p_terms
+        .into_iter()
+        .map(|(t, g)| {
             sum_pq += t;
             g
         })
         .collect();
     let mut sum_qp = 0.0;
-    for &qj in &q.points {
-        let i = nearest(&p_tree, qj);
-        let (t, g) = term(p[i] - qj, scale_q);
+    for (i, t, g) in q_terms {
         sum_qp += t;
         grad_points[i] += g;
     }

@@ -34,6 +34,26 @@ fn chamfer_exact_values_on_tiny_sets() {
 }
 
 #[test]
+fn chamfer_is_bit_identical_on_one_thread_and_on_several() {
+    // The queries run in parallel; sums and the gradient scatter must not depend on the thread count.
+    let cloud = |n: usize, phase: f64| -> Vec<DVec3> {
+        (0..n).map(|i| {
+            let t = i as f64 * 0.37 + phase;
+            DVec3::new(30.0 * t.sin(), 25.0 * (1.3 * t).cos(), 60.0 + 2.0 * (0.7 * t).sin())
+        }).collect()
+    };
+    let p = cloud(5000, 0.0);
+    let q = PointCloud::from_points(cloud(4000, 0.11)).unwrap();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| chamfer(&p, &q).unwrap())
+    };
+    let (one, four) = (run(1), run(4));
+    assert_eq!(one, four);
+    assert!(one.value > 0.1 && one.grad_points.iter().any(|g| g.length() > 0.0), "{}", one.value);
+}
+
+#[test]
 fn chamfer_of_identical_sets_is_zero_with_zero_gradient() {
     let pts = random_points(500, DVec3::ZERO, DVec3::ONE, 3);
     let q = PointCloud::from_points(pts.clone()).unwrap();

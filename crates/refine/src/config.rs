@@ -2,6 +2,7 @@
 //! [`crate::RefinerNet::new`] builds the module), stored as JSON beside every checkpoint.
 
 use serde::{Deserialize, Serialize};
+use terramesh_init::InitConfig;
 
 use crate::{RefineError, Result};
 
@@ -71,6 +72,48 @@ impl Offsets {
     }
 }
 
+/// Which initialiser builds the mesh a model starts from (and was trained on).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Initialiser {
+    /// TerraMesh's default robust initialiser ([`InitConfig::default`]: Huber in inverse depth with the
+    /// l2,1 Laplacian), chosen on data with real SfM noise statistics.
+    #[default]
+    Robust,
+    /// The original code's linear solver ([`InitConfig::original`]: squared inverse-depth residuals and a
+    /// squared Laplacian), the initial mesh the paper's refiners start from.
+    Original,
+}
+
+impl Initialiser {
+    /// The initialiser's options.
+    pub fn config(self) -> InitConfig {
+        match self {
+            Initialiser::Robust => InitConfig::default(),
+            Initialiser::Original => InitConfig::original(),
+        }
+    }
+
+    /// Short name (`robust`, `original`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Initialiser::Robust => "robust",
+            Initialiser::Original => "original",
+        }
+    }
+}
+
+impl std::str::FromStr for Initialiser {
+    type Err = RefineError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "robust" => Ok(Initialiser::Robust),
+            "original" => Ok(Initialiser::Original),
+            _ => Err(RefineError::bad("initialiser", s, "one of robust, original")),
+        }
+    }
+}
+
 /// How the inputs are normalised so that one model serves any altitude and image size.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalisation {
@@ -114,6 +157,9 @@ pub struct ModelConfig {
     /// How a stage moves the vertices (absent in older checkpoints: the paper's 3-D offsets).
     #[serde(default)]
     pub offsets: Offsets,
+    /// The initialiser of the meshes it refines (absent in older checkpoints: the robust default).
+    #[serde(default)]
+    pub initialiser: Initialiser,
 }
 
 impl ModelConfig {
@@ -129,6 +175,7 @@ impl ModelConfig {
             gconvs_per_stage: 3,
             normalisation: Normalisation::default(),
             offsets: Offsets::Free3d,
+            initialiser: Initialiser::Robust,
         }
     }
 

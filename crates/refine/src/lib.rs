@@ -19,7 +19,7 @@ pub mod train;
 
 pub use adam::Adam;
 pub use checkpoint::{CheckpointMeta, Precision, TrainingInfo};
-pub use config::{Channels, ModelConfig, Normalisation, Offsets};
+pub use config::{Channels, Initialiser, ModelConfig, Normalisation, Offsets};
 pub use error::{RefineError, Result};
 pub use model::RefinerNet;
 pub use refiner::{Refined, Refiner};

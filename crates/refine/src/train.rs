@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 use terramesh_data::{Dataset, Sample};
-use terramesh_init::{DepthMeasurement as Measurement, InitConfig, Initializer};
+use terramesh_init::{DepthMeasurement as Measurement, Initializer};
 use terramesh_loss::{L3Options, LossWeights, Objective, PointCloud, PseudoGtOptions};
 use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, CsrMatrix, GridMesh, TriMesh};
@@ -324,9 +324,9 @@ fn camera_key(c: &Camera) -> CameraKey {
     [c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits(), c.width as u64, c.height as u64]
 }
 
-/// The default initial mesh of a dataset keyframe, with an initialiser cached per camera.
+/// The initial mesh of a dataset keyframe (the model's initialiser), with an initialiser cached per camera.
 pub fn initial_mesh(
-    grid: usize,
+    model: &ModelConfig,
     sample: &Sample,
     initialisers: &mut HashMap<CameraKey, Initializer>,
 ) -> Result<TriMesh> {
@@ -334,12 +334,12 @@ pub fn initial_mesh(
     let init = match initialisers.entry(camera_key(&camera)) {
         std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
         std::collections::hash_map::Entry::Vacant(e) => {
-            e.insert(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?)
+            e.insert(Initializer::new(GridMesh::new(model.grid, camera.width, camera.height)?, camera)?)
         }
     };
     let measurements: Vec<Measurement> =
         sample.sparse.points.iter().map(|p| Measurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
-    Ok(init.initialize(&measurements, &InitConfig::default())?.mesh)
+    Ok(init.initialize(&measurements, &model.initialiser.config())?.mesh)
 }
 
 /// Prepares one dataset keyframe: its default initial mesh, the model's inputs and the l3 target.
@@ -348,7 +348,7 @@ pub fn prepare_sample(
     sample: &Sample,
     initialisers: &mut HashMap<CameraKey, Initializer>,
 ) -> Result<TrainSample> {
-    let initial = initial_mesh(model.grid, sample, initialisers)?;
+    let initial = initial_mesh(model, sample, initialisers)?;
     let mask = sample.sparse.mask();
     let input = RefineInput { camera: &sample.camera, rgb: &sample.rgb.pixels, initial: &initial, sparse_mask: &mask };
     let prepared = tensors::prepare(model, &input)?;

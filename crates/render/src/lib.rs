@@ -31,13 +31,14 @@ pub struct RasterOptions {
     /// Near plane (camera z, metres, > 0): faces with any vertex at z < near_m are dropped whole,
     /// which keeps vertices on or behind the camera plane from projecting to garbage.
     pub near_m: f64,
-    /// Rasterize screen bands in parallel with rayon (the result is bit-identical either way); also
-    /// parallelises shading of the resulting fragments.
+    /// Rasterize screen bands in parallel with rayon on images of 2^16 pixels or more (the result is
+    /// bit-identical either way; the default, since the 512 x 512 depth render's budget of 1 ms is for
+    /// two cores); also parallelises shading of the resulting fragments.
     pub parallel: bool,
 }
 
 impl Default for RasterOptions {
     fn default() -> Self {
-        Self { near_m: 1e-3, parallel: false }
+        Self { near_m: 1e-3, parallel: true }
     }
 }

@@ -23,6 +23,10 @@ use crate::{Fragments, NO_FACE, RasterOptions, RenderError};
 /// and the integer column arithmetic of a row's run cannot overflow.
 pub(crate) const MAX_SCREEN_COORD: f64 = (1u64 << 40) as f64;
 
+/// Images smaller than this are rasterised on one thread even when `parallel` is asked for (the
+/// result is the same; rayon's hand-off would cost more than it saves).
+const PARALLEL_MIN_PIXELS: usize = 1 << 16;
+
 /// Rows per screen band when rasterizing in parallel.
 const BAND_ROWS: usize = 16;
 
@@ -468,7 +472,7 @@ pub(crate) fn check_inputs(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions
         .ok_or(RenderError::ImageTooLarge { width: camera.width, height: camera.height })
 }
 
-/// Rasterizes with the default options (near plane 1 mm, single thread).
+/// Rasterizes with the default options (near plane 1 mm, parallel on images of 2^16 pixels or more).
 ///
 /// See [`rasterize_with`].
 pub fn rasterize(mesh: &TriMesh, camera: &Camera) -> Result<Fragments, RenderError> {
@@ -487,29 +491,41 @@ pub fn rasterize(mesh: &TriMesh, camera: &Camera) -> Result<Fragments, RenderErr
 pub fn rasterize_with(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> Result<Fragments, RenderError> {
     let n_pixels = check_inputs(mesh, camera, opts)?;
     let (width, height) = (camera.width as usize, camera.height as usize);
-    let proj = project_all(mesh, camera, opts.near_m, opts.parallel);
-    let mut face = vec![NO_FACE; n_pixels];
-    let mut inv_depth = vec![0.0f64; n_pixels];
-    if opts.parallel && height > BAND_ROWS {
+    let parallel = opts.parallel && height > BAND_ROWS && n_pixels >= PARALLEL_MIN_PIXELS;
+    let proj = project_all(mesh, camera, opts.near_m, parallel);
+    // The z-buffer holds inverse depth (no division per fragment); this turns it into depth, branch-free
+    // so that it vectorises.
+    let to_depth = |zbuf: &mut [f64]| {
+        for z in zbuf.iter_mut() {
+            let d = 1.0 / *z;
+            *z = if *z > 0.0 { d } else { 0.0 };
+        }
+    };
+    let (face, inv_depth) = if parallel {
+        // Clearing, rasterising and converting run band by band on every core: at 512 x 512 the two
+        // whole-image passes (3 MB cleared, 2 MB converted) cost as much as the rasterisation itself.
+        let mut face: Vec<u32> = Vec::with_capacity(n_pixels);
+        face.par_extend(rayon::iter::repeat_n(NO_FACE, n_pixels));
+        let mut inv_depth: Vec<f64> = Vec::with_capacity(n_pixels);
+        inv_depth.par_extend(rayon::iter::repeat_n(0.0, n_pixels));
         let bins = Bins::new(&proj, &mesh.faces, width, height);
         face.par_chunks_mut(BAND_ROWS * width).zip(inv_depth.par_chunks_mut(BAND_ROWS * width)).enumerate().for_each(
             |(b, (fbuf, zbuf))| {
                 let rows = (b * BAND_ROWS, ((b + 1) * BAND_ROWS).min(height) - 1);
                 let plot = depth_test(fbuf, zbuf, rows.0, width);
                 raster_band(&proj, &mesh.faces, bins.band(b), rows, width, height, plot);
+                to_depth(zbuf);
             },
         );
+        (face, inv_depth)
     } else {
+        let mut face = vec![NO_FACE; n_pixels];
+        let mut inv_depth = vec![0.0f64; n_pixels];
         let plot = depth_test(&mut face, &mut inv_depth, 0, width);
         raster_band(&proj, &mesh.faces, 0..mesh.faces.len() as u32, (0, height - 1), width, height, plot);
-    }
-    // The z-buffer held inverse depth (no division per fragment); turn it into depth in place.
-    let to_depth = |z: &mut f64| *z = if *z > 0.0 { 1.0 / *z } else { 0.0 };
-    if opts.parallel {
-        inv_depth.par_chunks_mut(1 << 14).for_each(|c| c.iter_mut().for_each(to_depth));
-    } else {
-        inv_depth.iter_mut().for_each(to_depth);
-    }
+        to_depth(&mut inv_depth);
+        (face, inv_depth)
+    };
     Ok(Fragments::from_buffers(camera, face, inv_depth, mesh, opts))
 }
 

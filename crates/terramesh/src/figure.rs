@@ -49,16 +49,78 @@ const LABEL_W: usize = 120;
 const HEADER_H: usize = 24;
 const TEXT_SCALE: usize = 2;
 
-/// An RGB canvas.
-struct Canvas {
+/// An RGB canvas (also draws the plots of `terramesh bench`).
+pub(crate) struct Canvas {
     w: usize,
     h: usize,
     rgb: Vec<[u8; 3]>,
 }
 
 impl Canvas {
-    fn new(w: usize, h: usize) -> Self {
+    pub(crate) fn new(w: usize, h: usize) -> Self {
         Self { w, h, rgb: vec![BACKGROUND; w * h] }
+    }
+
+    /// The canvas as PNG bytes.
+    pub(crate) fn png(self) -> Result<Vec<u8>> {
+        Ok(RgbTexture::new(self.w as u32, self.h as u32, self.rgb.into_iter().flatten().collect())?.to_png()?)
+    }
+
+    /// Text at one screen pixel per font pixel.
+    pub(crate) fn text_small(&mut self, x: usize, y: usize, text: &str) {
+        for (i, ch) in text.chars().enumerate() {
+            let glyph = font8x8::legacy::BASIC_LEGACY.get(ch as usize).copied().unwrap_or([0; 8]);
+            for (row, bits) in glyph.iter().enumerate() {
+                for col in 0..8 {
+                    if bits >> col & 1 == 1 {
+                        self.set(x + i * 8 + col, y + row, INK);
+                    }
+                }
+            }
+        }
+    }
+
+    /// A filled rectangle.
+    pub(crate) fn fill(&mut self, x: usize, y: usize, w: usize, h: usize, c: [u8; 3]) {
+        for yy in y..y + h {
+            for xx in x..x + w {
+                self.set(xx, yy, c);
+            }
+        }
+    }
+
+    /// A horizontal line from x0 to x1 (inclusive) at y.
+    pub(crate) fn hline(&mut self, x0: usize, x1: usize, y: usize, c: [u8; 3]) {
+        self.fill(x0, y, x1.saturating_sub(x0) + 1, 1, c);
+    }
+
+    /// A vertical line from y0 to y1 (inclusive) at x.
+    pub(crate) fn vline(&mut self, x: usize, y0: usize, y1: usize, c: [u8; 3]) {
+        self.fill(x, y0, 1, y1.saturating_sub(y0) + 1, c);
+    }
+
+    /// A rectangle's outline.
+    pub(crate) fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, c: [u8; 3]) {
+        self.hline(x, x + w, y, c);
+        self.hline(x, x + w, y + h, c);
+        self.vline(x, y, y + h, c);
+        self.vline(x + w, y, y + h, c);
+    }
+
+    /// A two-pixel-wide line between two points.
+    pub(crate) fn line(&mut self, a: (usize, usize), b: (usize, usize), c: [u8; 3]) {
+        let steps = a.0.abs_diff(b.0).max(a.1.abs_diff(b.1)).max(1);
+        for k in 0..=steps {
+            let t = k as f64 / steps as f64;
+            let x = (a.0 as f64 + t * (b.0 as f64 - a.0 as f64)).round() as usize;
+            let y = (a.1 as f64 + t * (b.1 as f64 - a.1 as f64)).round() as usize;
+            self.fill(x, y, 2, 2, c);
+        }
+    }
+
+    /// A 5 x 5 marker centred on (x, y).
+    pub(crate) fn dot(&mut self, x: usize, y: usize, c: [u8; 3]) {
+        self.fill(x.saturating_sub(2), y.saturating_sub(2), 5, 5, c);
     }
 
     fn set(&mut self, x: usize, y: usize, c: [u8; 3]) {
@@ -237,7 +299,7 @@ pub fn run(a: FigureArgs) -> Result<()> {
     canvas.text(GAP, bar_y, "DEPTH");
     let caption = "METRES, ALL PANELS; GREY = NO DEPTH";
     canvas.text(bar_x0, bar_y + bar_h + 4 + 8 * TEXT_SCALE + GAP, caption);
-    let png = RgbTexture::new(width as u32, height as u32, canvas.rgb.into_iter().flatten().collect())?.to_png()?;
+    let png = canvas.png()?;
     if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }

@@ -2,6 +2,7 @@
 //! against ground-truth depth, evaluate whole datasets (the paper's Table I), fuse a sequence into the
 //! global map (`map`) and draw the paper's Fig. 4 (`figure`).
 
+mod bench;
 mod cli_camera;
 mod evaluate;
 mod figure;
@@ -44,6 +45,10 @@ enum Command {
     Map(map_cmd::MapArgs),
     /// Draw the paper's Fig. 4 for some keyframes: RGB, sparse depth, SD-tri, initialised, ground truth.
     Figure(figure::FigureArgs),
+    /// Where TerraMesh stands: the paper's Table I on a dataset's test split (every column of the paper
+    /// plus ours), the global map's DSM error, and per-stage timings against the original dense solver
+    /// and the paper's gradient descent; writes results.md, results.json and plots.
+    Bench(bench::BenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -107,6 +112,7 @@ fn main() {
         Command::Train(a) => train::run(a),
         Command::Map(a) => map_cmd::run(a),
         Command::Figure(a) => figure::run(a),
+        Command::Bench(a) => bench::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

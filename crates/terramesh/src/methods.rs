@@ -273,11 +273,15 @@ pub struct Reconstructor {
 impl Reconstructor {
     /// Prepares `method` for images of `camera`; `refiner` is required by [`Method::Refine`].
     pub fn new(method: Method, args: &InitArgs, camera: Camera, refiner: Option<Rc<Refiner>>) -> Result<Self> {
-        let config = match method {
-            Method::Sdtri | Method::Init | Method::Refine => args.config(),
-            Method::InitLs => InitConfig::least_squares(),
-            Method::InitOriginal => InitConfig::original(),
-            Method::InitHuber => InitConfig::huber(),
+        let config = match (method, &refiner) {
+            // A model refines the meshes of the initialiser it was trained on.
+            (Method::Refine, Some(r)) if r.config().initialiser != terramesh_refine::Initialiser::Robust => {
+                r.config().initialiser.config()
+            }
+            (Method::Sdtri | Method::Init | Method::Refine, _) => args.config(),
+            (Method::InitLs, _) => InitConfig::least_squares(),
+            (Method::InitOriginal, _) => InitConfig::original(),
+            (Method::InitHuber, _) => InitConfig::huber(),
         };
         config.validate()?;
         let initializer = match method {

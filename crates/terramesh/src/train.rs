@@ -54,6 +54,10 @@ pub struct TrainArgs {
     /// How stages move vertices: `free3d` (the paper's 3-D offsets) or `along-ray` [default: the preset's].
     #[arg(long)]
     offsets: Option<OffsetsArg>,
+    /// Initialiser of the meshes the model refines: `robust` (TerraMesh's default) or `original` (the
+    /// original code's linear solver, as in the paper's Table I).
+    #[arg(long, default_value = "robust")]
+    initialiser: String,
     /// Grid vertices per side [default: the preset's, 32].
     #[arg(long)]
     grid: Option<usize>,
@@ -161,6 +165,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             OffsetsArg::AlongRay => terramesh_refine::Offsets::AlongRay,
         };
     }
+    config.model.initialiser = a.initialiser.parse()?;
     if let Some(g) = a.grid {
         config.model.grid = g;
     }
@@ -194,10 +199,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
             .progress_chars("=> "),
     };
     eprintln!(
-        "training the {} refiner ({}, {} vertices, {} px backbone input) on {} with {threads} threads on {device:?}",
+        "training the {} refiner ({}, {} vertices, {} initial meshes, {} px backbone input) on {} with {threads} threads on {device:?}",
         config.preset,
         config.model.channels.name(),
         config.model.vertices(),
+        config.model.initialiser.name(),
         config.model.backbone_px,
         a.data.display()
     );
