@@ -183,7 +183,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         None if a.skip_accuracy && a.skip_map => None,
         None => bail!("--data is needed for Table I and the map rows (or pass --skip-accuracy --skip-map)"),
     };
-    let columns = columns(&a, &ours, device, &mut notes)?;
+    let columns = if a.skip_accuracy && a.skip_map { Vec::new() } else { columns(&a, &ours, device, &mut notes)? };
     let table1 = match (&dataset, a.skip_accuracy) {
         (Some(d), false) => accuracy(d, &a, &columns)?,
         _ => Vec::new(),
