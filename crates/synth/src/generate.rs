@@ -23,12 +23,12 @@ use crate::render::{RenderSettings, SceneMotion, render_frame_moving, view_rect}
 use crate::sfm::{ExtraNoise, SfmConfig, SfmEvent, SfmJob, SfmOutput};
 use crate::sparse::{Dropped, Measurement, NoiseStats, pair_up, random_pixels, select};
 use crate::trajectory::{Trajectory, TrajectorySpec};
-use crate::world::{Rect, SceneKind, World, WorldParams};
+use crate::world::{Rect, SceneKind, SceneStats, World, WorldParams};
 use crate::{SynthError, Result};
 
 /// Bumped whenever generated content changes for the same parameters (it is part of every
 /// fingerprint, so a re-run after such a change regenerates instead of mixing versions).
-pub const GENERATOR_VERSION: u32 = 2;
+pub const GENERATOR_VERSION: u32 = 3;
 
 /// Dataset sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -498,6 +498,10 @@ pub struct WorldSummary {
     pub sun_elevation_deg: f64,
     /// Sun azimuth (counter-clockwise from east), degrees.
     pub sun_azimuth_deg: f64,
+    /// Its elements counted (roof kinds, parapets, courtyards, tree heights, cars, ponds, lawns,
+    /// footpaths, car parks, new asphalt, plazas, terrain range).
+    #[serde(default)]
+    pub elements: SceneStats,
 }
 
 /// A sequence's entry in the manifest.
@@ -1005,6 +1009,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
             z_range_m: world.z_range().into(),
             sun_elevation_deg: to_sun.z.asin().to_degrees(),
             sun_azimuth_deg: to_sun.y.atan2(to_sun.x).to_degrees(),
+            elements: world.stats(),
         },
         dsm: dsm_meta,
         sfm_succeeded,

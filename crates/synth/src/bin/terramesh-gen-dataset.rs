@@ -59,14 +59,16 @@ enum KindArg {
     Urban,
     Suburban,
     Rural,
+    Campus,
 }
 
 /// Generate a synthetic aerial dataset in the TerrainMesh_Data layout
 /// (split/seq/{Cams,Images,Depths,Pcds_N,Pcds_N_gt}/NNNN.*, plus dsm.png/dsm.json per sequence and
 /// manifest.json at the root).
 ///
-/// Every sequence is a procedural world (urban, suburban or rural; terrain relief, buildings with flat,
-/// gabled and hipped roofs, trees, roads) flown in the paper's sweeping grid pattern (75 % row and 80 %
+/// Every sequence is a procedural world (urban, suburban, rural or campus; terrain relief with hills and
+/// slopes, buildings with flat parapeted, gabled and hipped roofs, courtyard buildings, trees of mixed
+/// height with irregular crowns, roads, cars, ponds, lawns with footpaths, car parks, plazas) flown in the paper's sweeping grid pattern (75 % row and 80 %
 /// column overlap, near-nadir with small attitude noise). Noisy sparse depth comes from COLMAP
 /// (pycolmap 4.2.1) run on each keyframe and its four grid neighbours, aligned to the reference poses
 /// (Umeyama on the camera centres, then by default a rigid refinement against the ground-truth depth,
@@ -224,6 +226,7 @@ fn config(args: &Args) -> GenConfig {
                 KindArg::Urban => SceneKind::Urban,
                 KindArg::Suburban => SceneKind::Suburban,
                 KindArg::Rural => SceneKind::Rural,
+                KindArg::Campus => SceneKind::Campus,
             })
             .collect();
     }

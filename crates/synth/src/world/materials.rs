@@ -5,8 +5,9 @@
 
 use terramesh_mesh::glam::{DVec2, DVec3};
 
-use super::objects::{Building, RoofMaterial, Tree};
-use super::roads::{RoadHit, RoadSurface};
+use super::cover::{Area, BAY_DEPTH_M, BAY_ROW_PERIOD_M, BAY_WIDTH_M, Cover, Pond};
+use super::objects::{Building, Car, PARAPET_WIDTH_M, RoofMaterial, Tree};
+use super::roads::{RoadHit, RoadSurface, segment_distance};
 use super::scene::{FIELD_SIZE, WOOD_LEVEL, WOOD_SCALE, srgb};
 use super::{SceneKind, World};
 use crate::noise::{self, cellular2, fbm2, fbm3, hash3, mix64, unit, value2, value3};
@@ -58,12 +59,21 @@ pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
         if hit.distance < edge {
             return match road.surface {
                 RoadSurface::Asphalt => asphalt(world, q, hit, road.half_width),
+                RoadSurface::NewAsphalt => new_asphalt(world, q, hit, road.half_width),
                 RoadSurface::Dirt => dirt_track(world, q, hit),
             };
         }
         if road.sidewalk > 0.0 {
             return sidewalk(world, q, hit, road.half_width);
         }
+    }
+    if let Some(area) = world.cover.at(q) {
+        return match &area.cover {
+            Cover::Water { .. } => water(world, q, area),
+            Cover::Lawn { paths, path_half_width_m } => lawn(world, q, area, paths, *path_half_width_m),
+            Cover::CarPark { fresh } => car_park(world, q, area, *fresh),
+            Cover::Plaza => plaza(world, q, area),
+        };
     }
     match world.kind {
         SceneKind::Urban => {
@@ -82,6 +92,15 @@ pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
                 15..=16 => grass(world, q, srgb(146, 136, 84)),
                 17..=18 => soil(world, q, c.cell),
                 _ => pavers(world, q, c.cell),
+            }
+        }
+        SceneKind::Campus => {
+            let c = cellular2(ts.s(2), q / 42.0);
+            match (unit(hash3(ts.s(3), c.cell.0, c.cell.1, 0)) * 20.0) as u32 {
+                0..=13 => grass(world, q, srgb(80, 116, 50)),
+                14..=16 => pavers(world, q, c.cell),
+                17..=18 => gravel(world, q),
+                _ => grass(world, q, srgb(140, 132, 82)),
             }
         }
         SceneKind::Rural => {
@@ -126,6 +145,97 @@ fn asphalt(world: &World, q: DVec2, hit: RoadHit, half_width: f64) -> [f64; 3] {
         }
     }
     clamp01(c)
+}
+
+/// Newly laid asphalt: dark, almost without texture (a few percent of slow variation and fine grain),
+/// with crisp markings.
+fn new_asphalt(world: &World, q: DVec2, hit: RoadHit, half_width: f64) -> [f64; 3] {
+    let ts = world.texture_seeds;
+    let k = 1.0 + 0.025 * fbm2(ts.s(15), q / 10.0, 2, 2.0, 0.5) + 0.015 * grain(world, q, 16, 0.09);
+    let c = scale(srgb(50, 50, 53), k);
+    let a = hit.signed.abs();
+    let dashed = half_width >= 3.5 && a < 0.1 && hit.along.rem_euclid(9.0) < 4.5;
+    let edge_line = half_width >= 4.0 && (half_width - 0.45 - a).abs() < 0.08;
+    clamp01(if dashed || edge_line { srgb(232, 232, 226) } else { c })
+}
+
+/// Still water: a dark, nearly uniform surface (a slow sky reflection and sub-percent ripples), with
+/// a wet margin of mud and stones along the shore.
+fn water(world: &World, q: DVec2, area: &Area) -> [f64; 3] {
+    let s = Pond::of(area).shore_distance(q);
+    if s > -0.035 {
+        return clamp01(scale(srgb(86, 80, 64), 1.0 + 0.25 * grain(world, q, 110, 0.08) + 0.1 * fbm2(area.seed ^ 2, q / 2.0, 2, 2.0, 0.5)));
+    }
+    let reflection = 0.28 + 0.08 * fbm2(area.seed, q / 25.0, 2, 2.0, 0.5);
+    let c = mix(srgb(36, 50, 52), srgb(96, 110, 118), reflection);
+    clamp01(scale(c, 1.0 + 0.006 * value2(area.seed ^ 1, q / 0.4)))
+}
+
+/// Mown lawn with stripes along the area's axis, crossed by footpaths.
+fn lawn(world: &World, q: DVec2, area: &Area, paths: &[[DVec2; 2]], half_width: f64) -> [f64; 3] {
+    for [a, b] in paths {
+        let (d, _) = segment_distance(q, *a, *b);
+        if d < half_width + 0.08 * value2(area.seed ^ 3, q / 0.5) {
+            return footpath(world, q, half_width - d);
+        }
+    }
+    let stripe = if (area.local(q).x / 1.6).floor().rem_euclid(2.0) < 1.0 { 1.1 } else { 0.9 };
+    clamp01(scale(mown_grass(world, q, srgb(80, 122, 50)), stripe))
+}
+
+/// Short-cut grass: more even than [`grass`], no flowers, darker clover and moss patches.
+fn mown_grass(world: &World, q: DVec2, base: [f64; 3]) -> [f64; 3] {
+    let ts = world.texture_seeds;
+    let dry = srgb(140, 136, 80);
+    let mut c = mix(base, dry, smoothstep(0.2, 0.7, fbm2(ts.s(40), q / 22.0, 3, 2.0, 0.5)) * 0.3);
+    c = mix(c, dry, smoothstep(0.35, 0.6, fbm2(ts.s(45), q / 4.0, 3, 2.0, 0.5)) * 0.35);
+    let k = 1.0 + 0.3 * fbm2(ts.s(41), q / 2.5, 4, 2.0, 0.6) + 0.15 * grain(world, q, 42, 0.3);
+    c = scale(c, k);
+    let cell = cellular2(ts.s(43), q / 1.2);
+    if cell.f1 < 0.18 && unit(hash3(ts.s(44), cell.cell.0, cell.cell.1, 0)) < 0.3 {
+        c = scale(c, 0.7);
+    }
+    clamp01(c)
+}
+
+/// Self-binding gravel or pale paving of a footpath; `inside` metres from its edge.
+fn footpath(world: &World, q: DVec2, inside: f64) -> [f64; 3] {
+    let k = 1.0 + 0.2 * grain(world, q, 120, 0.05) + 0.1 * fbm2(world.texture_seeds.s(121), q / 3.0, 3, 2.0, 0.5);
+    let edge = if inside < 0.12 { 0.78 } else { 1.0 };
+    clamp01(scale(srgb(190, 178, 156), k * edge))
+}
+
+/// A car park: asphalt (new or worn) with white bay lines and a concrete kerb round it.
+fn car_park(world: &World, q: DVec2, area: &Area, fresh: bool) -> [f64; 3] {
+    let l = area.local(q);
+    let size = 2.0 * area.shape.half;
+    if l.x < 0.25 || l.y < 0.25 || l.x > size.x - 0.25 || l.y > size.y - 0.25 {
+        return clamp01(scale(srgb(172, 170, 162), 1.0 + 0.1 * grain(world, q, 131, 0.1)));
+    }
+    let ts = world.texture_seeds;
+    let c = if fresh {
+        scale(srgb(50, 50, 53), 1.0 + 0.025 * fbm2(area.seed, q / 10.0, 2, 2.0, 0.5) + 0.015 * grain(world, q, 130, 0.1))
+    } else {
+        let mut k = 1.0 + 0.2 * grain(world, q, 81, 0.09) + 0.15 * fbm2(ts.s(82), q / 5.0, 3, 2.0, 0.5);
+        if fbm2(area.seed ^ 4, q / 7.0, 2, 2.0, 0.5) > 0.38 {
+            k *= 0.75;
+        }
+        scale(srgb(84, 84, 86), k)
+    };
+    let row = l.y.rem_euclid(BAY_ROW_PERIOD_M);
+    let line = row < 2.0 * BAY_DEPTH_M && (l.x.rem_euclid(BAY_WIDTH_M) < 0.1 || (row - BAY_DEPTH_M).abs() < 0.05);
+    let wear = if fresh { 1.0 } else { 0.7 + 0.3 * grain(world, q, 14, 0.5) };
+    clamp01(if line { mix(c, srgb(226, 226, 218), wear) } else { c })
+}
+
+/// A plaza of large pale stone slabs laid along the area's axis.
+fn plaza(world: &World, q: DVec2, area: &Area) -> [f64; 3] {
+    let l = area.local(q) / 0.9;
+    let joint = l.x.rem_euclid(1.0) < 0.04 || l.y.rem_euclid(1.0) < 0.04;
+    let slab = unit(hash3(area.seed, l.x.floor() as i64, l.y.floor() as i64, 0));
+    let k = if joint { 0.66 } else { 1.0 + 0.16 * (slab - 0.5) + 0.1 * grain(world, q, 140, 0.06) };
+    let stain = 1.0 + 0.12 * fbm2(area.seed ^ 5, q / 6.0, 3, 2.0, 0.5);
+    clamp01(scale(srgb(196, 188, 172), k * stain))
 }
 
 fn dirt_track(world: &World, q: DVec2, hit: RoadHit) -> [f64; 3] {
@@ -251,9 +361,21 @@ fn part_at(b: &Building, q: DVec2) -> usize {
 /// Roof albedo at a world point with face normal `n`.
 pub(super) fn roof(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
     let q = p.truncate();
-    let f = b.parts[part_at(b, q)].long_axis_first();
+    let k = part_at(b, q);
+    let f = b.parts[k].long_axis_first();
     let d = q - f.centre;
     let (s, t) = (d.dot(f.axis), d.dot(f.axis.perp()));
+    // Distance to the nearest roof edge: the outline's, or the court's round a courtyard.
+    let mut edge_m = (f.half.x - s.abs()).min(f.half.y - t.abs());
+    if let Some(w) = b.court_of(k) {
+        edge_m = edge_m.min((s.abs() - (f.half.x - w)).max(t.abs() - (f.half.y - w)));
+    }
+    let parapet = b.parapet_height() > 0.0;
+    if parapet && edge_m < PARAPET_WIDTH_M + 1e-6 {
+        // Coping stones on the parapet.
+        let coping = mix(b.wall_color, srgb(204, 202, 194), 0.5);
+        return clamp01(scale(coping, 1.0 + 0.08 * value2(b.seed ^ 15, q / 0.1)));
+    }
     // Courses run across the slope: along the ridge on the main slopes, across it on hip ends.
     let hip_end = n.truncate().dot(f.axis).abs() > n.truncate().dot(f.axis.perp()).abs();
     let (along, across) = if hip_end { (t, s.abs()) } else { (s, t.abs()) };
@@ -265,15 +387,17 @@ pub(super) fn roof(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
     let (ca, cb) = ((along / 2.5).floor(), (across / 2.5).floor());
     let cell_hash = unit(hash3(seed ^ 12, ca as i64, cb as i64, 0));
     let (fa, fb) = ((along / 2.5).rem_euclid(1.0), (across / 2.5).rem_euclid(1.0));
-    let margin_ok = (f.half.x - s.abs()).min(f.half.y - t.abs()) > 1.0;
+    let margin_ok = edge_m > 1.0;
     if margin_ok && !hip_end && cell_hash < 0.07 && (0.2..0.8).contains(&fa) && (0.25..0.75).contains(&fb) {
         let frame = !(0.26..0.74).contains(&fa) || !(0.31..0.69).contains(&fb);
         return if frame { srgb(200, 200, 196) } else { scale(srgb(30, 36, 46), 1.0 + 0.3 * fine) };
     }
+    // Dirt gathers along the foot of a parapet.
+    let gutter = if parapet && edge_m < PARAPET_WIDTH_M + 0.35 { 0.78 } else { 1.0 };
     let out = match b.roof_material {
         RoofMaterial::Concrete => {
             let joint = (s / 2.5).rem_euclid(1.0) < 0.09 || (t / 2.5).rem_euclid(1.0) < 0.09;
-            let edge = (f.half.x - s.abs()).min(f.half.y - t.abs()) < 0.45;
+            let edge = !parapet && edge_m < 0.45;
             let stain = 1.0 - 0.35 * smoothstep(0.1, 0.5, fbm2(seed ^ 2, q / 5.0, 4, 2.0, 0.55));
             let slab = unit(hash3(seed ^ 3, (s / 2.5).floor() as i64, (t / 2.5).floor() as i64, 0));
             let k = if edge { 1.15 } else if joint { 0.7 } else { 1.0 + 0.14 * (slab - 0.5) + 0.12 * fine };
@@ -299,7 +423,7 @@ pub(super) fn roof(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
             scale(c, if seam { 1.22 } else { 1.0 + 0.1 * streak + 0.06 * fine })
         }
     };
-    clamp01(out)
+    clamp01(scale(out, gutter))
 }
 
 /// Vents, drains, patches and puddle stains scattered over a flat roof: small dark or light spots.
@@ -339,6 +463,19 @@ pub(super) fn canopy(t: &Tree, p: DVec3) -> [f64; 3] {
         k *= 0.5;
     }
     clamp01(scale(t.color, k.max(0.1)))
+}
+
+/// Car paintwork, with dark tyres and bumpers low on the sides.
+pub(super) fn car_paint(c: &Car, p: DVec3, n: DVec3) -> [f64; 3] {
+    if p.z - c.ground_z < 0.4 && n.z.abs() < 0.5 {
+        return srgb(30, 30, 32);
+    }
+    clamp01(scale(c.color, 1.0 + 0.04 * value2(c.seed, p.truncate() / 0.2)))
+}
+
+/// Car windows: dark glass with soft reflections.
+pub(super) fn car_window(c: &Car, p: DVec3) -> [f64; 3] {
+    clamp01(scale(srgb(24, 30, 38), 1.0 + 0.3 * value2(c.seed ^ 3, DVec2::new(p.x + p.y, p.z) / 0.5)))
 }
 
 /// Bark albedo.

@@ -1,8 +1,11 @@
-//! Procedural aerial worlds, deterministic by seed: fractal terrain relief, roads and paths, buildings of
-//! varied footprint, height and roof shape with sharp vertical walls, irregular trees, procedural
-//! materials and a sun. The world's surface is a [`TriMesh`] (terrain grid + building boxes and roofs +
-//! canopy blobs), which is both what the camera renders and the ground truth every depth comes from.
+//! Procedural aerial worlds, deterministic by seed: terrain relief with hills and slopes, roads, buildings
+//! of varied footprint, height and roof shape with sharp vertical walls (flat roofs with parapets,
+//! gabled and hipped roofs, courtyard buildings), irregular trees of mixed height, cars, land cover
+//! (ponds, lawns with footpaths, car parks, plazas), procedural materials and a sun. The world's
+//! surface is a [`TriMesh`] (terrain grid + building boxes and roofs + canopy blobs + cars), which is
+//! both what the camera renders and the ground truth every depth comes from.
 
+pub mod cover;
 pub mod objects;
 pub mod roads;
 pub mod terrain;
@@ -15,9 +18,10 @@ use rand_chacha::rand_core::SeedableRng;
 use terramesh_mesh::TriMesh;
 use terramesh_mesh::glam::{DVec2, DVec3};
 
+use self::cover::{Cover, LandCover};
 use self::materials::TextureSeeds;
-use self::objects::{Building, MeshBuilder, Tree};
-use self::roads::RoadNetwork;
+use self::objects::{Building, Car, MeshBuilder, RoofShape, Tree};
+use self::roads::{RoadNetwork, RoadSurface};
 use self::scene::PatternSeeds;
 use self::terrain::Heightfield;
 use crate::noise;
@@ -93,11 +97,15 @@ pub enum SceneKind {
     Suburban,
     /// Fields, hedgerows, woods, winding roads and tracks, a few farmsteads.
     Rural,
+    /// A university campus (as in SensatUrban's Cambridge and Birmingham scans): large buildings,
+    /// many round courtyards, with flat parapeted or pitched roofs, lawns crossed by footpaths,
+    /// mature trees, car parks, plazas and often a pond.
+    Campus,
 }
 
 impl SceneKind {
     /// All kinds, in the order sequences cycle through them.
-    pub const ALL: [SceneKind; 3] = [SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural];
+    pub const ALL: [SceneKind; 4] = [SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural, SceneKind::Campus];
 
     /// Lower-case name.
     pub fn name(&self) -> &'static str {
@@ -105,6 +113,7 @@ impl SceneKind {
             SceneKind::Urban => "urban",
             SceneKind::Suburban => "suburban",
             SceneKind::Rural => "rural",
+            SceneKind::Campus => "campus",
         }
     }
 }
@@ -135,12 +144,14 @@ pub struct Lighting {
     pub sky: [f64; 3],
 }
 
-/// What a face of the world mesh is part of (the index is into [`World::buildings`] or
-/// [`World::trees`]).
+/// What a face of the world mesh is part of (the index is into [`World::buildings`],
+/// [`World::trees`] or [`World::cars`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Surface {
     /// The ground.
     Terrain,
+    /// The ground under still water (its surface: ponds are level terrain).
+    Water,
     /// A wall (or gable end) of a building.
     Wall(u32),
     /// A roof face of a building.
@@ -149,6 +160,10 @@ pub enum Surface {
     Canopy(u32),
     /// A tree trunk.
     Trunk(u32),
+    /// A car's paintwork.
+    Car(u32),
+    /// A car's windows.
+    CarWindow(u32),
 }
 
 /// A piece of the world as a mesh, with what each face is and smooth vertex normals.
@@ -185,6 +200,10 @@ pub struct World {
     pub buildings: Vec<Building>,
     /// Trees.
     pub trees: Vec<Tree>,
+    /// Cars.
+    pub cars: Vec<Car>,
+    /// Ponds, lawns, car parks and plazas.
+    pub cover: LandCover,
     /// Sun and sky.
     pub light: Lighting,
     patterns: PatternSeeds,
@@ -196,13 +215,120 @@ pub struct World {
 /// Most terrain vertices a world may have (about 380 MB of heights beyond this).
 const MAX_TERRAIN_VERTICES: f64 = 5.0e7;
 
-fn terrain_height(kind: SceneKind, seed: u64, p: DVec2) -> f64 {
-    let (amp, wavelength, micro) = match kind {
-        SceneKind::Urban => (3.0, 450.0, 0.12),
-        SceneKind::Suburban => (7.0, 350.0, 0.2),
-        SceneKind::Rural => (16.0, 280.0, 0.3),
-    };
-    amp * noise::fbm_gradient2(seed, p / wavelength, 4, 2.0, 0.5) + micro * noise::fbm2(seed ^ 0xF00D, p / 6.0, 3, 2.0, 0.5)
+/// Largest terrain height above or below the scene centre, metres (a soft limit: heights are
+/// compressed smoothly toward it).
+pub const MAX_RELIEF_M: f64 = 19.0;
+
+/// The terrain's shape: fractal relief, a hillside (a smooth step of the ground across the scene) and a
+/// round hill, all drawn from the seed, with the scene centre (0, 0) at height 0.
+#[derive(Clone, Copy, Debug)]
+struct Relief {
+    seed: u64,
+    amp: f64,
+    wavelength: f64,
+    micro: f64,
+    slope_dir: DVec2,
+    slope_at: f64,
+    slope_width: f64,
+    slope_rise: f64,
+    hill_centre: DVec2,
+    hill_sigma: f64,
+    hill_m: f64,
+    offset: f64,
+}
+
+impl Relief {
+    fn new(kind: SceneKind, seed: u64) -> Self {
+        // (fractal amplitude, wavelength, micro-relief, hillside rise, hill height), metres.
+        let (amp, wavelength, micro, slope_m, hill_m) = match kind {
+            SceneKind::Urban => (3.0, 450.0, 0.12, 5.0, 2.0),
+            SceneKind::Suburban => (6.0, 350.0, 0.2, 7.0, 5.0),
+            SceneKind::Rural => (12.0, 280.0, 0.3, 9.0, 12.0),
+            SceneKind::Campus => (2.5, 400.0, 0.1, 4.0, 3.0),
+        };
+        let h = |k: u64| noise::unit(noise::derive_seed(seed, 100 + k));
+        let mut r = Relief {
+            seed,
+            amp,
+            wavelength,
+            micro,
+            slope_dir: DVec2::from_angle(h(0) * std::f64::consts::TAU),
+            slope_at: (h(1) - 0.5) * 160.0,
+            slope_width: 50.0 + 110.0 * h(2),
+            slope_rise: slope_m * h(3),
+            hill_centre: DVec2::new(h(4) - 0.5, h(5) - 0.5) * 300.0,
+            hill_sigma: 40.0 + 80.0 * h(6),
+            hill_m: hill_m * h(7),
+            offset: 0.0,
+        };
+        r.offset = r.raw(DVec2::ZERO);
+        r
+    }
+
+    fn raw(&self, p: DVec2) -> f64 {
+        let fractal = self.amp * noise::fbm_gradient2(self.seed, p / self.wavelength, 4, 2.0, 0.5)
+            + self.micro * noise::fbm2(self.seed ^ 0xF00D, p / 6.0, 3, 2.0, 0.5);
+        let slope = 0.5 * self.slope_rise * ((p.dot(self.slope_dir) - self.slope_at) / self.slope_width).tanh();
+        let hill = self.hill_m * (-(p - self.hill_centre).length_squared() / (2.0 * self.hill_sigma * self.hill_sigma)).exp();
+        fractal + slope + hill
+    }
+
+    /// Height before ponds are cut in.
+    fn height(&self, p: DVec2) -> f64 {
+        MAX_RELIEF_M * ((self.raw(p) - self.offset) / MAX_RELIEF_M).tanh()
+    }
+}
+
+/// Width of a pond's bank, where the ground blends from the water level to the terrain, in units of
+/// the pond's radius (see [`cover::Pond::shore_distance`]).
+const BANK: f64 = 0.3;
+
+/// Terrain height at `p` with the ponds of `ponds` cut in: level water, banks blending to the relief.
+fn terrain_with_ponds(relief: &Relief, ponds: &[cover::Area], p: DVec2) -> f64 {
+    let mut h = relief.height(p);
+    for a in ponds {
+        let Cover::Water { level_m } = a.cover else { continue };
+        if !a.shape.contains(p, 0.5 * BANK * a.shape.half.max_element()) {
+            continue;
+        }
+        let s = cover::Pond::of(a).shore_distance(p);
+        if s < BANK {
+            let t = (s / BANK).clamp(0.0, 1.0);
+            h = level_m + (h - level_m) * t * t * (3.0 - 2.0 * t);
+        }
+    }
+    h
+}
+
+/// What a world is made of, counted (recorded per sequence in the manifest).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SceneStats {
+    /// Flat roofs (rooftop plant included).
+    pub flat_roofs: usize,
+    /// Flat roofs with a parapet.
+    pub parapets: usize,
+    /// Gabled and hipped roofs.
+    pub pitched_roofs: usize,
+    /// Courtyard buildings.
+    pub courtyards: usize,
+    /// Lowest and highest tree (top of the canopy above the ground at the trunk), metres.
+    pub tree_height_m: [f64; 2],
+    /// Cars.
+    pub cars: usize,
+    /// Ponds.
+    pub ponds: usize,
+    /// Lawns with footpaths.
+    pub lawns: usize,
+    /// Footpaths across lawns.
+    pub footpaths: usize,
+    /// Car parks.
+    pub car_parks: usize,
+    /// Car parks and roads of new asphalt.
+    pub new_asphalt: usize,
+    /// Plazas and paved courts.
+    pub plazas: usize,
+    /// Lowest and highest terrain point, metres.
+    pub terrain_m: [f64; 2],
 }
 
 impl World {
@@ -225,13 +351,14 @@ impl World {
         if !(max_building_m > 2.0 && max_building_m.is_finite()) {
             return Err(SynthError::bad_parameter("max_building_m", max_building_m, "must be a finite height above 2 m"));
         }
-        let terrain_seed = noise::derive_seed(seed, 1);
-        let terrain = Heightfield::sample(extent.expand(2.0 * terrain_spacing_m), terrain_spacing_m, |p| {
-            terrain_height(kind, terrain_seed, p)
-        });
+        let relief = Relief::new(kind, noise::derive_seed(seed, 1));
         let patterns = PatternSeeds { fields: noise::derive_seed(seed, 2), woods: noise::derive_seed(seed, 3) };
         let mut rng = ChaCha8Rng::seed_from_u64(noise::derive_seed(seed, 4));
-        let layout = scene::layout(kind, extent, &terrain, max_building_m, patterns, &mut rng);
+        let plan = scene::plan(kind, extent, &|p| relief.height(p), &mut rng);
+        let terrain = Heightfield::sample(extent.expand(2.0 * terrain_spacing_m), terrain_spacing_m, |p| {
+            terrain_with_ponds(&relief, &plan.ponds, p)
+        });
+        let layout = scene::layout(kind, plan, extent, &terrain, max_building_m, patterns, &mut rng);
 
         let light = {
             let h = noise::derive_seed(seed, 5);
@@ -244,23 +371,30 @@ impl World {
             }
         };
 
-        let mut objects = Vec::with_capacity(layout.buildings.len() + layout.trees.len());
+        let mut objects = Vec::with_capacity(layout.buildings.len() + layout.trees.len() + layout.cars.len());
         let mut top_z = f64::NEG_INFINITY;
+        let mut push = |m: MeshBuilder, bounds: Rect, top: f64, tag: &dyn Fn(u32) -> Surface| {
+            let surfaces = m.tags.iter().map(|&t| tag(t)).collect();
+            top_z = top_z.max(top);
+            objects.push(ObjectMesh { bounds, vertices: m.vertices, faces: m.faces, surfaces });
+        };
         for (i, b) in layout.buildings.iter().enumerate() {
             let mut m = MeshBuilder::default();
             b.append_mesh(&mut m, 0, 1);
             let i = i as u32;
-            let surfaces = m.tags.iter().map(|&t| if t == 0 { Surface::Wall(i) } else { Surface::Roof(i) }).collect();
-            top_z = top_z.max(b.top_z());
-            objects.push(ObjectMesh { bounds: b.bounds(), vertices: m.vertices, faces: m.faces, surfaces });
+            push(m, b.bounds(), b.top_z(), &|t| if t == 0 { Surface::Wall(i) } else { Surface::Roof(i) });
         }
         for (i, t) in layout.trees.iter().enumerate() {
             let mut m = MeshBuilder::default();
             t.append_mesh(&mut m, 0, 1);
             let i = i as u32;
-            let surfaces = m.tags.iter().map(|&k| if k == 0 { Surface::Canopy(i) } else { Surface::Trunk(i) }).collect();
-            top_z = top_z.max(t.top_z());
-            objects.push(ObjectMesh { bounds: t.bounds(), vertices: m.vertices, faces: m.faces, surfaces });
+            push(m, t.bounds(), t.top_z(), &|k| if k == 0 { Surface::Canopy(i) } else { Surface::Trunk(i) });
+        }
+        for (i, c) in layout.cars.iter().enumerate() {
+            let mut m = MeshBuilder::default();
+            c.append_mesh(&mut m, 0, 1);
+            let i = i as u32;
+            push(m, c.bounds(), c.top_z(), &|k| if k == 0 { Surface::Car(i) } else { Surface::CarWindow(i) });
         }
         let (_, terrain_max) = terrain.range_in(terrain.extent()).unwrap_or((0.0, 0.0));
         Ok(World {
@@ -270,6 +404,8 @@ impl World {
             roads: RoadNetwork::new(layout.roads, 12.0),
             buildings: layout.buildings,
             trees: layout.trees,
+            cars: layout.cars,
+            cover: LandCover::new(layout.areas),
             light,
             patterns,
             texture_seeds: TextureSeeds::new(seed),
@@ -277,6 +413,44 @@ impl World {
             top_z: top_z.max(terrain_max),
             terrain,
         })
+    }
+
+    /// What the world is made of, counted.
+    pub fn stats(&self) -> SceneStats {
+        let mut s = SceneStats::default();
+        for b in &self.buildings {
+            if b.roof == RoofShape::Flat {
+                s.flat_roofs += 1;
+                s.parapets += usize::from(b.parapet_height() > 0.0);
+            } else {
+                s.pitched_roofs += 1;
+            }
+            s.courtyards += usize::from(b.court_of(0).is_some());
+        }
+        let heights = self.trees.iter().map(|t| t.canopy_top_z() - t.ground_z);
+        s.tree_height_m = heights.fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], h| [lo.min(h), hi.max(h)]);
+        if self.trees.is_empty() {
+            s.tree_height_m = [0.0, 0.0];
+        }
+        s.cars = self.cars.len();
+        for a in &self.cover.areas {
+            match &a.cover {
+                Cover::Water { .. } => s.ponds += 1,
+                Cover::Lawn { paths, .. } => {
+                    s.lawns += 1;
+                    s.footpaths += paths.len();
+                }
+                Cover::CarPark { fresh } => {
+                    s.car_parks += 1;
+                    s.new_asphalt += usize::from(*fresh);
+                }
+                Cover::Plaza => s.plazas += 1,
+            }
+        }
+        s.new_asphalt += self.roads.roads.iter().filter(|r| r.surface == RoadSurface::NewAsphalt).count();
+        let (lo, hi) = self.terrain.range_in(self.terrain.extent()).unwrap_or((0.0, 0.0));
+        s.terrain_m = [lo, hi];
+        s
     }
 
     /// Lowest terrain height and highest point of anything in the world (metres).
@@ -289,7 +463,16 @@ impl World {
     pub fn mesh_in(&self, rect: Rect) -> WorldMesh {
         let (mut vertices, mut faces) = (Vec::new(), Vec::new());
         self.terrain.append_mesh(rect, &mut vertices, &mut faces);
-        let mut surfaces = vec![Surface::Terrain; faces.len()];
+        let mut surfaces: Vec<Surface> = faces
+            .iter()
+            .map(|f| {
+                let c = (vertices[f[0] as usize] + vertices[f[1] as usize] + vertices[f[2] as usize]) / 3.0;
+                match self.cover.at(c.truncate()).map(|a| &a.cover) {
+                    Some(Cover::Water { .. }) => Surface::Water,
+                    _ => Surface::Terrain,
+                }
+            })
+            .collect();
         for o in self.objects.iter().filter(|o| o.bounds.intersects(&rect)) {
             let base = vertices.len() as u32;
             vertices.extend_from_slice(&o.vertices);
@@ -309,11 +492,13 @@ impl World {
     /// Albedo (linear RGB in [0, 1]) of `surface` at world point `p` with unit normal `n`.
     pub fn albedo(&self, surface: Surface, p: DVec3, n: DVec3) -> [f64; 3] {
         match surface {
-            Surface::Terrain => materials::ground(self, p),
+            Surface::Terrain | Surface::Water => materials::ground(self, p),
             Surface::Roof(i) => materials::roof(&self.buildings[i as usize], p, n),
             Surface::Wall(i) => materials::wall(&self.buildings[i as usize], p, n),
             Surface::Canopy(i) => materials::canopy(&self.trees[i as usize], p),
             Surface::Trunk(i) => materials::trunk(&self.trees[i as usize], p),
+            Surface::Car(i) => materials::car_paint(&self.cars[i as usize], p, n),
+            Surface::CarWindow(i) => materials::car_window(&self.cars[i as usize], p),
         }
     }
 

@@ -87,6 +87,9 @@ pub enum RoofMaterial {
     Shingles,
 }
 
+/// Width of a parapet wall (the raised rim round a flat roof), metres.
+pub const PARAPET_WIDTH_M: f64 = 0.3;
+
 /// A building: one or more rectangular parts sharing base, eave height and roof.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Building {
@@ -94,12 +97,19 @@ pub struct Building {
     pub parts: Vec<Footprint>,
     /// Bottom of the walls (below the lowest terrain point under the footprint).
     pub base_z: f64,
-    /// Top of the walls.
+    /// Top of the walls (the roof deck of a flat roof).
     pub eave_z: f64,
     /// Roof shape.
     pub roof: RoofShape,
     /// Roof rise per metre of horizontal run (tan of the pitch) for pitched roofs.
     pub pitch: f64,
+    /// Height of the parapet round a flat roof above its deck, metres (0: none; ignored on pitched
+    /// roofs). The parapet is [`PARAPET_WIDTH_M`] wide and runs round every edge, the court's too.
+    pub parapet_m: f64,
+    /// Courtyard building: the first part is a ring of wings this deep (metres) round an open court
+    /// (`None`: solid). A pitched courtyard roof is hipped all round: it rises from both eaves to a
+    /// ridge along the middle of the wings.
+    pub court_wing_m: Option<f64>,
     /// Roof covering.
     pub roof_material: RoofMaterial,
     /// Roof base colour (linear RGB).
@@ -112,12 +122,69 @@ pub struct Building {
     pub seed: u64,
 }
 
+/// Corners of `f` shrunk by `inset` on every side (grown when negative).
+fn inset_corners(f: &Footprint, inset: f64) -> [DVec2; 4] {
+    Footprint { half: f.half - inset, ..*f }.corners()
+}
+
+fn at(p: DVec2, z: f64) -> DVec3 {
+    DVec3::new(p.x, p.y, z)
+}
+
+/// Vertical walls from `z0` to `z1` along the outline `corners` (counter-clockwise). `solid_inside`:
+/// the solid lies toward the outline's centre (an outer wall), else away from it (a court wall, the
+/// roof side of a parapet), which decides where the faces point.
+fn walls(out: &mut MeshBuilder, corners: [DVec2; 4], centre: DVec2, z0: f64, z1: f64, solid_inside: bool, tag: u32) {
+    for k in 0..4 {
+        let (p, q) = (corners[k], corners[(k + 1) % 4]);
+        let mid = 0.5 * (p + q);
+        let toward_centre = (centre - mid).normalize_or_zero();
+        let solid = if solid_inside { mid + toward_centre * 0.05 } else { mid - toward_centre * 0.05 };
+        out.quad([at(p, z0), at(q, z0), at(q, z1), at(p, z1)], at(solid, 0.5 * (z0 + z1)), tag);
+    }
+}
+
+/// Upward-facing band between the outlines `outer` at `z_outer` and `inner` at `z_inner` (matching
+/// corners, parallel edges, so every piece is a planar trapezoid).
+fn band(out: &mut MeshBuilder, outer: [DVec2; 4], inner: [DVec2; 4], z_outer: f64, z_inner: f64, tag: u32) {
+    for k in 0..4 {
+        let l = (k + 1) % 4;
+        let quad = [at(outer[k], z_outer), at(outer[l], z_outer), at(inner[l], z_inner), at(inner[k], z_inner)];
+        let below = (quad[0] + quad[1] + quad[2] + quad[3]) / 4.0 - DVec3::Z;
+        out.quad(quad, below, tag);
+    }
+}
+
+/// Upward-facing flat quad over `corners` at `z`.
+fn deck(out: &mut MeshBuilder, corners: [DVec2; 4], z: f64, tag: u32) {
+    let c = (corners[0] + corners[1] + corners[2] + corners[3]) / 4.0;
+    out.quad(corners.map(|p| at(p, z)), at(c, z - 1.0), tag);
+}
+
 impl Building {
+    /// The court wing depth that applies to part `k` (only the first part of a building can have a
+    /// court, and only when a court at least 2 m wide remains).
+    pub fn court_of(&self, k: usize) -> Option<f64> {
+        let f = self.parts.get(k)?;
+        self.court_wing_m.filter(|&w| k == 0 && w > 0.0 && f.half.x.min(f.half.y) - w >= 1.0)
+    }
+
+    /// Height of the parapet above the roof deck (0 without one).
+    pub fn parapet_height(&self) -> f64 {
+        if self.roof == RoofShape::Flat { self.parapet_m.max(0.0) } else { 0.0 }
+    }
+
     /// Highest point of the building.
     pub fn top_z(&self) -> f64 {
         let rise = match self.roof {
-            RoofShape::Flat => 0.0,
-            _ => self.parts.iter().map(|p| p.half.x.min(p.half.y)).fold(0.0, f64::max) * self.pitch,
+            RoofShape::Flat => self.parapet_height(),
+            _ => (0..self.parts.len())
+                .map(|k| {
+                    let p = &self.parts[k];
+                    self.court_of(k).map_or(p.half.x.min(p.half.y), |w| 0.5 * w)
+                })
+                .fold(0.0, f64::max)
+                * self.pitch,
         };
         self.eave_z + rise
     }
@@ -127,22 +194,50 @@ impl Building {
         self.parts.iter().map(Footprint::bounds).reduce(Rect::union).unwrap_or(Rect::EMPTY)
     }
 
-    /// Appends the building's triangles: walls tagged `wall`, roof faces tagged `roof`. Every planar
-    /// polygon gets its own vertices, so smoothed vertex normals equal the face normals (sharp edges).
+    /// Appends the building's triangles: walls (and the roof side of parapets) tagged `wall`, roof
+    /// faces and parapet tops tagged `roof`. Every planar polygon gets its own vertices, so smoothed
+    /// vertex normals equal the face normals (sharp edges).
     pub fn append_mesh(&self, out: &mut MeshBuilder, wall: u32, roof: u32) {
-        for part in &self.parts {
+        let parapet = self.parapet_height();
+        for (k, part) in self.parts.iter().enumerate() {
             let f = part.long_axis_first();
-            let [c0, c1, c2, c3] = f.corners();
-            let at = |p: DVec2, z: f64| DVec3::new(p.x, p.y, z);
-            let interior = at(f.centre, 0.5 * (self.base_z + self.eave_z));
+            let c = f.corners();
             let (b, e) = (self.base_z, self.eave_z);
-            for (p, q) in [(c0, c1), (c1, c2), (c2, c3), (c3, c0)] {
-                out.quad([at(p, b), at(q, b), at(q, e), at(p, e)], interior, wall);
+            let court = self.court_of(k);
+            let top = e + parapet;
+            walls(out, c, f.centre, b, top, true, wall);
+            if let Some(w) = court {
+                walls(out, inset_corners(&f, w), f.centre, b, top, false, wall);
             }
-            let (u, half) = (f.axis, f.half);
-            match self.roof {
-                RoofShape::Flat => out.quad([at(c0, e), at(c1, e), at(c2, e), at(c3, e)], interior, roof),
-                RoofShape::Gabled | RoofShape::Hipped => {
+            match (self.roof, court) {
+                (RoofShape::Flat, court) => {
+                    let t = if parapet > 0.0 { PARAPET_WIDTH_M } else { 0.0 };
+                    let deck_outer = inset_corners(&f, t);
+                    if t > 0.0 {
+                        band(out, c, deck_outer, top, top, roof);
+                        walls(out, deck_outer, f.centre, e, top, false, wall);
+                    }
+                    match court {
+                        Some(w) => {
+                            let deck_inner = inset_corners(&f, w - t);
+                            if t > 0.0 {
+                                band(out, deck_inner, inset_corners(&f, w), top, top, roof);
+                                walls(out, deck_inner, f.centre, e, top, true, wall);
+                            }
+                            band(out, deck_outer, deck_inner, e, e, roof);
+                        }
+                        None => deck(out, deck_outer, e, roof),
+                    }
+                }
+                (_, Some(w)) => {
+                    let ridge = inset_corners(&f, 0.5 * w);
+                    let ridge_z = e + 0.5 * w * self.pitch;
+                    band(out, c, ridge, e, ridge_z, roof);
+                    band(out, inset_corners(&f, w), ridge, e, ridge_z, roof);
+                }
+                (RoofShape::Gabled | RoofShape::Hipped, None) => {
+                    let [c0, c1, c2, c3] = c;
+                    let (u, half) = (f.axis, f.half);
                     let ridge_z = e + half.y * self.pitch;
                     let inset = if self.roof == RoofShape::Hipped { half.y.min(half.x) } else { 0.0 };
                     let r0 = at(f.centre - u * (half.x - inset), ridge_z);
@@ -160,19 +255,30 @@ impl Building {
     }
 }
 
-/// A tree: an irregular ellipsoidal canopy on a trunk.
+/// An extra lobe of a tree crown: a smaller blob beside (and above or below) the main one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lobe {
+    /// Offset of its centre from the crown centre, metres.
+    pub offset: DVec3,
+    /// Its size relative to the main crown.
+    pub scale: f64,
+}
+
+/// A tree: an irregular crown (a noise-displaced ellipsoid and a few smaller lobes) on a trunk.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tree {
     /// Trunk position (world x, y).
     pub position: DVec2,
     /// Terrain height at the trunk.
     pub ground_z: f64,
-    /// Height of the canopy centre.
+    /// Height of the main crown's centre.
     pub crown_z: f64,
-    /// Horizontal canopy radius, metres.
+    /// Horizontal radius of the main crown, metres.
     pub radius: f64,
-    /// Vertical canopy half-height, metres.
+    /// Vertical half-height of the main crown, metres.
     pub half_height: f64,
+    /// Extra crown lobes (none for a conifer or a young tree).
+    pub lobes: Vec<Lobe>,
     /// Canopy base colour (linear RGB).
     pub color: [f64; 3],
     /// Seed of its shape and leaf texture.
@@ -183,51 +289,71 @@ pub struct Tree {
 pub const CANOPY_BULGE: f64 = 1.35;
 
 impl Tree {
+    /// The crown blobs: (centre, horizontal radius, half-height, shape seed); the main crown first.
+    fn blobs(&self) -> impl Iterator<Item = (DVec3, f64, f64, u64)> + '_ {
+        let centre = DVec3::new(self.position.x, self.position.y, self.crown_z);
+        std::iter::once((centre, self.radius, self.half_height, self.seed)).chain(self.lobes.iter().enumerate().map(
+            move |(k, l)| (centre + l.offset, self.radius * l.scale, self.half_height * l.scale, noise::mix64(self.seed ^ (k as u64 + 1))),
+        ))
+    }
+
     /// Plan bounds of the canopy.
     pub fn bounds(&self) -> Rect {
-        let r = self.radius * CANOPY_BULGE;
-        Rect { min: self.position - r, max: self.position + r }
+        self.blobs()
+            .map(|(c, r, _, _)| {
+                let r = r * CANOPY_BULGE;
+                Rect { min: c.truncate() - r, max: c.truncate() + r }
+            })
+            .fold(Rect { min: self.position, max: self.position }, Rect::union)
     }
 
-    /// Highest point of the canopy.
+    /// An upper bound of the canopy's highest point.
     pub fn top_z(&self) -> f64 {
-        self.crown_z + self.half_height * CANOPY_BULGE
+        self.blobs().map(|(c, _, hh, _)| c.z + hh * CANOPY_BULGE).fold(f64::NEG_INFINITY, f64::max)
     }
 
-    /// Appends the canopy (a noise-displaced sphere with shared vertices, so it shades smoothly) tagged
-    /// `canopy` and a five-sided trunk tagged `trunk`.
+    /// The exact highest point of the canopy mesh.
+    pub fn canopy_top_z(&self) -> f64 {
+        let mut m = MeshBuilder::default();
+        self.append_mesh(&mut m, 0, 1);
+        m.vertices.iter().map(|v| v.z).fold(f64::NEG_INFINITY, f64::max)
+    }
+
+    /// Appends the canopy (noise-displaced spheres with shared vertices, so they shade smoothly)
+    /// tagged `canopy` and a five-sided trunk tagged `trunk`.
     pub fn append_mesh(&self, out: &mut MeshBuilder, canopy: u32, trunk: u32) {
         const RINGS: usize = 6;
         const SEGMENTS: usize = 11;
-        let centre = DVec3::new(self.position.x, self.position.y, self.crown_z);
-        let shape = |dir: DVec3| {
-            let n = 0.22 * noise::value3(self.seed, dir * 1.6 + 3.0) + 0.1 * noise::value3(self.seed ^ 1, dir * 3.7);
-            let r = (1.0 + n).clamp(0.6, CANOPY_BULGE);
-            // The underside is flatter than the top.
-            let zs = if dir.z < 0.0 { 0.75 } else { 1.0 };
-            centre + DVec3::new(dir.x * self.radius, dir.y * self.radius, dir.z * self.half_height * zs) * r
-        };
-        let base = out.vertices.len() as u32;
-        out.push_vertex(shape(DVec3::Z));
-        for ring in 1..=RINGS {
-            let theta = std::f64::consts::PI * ring as f64 / (RINGS + 1) as f64;
-            let phase = noise::unit(noise::hash3(self.seed, ring as i64, 0, 7)) * 0.5;
-            for s in 0..SEGMENTS {
-                let phi = std::f64::consts::TAU * (s as f64 + phase) / SEGMENTS as f64;
-                out.push_vertex(shape(DVec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos())));
+        for (centre, radius, half_height, seed) in self.blobs() {
+            let shape = |dir: DVec3| {
+                let n = 0.22 * noise::value3(seed, dir * 1.6 + 3.0) + 0.1 * noise::value3(seed ^ 1, dir * 3.7);
+                let r = (1.0 + n).clamp(0.6, CANOPY_BULGE);
+                // The underside is flatter than the top.
+                let zs = if dir.z < 0.0 { 0.75 } else { 1.0 };
+                centre + DVec3::new(dir.x * radius, dir.y * radius, dir.z * half_height * zs) * r
+            };
+            let base = out.vertices.len() as u32;
+            out.push_vertex(shape(DVec3::Z));
+            for ring in 1..=RINGS {
+                let theta = std::f64::consts::PI * ring as f64 / (RINGS + 1) as f64;
+                let phase = noise::unit(noise::hash3(seed, ring as i64, 0, 7)) * 0.5;
+                for s in 0..SEGMENTS {
+                    let phi = std::f64::consts::TAU * (s as f64 + phase) / SEGMENTS as f64;
+                    out.push_vertex(shape(DVec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos())));
+                }
             }
-        }
-        out.push_vertex(shape(-DVec3::Z));
-        let ring_v = |ring: usize, s: usize| base + 1 + ((ring - 1) * SEGMENTS + s % SEGMENTS) as u32;
-        let bottom = base + 1 + (RINGS * SEGMENTS) as u32;
-        for s in 0..SEGMENTS {
-            out.face_oriented([base, ring_v(1, s), ring_v(1, s + 1)], centre, canopy);
-            out.face_oriented([bottom, ring_v(RINGS, s + 1), ring_v(RINGS, s)], centre, canopy);
-            for ring in 1..RINGS {
-                let (a, b) = (ring_v(ring, s), ring_v(ring, s + 1));
-                let (c, d) = (ring_v(ring + 1, s), ring_v(ring + 1, s + 1));
-                out.face_oriented([a, c, d], centre, canopy);
-                out.face_oriented([a, d, b], centre, canopy);
+            out.push_vertex(shape(-DVec3::Z));
+            let ring_v = |ring: usize, s: usize| base + 1 + ((ring - 1) * SEGMENTS + s % SEGMENTS) as u32;
+            let bottom = base + 1 + (RINGS * SEGMENTS) as u32;
+            for s in 0..SEGMENTS {
+                out.face_oriented([base, ring_v(1, s), ring_v(1, s + 1)], centre, canopy);
+                out.face_oriented([bottom, ring_v(RINGS, s + 1), ring_v(RINGS, s)], centre, canopy);
+                for ring in 1..RINGS {
+                    let (a, b) = (ring_v(ring, s), ring_v(ring, s + 1));
+                    let (c, d) = (ring_v(ring + 1, s), ring_v(ring + 1, s + 1));
+                    out.face_oriented([a, c, d], centre, canopy);
+                    out.face_oriented([a, d, b], centre, canopy);
+                }
             }
         }
         let r = (0.07 * self.radius).clamp(0.12, 0.45);
@@ -246,6 +372,64 @@ impl Tree {
                 );
             }
         }
+    }
+}
+
+/// A parked or driving car (or van): a body box with a cabin on top whose front and back slope
+/// like windscreens.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Car {
+    /// Plan rectangle (`axis` points forward; half-extents: half length, half width).
+    pub footprint: Footprint,
+    /// Bottom of the body (below the lowest ground under it).
+    pub base_z: f64,
+    /// Highest ground under it: heights are measured from here.
+    pub ground_z: f64,
+    /// Top of the body (bonnet and boot), metres above `ground_z`.
+    pub body_m: f64,
+    /// Top of the cabin (the roof), metres above `ground_z`.
+    pub height_m: f64,
+    /// Paint colour (linear RGB).
+    pub color: [f64; 3],
+    /// Seed of its texture details.
+    pub seed: u64,
+}
+
+impl Car {
+    /// Plan bounds.
+    pub fn bounds(&self) -> Rect {
+        self.footprint.bounds()
+    }
+
+    /// Highest point.
+    pub fn top_z(&self) -> f64 {
+        self.ground_z + self.height_m
+    }
+
+    /// The cabin's outline at its base and at the roof (the windscreens slope between them).
+    pub fn cabin(&self) -> (Footprint, Footprint) {
+        let f = &self.footprint;
+        let base = Footprint { centre: f.centre - f.axis * 0.06 * f.half.x, axis: f.axis, half: DVec2::new(0.62, 0.92) * f.half };
+        let roof = Footprint { centre: f.centre - f.axis * 0.1 * f.half.x, axis: f.axis, half: DVec2::new(0.38, 0.8) * f.half };
+        (base, roof)
+    }
+
+    /// Appends the body (tagged `body`) and the cabin (sides and windscreens tagged `glass`, roof
+    /// tagged `body`).
+    pub fn append_mesh(&self, out: &mut MeshBuilder, body: u32, glass: u32) {
+        let f = &self.footprint;
+        let z_body = self.ground_z + self.body_m;
+        walls(out, f.corners(), f.centre, self.base_z, z_body, true, body);
+        deck(out, f.corners(), z_body, body);
+        let (base, roof) = self.cabin();
+        let z_roof = self.top_z();
+        let (lo, hi) = (base.corners(), roof.corners());
+        let inside = at(f.centre, 0.5 * (z_body + z_roof));
+        for k in 0..4 {
+            let l = (k + 1) % 4;
+            out.quad([at(lo[k], z_body), at(lo[l], z_body), at(hi[l], z_roof), at(hi[k], z_roof)], inside, glass);
+        }
+        deck(out, hi, z_roof, body);
     }
 }
 
@@ -305,6 +489,8 @@ mod tests {
             eave_z: 6.0,
             roof,
             pitch: 0.5,
+            parapet_m: 0.0,
+            court_wing_m: None,
             roof_material: RoofMaterial::Tiles,
             roof_color: [0.3, 0.1, 0.05],
             wall_color: [0.5, 0.5, 0.5],
@@ -349,6 +535,64 @@ mod tests {
     }
 
     #[test]
+    fn parapets_courts_and_hipped_rings_match_the_solids() {
+        // Flat roof at 7 m with a 1 m parapet 0.3 m wide: the 12 x 8 x 8 box less the recess over
+        // the deck (11.4 x 7.4 x 1).
+        let mut flat = house(RoofShape::Flat);
+        (flat.base_z, flat.eave_z, flat.parapet_m) = (0.0, 7.0, 1.0);
+        let mut m = MeshBuilder::default();
+        flat.append_mesh(&mut m, 0, 1);
+        assert!((volume(&m) - (768.0 - 11.4 * 7.4)).abs() < 1e-9, "{}", volume(&m));
+        assert_eq!(flat.top_z(), 8.0);
+        // The same with a court of 7 x 3 (wings 2.5 m deep): walls round both outlines, parapets on
+        // both edges of the deck ring.
+        let mut court = flat.clone();
+        court.court_wing_m = Some(2.5);
+        let mut m = MeshBuilder::default();
+        court.append_mesh(&mut m, 0, 1);
+        let recess = 11.4 * 7.4 - 7.6 * 3.6;
+        assert!((volume(&m) - ((96.0 - 21.0) * 8.0 - recess)).abs() < 1e-9, "{}", volume(&m));
+        // A hipped ring over the court: a mitred prism of triangular section (base 2.5, rise 0.625)
+        // along the ridge outline (9.5 x 5.5), on the 7 m walls.
+        let mut ring = court.clone();
+        (ring.roof, ring.parapet_m) = (RoofShape::Hipped, 0.0);
+        let mut m = MeshBuilder::default();
+        ring.append_mesh(&mut m, 0, 1);
+        let expect = 75.0 * 7.0 + 0.5 * 2.5 * 0.625 * 2.0 * (9.5 + 5.5);
+        assert!((volume(&m) - expect).abs() < 1e-9, "{} vs {expect}", volume(&m));
+        assert_eq!(ring.top_z(), 7.625);
+        // Parapets are for flat roofs only; a court too deep for the part is ignored.
+        let mut gabled = house(RoofShape::Gabled);
+        gabled.parapet_m = 1.0;
+        assert_eq!(gabled.parapet_height(), 0.0);
+        gabled.court_wing_m = Some(3.5);
+        assert_eq!(gabled.court_of(0), None);
+    }
+
+    #[test]
+    fn car_volume_is_body_plus_cabin() {
+        let car = Car {
+            footprint: Footprint { centre: DVec2::new(1.0, 2.0), axis: DVec2::from_angle(0.4), half: DVec2::new(2.2, 0.9) },
+            base_z: 0.0,
+            ground_z: 0.0,
+            body_m: 0.8,
+            height_m: 1.45,
+            color: [0.5; 3],
+            seed: 3,
+        };
+        let mut m = MeshBuilder::default();
+        car.append_mesh(&mut m, 0, 1);
+        // The cabin is a prismatoid (V = h / 6 (A0 + A1 + 4 Am)) left open at its base, where the
+        // volume formula counts z_body * A0 / 3 more.
+        let (a0, a1, am) = (2.728 * 1.656, 1.672 * 1.44, 2.2 * 1.548);
+        let cabin = 0.65 / 6.0 * (a0 + a1 + 4.0 * am);
+        let expect = 4.4 * 1.8 * 0.8 + cabin + 0.8 * a0 / 3.0;
+        assert!((volume(&m) - expect).abs() < 1e-9, "{} vs {expect}", volume(&m));
+        assert_eq!(m.faces.len(), 10 + 10);
+        assert!(m.vertices.iter().all(|v| car.bounds().contains(v.truncate()) && v.z <= car.top_z() + 1e-12));
+    }
+
+    #[test]
     fn tree_canopy_is_closed_and_outward() {
         let t = Tree {
             position: DVec2::new(3.0, 4.0),
@@ -356,6 +600,7 @@ mod tests {
             crown_z: 9.0,
             radius: 4.0,
             half_height: 3.0,
+            lobes: vec![Lobe { offset: DVec3::new(2.5, 0.5, 1.0), scale: 0.6 }],
             color: [0.1, 0.2, 0.05],
             seed: 9,
         };
@@ -367,8 +612,9 @@ mod tests {
             tags: vec![],
         };
         let v = volume(&canopy);
-        // Between the volumes of the smallest and largest ellipsoids the noise allows.
-        let nominal = 4.0 / 3.0 * std::f64::consts::PI * 16.0 * 3.0;
+        // Between the volumes of the smallest and largest ellipsoids the noise allows (the lobe is a
+        // second closed blob, 0.6 times the size).
+        let nominal = 4.0 / 3.0 * std::f64::consts::PI * 16.0 * 3.0 * (1.0 + 0.6f64.powi(3));
         assert!(v > 0.2 * nominal && v < CANOPY_BULGE.powi(3) * nominal, "{v}");
         for p in &m.vertices {
             assert!(t.bounds().contains(p.truncate()) && p.z <= t.top_z() + 1e-9);

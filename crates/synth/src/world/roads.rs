@@ -7,8 +7,10 @@ use terramesh_mesh::glam::DVec2;
 /// What a road is paved with.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum RoadSurface {
-    /// Asphalt with painted markings.
+    /// Asphalt with painted markings, worn and patched.
     Asphalt,
+    /// Newly laid asphalt: dark and almost uniform, with crisp markings.
+    NewAsphalt,
     /// Unpaved track (soil and gravel with wheel ruts).
     Dirt,
 }
@@ -45,6 +47,21 @@ impl Road {
     /// Total half-width including the pavement.
     pub fn reach(&self) -> f64 {
         self.half_width + self.sidewalk
+    }
+
+    /// Length of the centre line, metres.
+    pub fn length(&self) -> f64 {
+        self.cumulative.last().copied().unwrap_or(0.0)
+    }
+
+    /// The centre-line point at arc length `s` (clamped to the road) and the unit direction of travel
+    /// there.
+    pub fn point_at(&self, s: f64) -> (DVec2, DVec2) {
+        let k = self.cumulative.partition_point(|&c| c <= s).clamp(1, self.points.len().max(2) - 1);
+        let (a, b) = (self.points[k - 1], self.points[k]);
+        let len = self.cumulative[k] - self.cumulative[k - 1];
+        let t = if len > 0.0 { ((s - self.cumulative[k - 1]) / len).clamp(0.0, 1.0) } else { 0.0 };
+        (a.lerp(b, t), (b - a).normalize_or_zero())
     }
 }
 
@@ -114,6 +131,21 @@ impl RoadNetwork {
             }
         }
         best
+    }
+
+    /// How many different roads have `p` within their reach (carriageway + pavement) grown by
+    /// `margin` (at most 1 m, the padding of the index).
+    pub fn roads_reaching(&self, p: DVec2, margin: f64) -> usize {
+        let key = ((p.x / self.cell).floor() as i64, (p.y / self.cell).floor() as i64);
+        let mut seen: Vec<u32> = Vec::new();
+        for &(ri, s) in self.grid.get(&key).map(Vec::as_slice).unwrap_or(&[]) {
+            let road = &self.roads[ri as usize];
+            let (d, _) = segment_distance(p, road.points[s as usize], road.points[s as usize + 1]);
+            if d <= road.reach() + margin.min(1.0) && !seen.contains(&ri) {
+                seen.push(ri);
+            }
+        }
+        seen.len()
     }
 
     /// Distance from `p` to the nearest road edge including its pavement (negative inside), or `None`

@@ -1,4 +1,7 @@
-//! Scene layout: where the roads, buildings and trees of an urban, suburban or rural world go.
+//! Scene layout: where the roads, ponds, buildings, trees, cars, lawns, car parks and plazas of an
+//! urban, suburban, rural or campus world go.
+
+mod elements;
 
 use std::collections::HashMap;
 
@@ -6,8 +9,9 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use terramesh_mesh::glam::DVec2;
 
-use super::objects::{Building, Footprint, RoofMaterial, RoofShape, Tree};
-use super::roads::{Road, RoadNetwork, RoadSurface};
+use super::cover::{Area, Cover, SHORE_BULGE};
+use super::objects::{Building, Car, Footprint, Lobe, RoofMaterial, RoofShape, Tree};
+use super::roads::{Road, RoadNetwork, RoadSurface, segment_distance};
 use super::terrain::Heightfield;
 use super::{Rect, SceneKind};
 use crate::noise;
@@ -36,13 +40,15 @@ struct Placer<'a> {
     extent: Rect,
     footprints: Vec<Footprint>,
     cells: HashMap<(i64, i64), Vec<usize>>,
+    /// Footpaths across lawns (ends, half-width): no trunk stands on one.
+    paths: Vec<([DVec2; 2], f64)>,
 }
 
 const CELL: f64 = 16.0;
 
 impl<'a> Placer<'a> {
     fn new(terrain: &'a Heightfield, roads: &'a RoadNetwork, extent: Rect) -> Self {
-        Self { terrain, roads, extent, footprints: Vec::new(), cells: HashMap::new() }
+        Self { terrain, roads, extent, footprints: Vec::new(), cells: HashMap::new(), paths: Vec::new() }
     }
 
     fn cells_of(r: Rect) -> impl Iterator<Item = (i64, i64)> {
@@ -50,11 +56,13 @@ impl<'a> Placer<'a> {
         (lo.y as i64..=hi.y as i64).flat_map(move |y| (lo.x as i64..=hi.x as i64).map(move |x| (x, y)))
     }
 
-    /// Whether footprint `f` fits: inside the extent, `margin` away from placed footprints and
-    /// `road_margin` beyond every road's pavement.
+    /// Whether footprint `f` fits: centred inside the extent (the extent holds every view with a
+    /// margin, so what sticks out is never seen, while lots cut off by it would leave the edges of
+    /// the views empty), `margin` away from placed footprints and `road_margin` beyond every road's
+    /// pavement.
     fn fits(&self, f: &Footprint, margin: f64, road_margin: f64) -> bool {
         let b = f.bounds();
-        if !self.extent.contains(b.min) || !self.extent.contains(b.max) {
+        if !self.extent.contains(f.centre) {
             return false;
         }
         let grown = b.expand(margin);
@@ -91,6 +99,9 @@ impl<'a> Placer<'a> {
         if self.roads.nearest(p).is_some_and(|h| h.distance < self.roads.roads[h.road].half_width + 0.8) {
             return false;
         }
+        if self.paths.iter().any(|([a, b], hw)| segment_distance(p, *a, *b).0 < hw + 0.8) {
+            return false;
+        }
         let probe = Rect { min: p - margin, max: p + margin };
         Self::cells_of(probe).all(|key| {
             self.cells.get(&key).is_none_or(|ids| ids.iter().all(|&i| !self.footprints[i].contains(p, margin)))
@@ -103,6 +114,9 @@ pub(super) struct Layout {
     pub roads: Vec<Road>,
     pub buildings: Vec<Building>,
     pub trees: Vec<Tree>,
+    pub cars: Vec<Car>,
+    /// Land cover, ponds first.
+    pub areas: Vec<Area>,
 }
 
 /// Cell size of the rural field pattern (metres); the land cover uses the same cells.
@@ -121,31 +135,116 @@ pub struct PatternSeeds {
     pub woods: u64,
 }
 
-/// Lays out a scene of `kind` over `extent` on `terrain`.
+/// What is decided before the terrain is sampled: the roads and the ponds (whose water level the
+/// terrain is flattened to).
+pub(super) struct Plan {
+    roads: RoadPlan,
+    /// Water areas.
+    pub ponds: Vec<Area>,
+}
+
+/// Plans the roads and ponds of a scene of `kind` over `extent`; `height` is the terrain before the
+/// ponds are cut in.
+pub(super) fn plan(kind: SceneKind, extent: Rect, height: &dyn Fn(DVec2) -> f64, rng: &mut ChaCha8Rng) -> Plan {
+    let roads = match kind {
+        SceneKind::Urban => grid_plan(extent, rng, (75.0, 115.0), (65.0, 100.0), (5.0, 7.0), 3.0, 0.25),
+        SceneKind::Suburban => grid_plan(extent, rng, (160.0, 240.0), (55.0, 75.0), (3.5, 4.5), 1.5, 0.15),
+        SceneKind::Rural => RoadPlan { roads: rural_roads(extent, rng), grid: None },
+        SceneKind::Campus => grid_plan(extent, rng, (150.0, 230.0), (130.0, 200.0), (3.0, 3.8), 2.0, 0.3),
+    };
+    // (expected ponds per hectare, at least this chance of one, radius range in metres).
+    let (per_ha, chance, radius) = match kind {
+        SceneKind::Urban => (0.0, 0.25, (8.0, 16.0)),
+        SceneKind::Suburban => (0.0, 0.3, (6.0, 14.0)),
+        SceneKind::Rural => (0.12, 0.5, (10.0, 28.0)),
+        SceneKind::Campus => (0.0, 0.6, (10.0, 24.0)),
+    };
+    let network = RoadNetwork::new(roads.roads.clone(), 12.0);
+    let wanted = (per_ha * extent.area() / 1e4).floor() as usize + usize::from(rng.random_bool(chance));
+    let mut ponds: Vec<Area> = Vec::new();
+    for _ in 0..wanted {
+        for _ in 0..32 {
+            let r = rng.random_range(radius.0..radius.1);
+            let half = DVec2::new(r, r * rng.random_range(0.55..1.0)) * SHORE_BULGE;
+            let reach = half.x * (1.0 + super::BANK) + 2.0;
+            let inner = extent.expand(-reach);
+            if inner.area() <= 0.0 {
+                break;
+            }
+            let centre = DVec2::new(rng.random_range(inner.min.x..inner.max.x), rng.random_range(inner.min.y..inner.max.y));
+            let axis = DVec2::from_angle(rng.random_range(0.0..std::f64::consts::PI));
+            let seed = rng.random();
+            let clear = network.clearance(centre, reach + 1.0).is_none_or(|c| c >= reach)
+                && ponds.iter().all(|o| o.shape.centre.distance(centre) > reach + o.shape.half.x * (1.0 + super::BANK) + 4.0);
+            if !clear {
+                continue;
+            }
+            // The water lies a little below the lowest ground round it.
+            let shape = Footprint { centre, axis, half };
+            let level_m = (0..49)
+                .map(|k| {
+                    let (a, b) = ((k % 7) as f64 / 3.0 - 1.0, (k / 7) as f64 / 3.0 - 1.0);
+                    height(centre + axis * a * half.x + axis.perp() * b * half.y)
+                })
+                .fold(f64::INFINITY, f64::min)
+                - 0.25;
+            ponds.push(Area { shape, cover: Cover::Water { level_m }, seed });
+            break;
+        }
+    }
+    Plan { roads, ponds }
+}
+
+/// Share of flat roofs that get a parapet, share of conifers among new trees, and kerbside cars per
+/// 6 m of kerb, by scene kind.
+fn habits(kind: SceneKind) -> (f64, f64, f64) {
+    match kind {
+        SceneKind::Urban => (0.75, 0.03, 0.35),
+        SceneKind::Suburban => (0.4, 0.1, 0.15),
+        SceneKind::Rural => (0.3, 0.25, 0.0),
+        SceneKind::Campus => (0.85, 0.1, 0.12),
+    }
+}
+
+/// Lays out a scene of `kind` planned by `plan` over `extent` on `terrain`.
 pub(super) fn layout(
     kind: SceneKind,
+    plan: Plan,
     extent: Rect,
     terrain: &Heightfield,
     max_building_m: f64,
     seeds: PatternSeeds,
     rng: &mut ChaCha8Rng,
 ) -> Layout {
-    let plan = match kind {
-        SceneKind::Urban => grid_plan(extent, rng, (75.0, 115.0), (65.0, 100.0), (5.0, 7.0), 3.0),
-        SceneKind::Suburban => grid_plan(extent, rng, (160.0, 240.0), (55.0, 75.0), (3.5, 4.5), 1.5),
-        SceneKind::Rural => RoadPlan { roads: rural_roads(extent, rng), grid: None },
-    };
+    let Plan { roads: plan, ponds } = plan;
     let network = RoadNetwork::new(plan.roads.clone(), 12.0);
     let mut placer = Placer::new(terrain, &network, extent.expand(-2.0));
-    let mut buildings = Vec::new();
-    let mut trees = Vec::new();
-    let mut builder = Gen { rng, max_building_m, buildings: &mut buildings, trees: &mut trees };
+    for p in &ponds {
+        placer.add(Footprint { half: p.shape.half * (1.0 + 0.5 * super::BANK), ..p.shape });
+    }
+    let (parapet_share, conifer_share, kerb_cars) = habits(kind);
+    let mut out = Layout { roads: Vec::new(), buildings: Vec::new(), trees: Vec::new(), cars: Vec::new(), areas: ponds };
+    let ponds: Vec<Footprint> = out.areas.iter().map(|a| a.shape).collect();
+    let mut builder = Gen {
+        rng,
+        max_building_m,
+        parapet_share,
+        conifer_share,
+        ponds,
+        buildings: &mut out.buildings,
+        trees: &mut out.trees,
+        cars: &mut out.cars,
+        areas: &mut out.areas,
+    };
     match (kind, plan.grid) {
         (SceneKind::Urban, Some(grid)) => builder.urban(&mut placer, &plan.roads, grid),
         (SceneKind::Suburban, Some(grid)) => builder.suburban(&mut placer, &plan.roads, grid),
+        (SceneKind::Campus, Some(grid)) => builder.campus(&mut placer, &plan.roads, grid),
         _ => builder.rural(&mut placer, &plan.roads, seeds),
     }
-    Layout { roads: plan.roads, buildings, trees }
+    builder.kerb_cars(&placer, &plan.roads, kerb_cars);
+    out.roads = plan.roads;
+    out
 }
 
 /// Roads and, for grid layouts, the grid they follow.
@@ -204,6 +303,7 @@ fn grid_plan(
     pitch_v: (f64, f64),
     half_widths: (f64, f64),
     sidewalk: f64,
+    new_asphalt: f64,
 ) -> RoadPlan {
     let axes = Axes::random(rng);
     let (pu, pv) = (rng.random_range(pitch_u.0..pitch_u.1), rng.random_range(pitch_v.0..pitch_v.1));
@@ -214,12 +314,14 @@ fn grid_plan(
     for (k, t) in grid_lines(sv.0, sv.1, pv, ov).into_iter().enumerate() {
         let hw = if k % 3 == 0 { half_widths.1 } else { half_widths.0 };
         let pts = vec![axes.point(su.0 - 20.0, t), axes.point(su.1 + 20.0, t)];
-        roads.push(Road::new(pts, hw, sidewalk, RoadSurface::Asphalt));
+        let surface = if rng.random_bool(new_asphalt) { RoadSurface::NewAsphalt } else { RoadSurface::Asphalt };
+        roads.push(Road::new(pts, hw, sidewalk, surface));
     }
     for (k, s) in grid_lines(su.0, su.1, pu, ou).into_iter().enumerate() {
         let hw = if k % 3 == 1 { half_widths.1 } else { half_widths.0 };
         let pts = vec![axes.point(s, sv.0 - 20.0), axes.point(s, sv.1 + 20.0)];
-        roads.push(Road::new(pts, hw, sidewalk, RoadSurface::Asphalt));
+        let surface = if rng.random_bool(new_asphalt) { RoadSurface::NewAsphalt } else { RoadSurface::Asphalt };
+        roads.push(Road::new(pts, hw, sidewalk, surface));
     }
     RoadPlan { roads, grid: Some(Grid { axes, pu, pv, ou, ov, reach: half_widths.1 + sidewalk }) }
 }
@@ -264,8 +366,16 @@ fn rural_roads(extent: Rect, rng: &mut ChaCha8Rng) -> Vec<Road> {
 struct Gen<'r, 'o> {
     rng: &'r mut ChaCha8Rng,
     max_building_m: f64,
+    /// Share of flat roofs with a parapet.
+    parapet_share: f64,
+    /// Share of conifers among new trees.
+    conifer_share: f64,
+    /// Pond rectangles (blocks and lots over one become parkland).
+    ponds: Vec<Footprint>,
     buildings: &'o mut Vec<Building>,
     trees: &'o mut Vec<Tree>,
+    cars: &'o mut Vec<Car>,
+    areas: &'o mut Vec<Area>,
 }
 
 const WALLS: [(u8, u8, u8); 7] =
@@ -276,6 +386,7 @@ const SHINGLES: [(u8, u8, u8); 4] = [(72, 72, 76), (94, 78, 66), (62, 66, 82), (
 const CONCRETE: [(u8, u8, u8); 4] = [(160, 160, 156), (186, 184, 178), (132, 134, 136), (200, 196, 188)];
 const GRAVEL: [(u8, u8, u8); 3] = [(162, 152, 138), (140, 140, 136), (178, 170, 160)];
 const LEAVES: [(u8, u8, u8); 7] = [(58, 88, 38), (70, 102, 44), (44, 74, 40), (86, 110, 50), (38, 62, 36), (96, 104, 46), (64, 96, 56)];
+const NEEDLES: [(u8, u8, u8); 3] = [(34, 58, 40), (42, 66, 44), (30, 50, 38)];
 
 impl Gen<'_, '_> {
     fn roof_material(&mut self, roof: RoofShape) -> (RoofMaterial, [f64; 3]) {
@@ -299,6 +410,12 @@ impl Gen<'_, '_> {
 
     /// Creates a building over `parts`, `height` metres above the highest ground under it.
     fn building(&mut self, placer: &Placer<'_>, parts: Vec<Footprint>, height: f64, roof: RoofShape) -> Building {
+        self.building_with(placer, parts, height, roof, None)
+    }
+
+    /// [`Gen::building`], round a court with wings `court_wing_m` deep when given. A flat roof gets a
+    /// parapet with probability `parapet_share`.
+    fn building_with(&mut self, placer: &Placer<'_>, parts: Vec<Footprint>, height: f64, roof: RoofShape, court_wing_m: Option<f64>) -> Building {
         let bounds = parts.iter().map(Footprint::bounds).reduce(Rect::union).unwrap_or(Rect::EMPTY);
         let (lo, hi) = placer.terrain.range_in(bounds).unwrap_or((0.0, 0.0));
         let (roof_material, roof_color) = self.roof_material(roof);
@@ -307,19 +424,26 @@ impl Gen<'_, '_> {
             RoofShape::Flat => 0.0,
             _ => self.rng.random_range(20f64..42.0).to_radians().tan(),
         };
+        let parapet_m = if roof == RoofShape::Flat && self.rng.random_bool(self.parapet_share) {
+            self.rng.random_range(0.5..1.2)
+        } else {
+            0.0
+        };
         let mut b = Building {
             parts,
             base_z: lo - 0.6,
             eave_z: hi + height.min(self.max_building_m),
             roof,
             pitch,
+            parapet_m,
+            court_wing_m,
             roof_material,
             roof_color,
             wall_color: jitter(self.rng, srgb(wall.0, wall.1, wall.2), 0.1),
             storey_m: self.rng.random_range(2.8..3.6),
             seed: self.rng.random(),
         };
-        // Keep pitched roofs under the height cap too.
+        // Keep pitched roofs and parapets under the height cap too.
         let over = b.top_z() - (hi + self.max_building_m);
         if over > 0.0 {
             b.eave_z -= over;
@@ -327,19 +451,44 @@ impl Gen<'_, '_> {
         b
     }
 
+    /// Plants a tree at `p` whose crown is about `radius` wide and whose canopy top is exactly
+    /// `height` above the ground (capped at the building height limit); a share of them are conifers
+    /// (narrow and tall, one blob), the rest broadleaves with up to three extra crown lobes.
     fn tree(&mut self, placer: &Placer<'_>, p: DVec2, radius: f64, height: f64) {
+        let height = height.min(self.max_building_m.max(6.0));
         let ground_z = placer.terrain.height_at(p);
-        let half_height = (radius * self.rng.random_range(0.65..1.05)).min(0.45 * height);
-        let c = pick(self.rng, &LEAVES);
-        self.trees.push(Tree {
+        let conifer = self.rng.random_bool(self.conifer_share);
+        let (radius, half_height, lobes, color) = if conifer {
+            let r = (radius * self.rng.random_range(0.45..0.65)).max(1.2);
+            let c = pick(self.rng, &NEEDLES);
+            (r, (0.4 * height).max(1.6 * r), Vec::new(), c)
+        } else {
+            let hh = (radius * self.rng.random_range(0.65..1.05)).min(0.45 * height);
+            let n = if radius > 2.5 { self.rng.random_range(0..=3) } else { self.rng.random_range(0..=1) };
+            let lobes = (0..n)
+                .map(|_| {
+                    let dir = DVec2::from_angle(self.rng.random_range(0.0..std::f64::consts::TAU));
+                    let d = radius * self.rng.random_range(0.35..0.7);
+                    Lobe {
+                        offset: (dir * d).extend(hh * self.rng.random_range(-0.35..0.25)),
+                        scale: self.rng.random_range(0.5..0.8),
+                    }
+                })
+                .collect();
+            (radius, hh, lobes, pick(self.rng, &LEAVES))
+        };
+        let mut t = Tree {
             position: p,
             ground_z,
             crown_z: ground_z + (height - half_height).max(half_height + 0.5),
             radius,
             half_height,
-            color: jitter(self.rng, srgb(c.0, c.1, c.2), 0.15),
+            lobes,
+            color: jitter(self.rng, srgb(color.0, color.1, color.2), 0.15),
             seed: self.rng.random(),
-        });
+        };
+        t.crown_z += ground_z + height - t.canopy_top_z();
+        self.trees.push(t);
     }
 
     fn scatter_trees(&mut self, placer: &Placer<'_>, count: usize, radius: (f64, f64), height: (f64, f64)) {
@@ -373,6 +522,8 @@ impl Gen<'_, '_> {
                 eave_z: roof_z + self.rng.random_range(1.2..3.5),
                 roof: RoofShape::Flat,
                 pitch: 0.0,
+                parapet_m: 0.0,
+                court_wing_m: None,
                 roof_material: RoofMaterial::Metal,
                 roof_color: color,
                 wall_color: color,
@@ -389,15 +540,32 @@ impl Gen<'_, '_> {
         for s0 in grid_lines(su.0, su.1, pu, ou) {
             for t0 in grid_lines(sv.0, sv.1, pv, ov) {
                 let block = (s0 + setback, s0 + pu - setback, t0 + setback, t0 + pv - setback);
-                if self.rng.random_bool(0.12) {
-                    self.park(placer, axes, block);
+                let Some(whole) = elements::lot_footprint(axes, block, 0.0) else { continue };
+                if self.over_pond(&whole) || self.rng.random_bool(0.12) {
+                    self.lawn(placer, whole, 200.0, (8.0, 22.0));
                     continue;
                 }
                 let block_height = self.rng.random_range(12.0..42.0);
+                // A perimeter block: one building round a courtyard.
+                if whole.half.min_element() > 22.0 && self.rng.random_bool(0.15) {
+                    let f = Footprint { half: whole.half - self.rng.random_range(0.5..2.0), ..whole };
+                    let wing = self.rng.random_range(10.0..15.0f64).min(f.half.min_element() - 6.0);
+                    let roof = if self.rng.random_bool(0.8) { RoofShape::Flat } else { RoofShape::Hipped };
+                    let height = block_height * self.rng.random_range(0.7..1.1);
+                    if self.courtyard_building(placer, f, wing, height, roof) {
+                        continue;
+                    }
+                }
                 let mut lots = Vec::new();
                 split_lots(self.rng, block, (14.0, 34.0), &mut lots);
                 for (a0, a1, b0, b1) in lots {
                     if self.rng.random_bool(0.1) {
+                        continue;
+                    }
+                    if self.rng.random_bool(0.08) {
+                        if let Some(f) = elements::lot_footprint(axes, (a0, a1, b0, b1), 1.0) {
+                            self.car_park(placer, f, 0.4);
+                        }
                         continue;
                     }
                     let sb = self.rng.random_range(0.4..2.5);
@@ -438,41 +606,9 @@ impl Gen<'_, '_> {
                 }
             }
         }
-        // Street trees along the pavements.
-        for road in roads.iter().filter(|r| r.half_width > 0.0) {
-            let (a, b) = (road.points[0], road.points[road.points.len() - 1]);
-            let dir = (b - a).normalize_or_zero();
-            let len = a.distance(b);
-            let mut s = self.rng.random_range(0.0..12.0);
-            while s < len {
-                for side in [-1.0, 1.0] {
-                    if self.rng.random_bool(0.45) {
-                        let p = a + dir * s + dir.perp() * side * (road.half_width + 0.6 * road.sidewalk + 0.9);
-                        let r = self.rng.random_range(2.0..3.8);
-                        if placer.tree_fits(p, 0.5 * r) {
-                            let h = self.rng.random_range(7.0..13.0);
-                            self.tree(placer, p, r, h);
-                        }
-                    }
-                }
-                s += self.rng.random_range(9.0..15.0);
-            }
-        }
+        self.street_trees(placer, roads, 0.45, (2.0, 3.8), (7.0, 13.0));
         let n = (placer.extent.area() / 4000.0) as usize;
-        self.scatter_trees(placer, n, (2.0, 4.0), (6.0, 12.0));
-    }
-
-    fn park(&mut self, placer: &Placer<'_>, axes: Axes, (a0, a1, b0, b1): (f64, f64, f64, f64)) {
-        let area = (a1 - a0).max(0.0) * (b1 - b0).max(0.0);
-        let n = (area / 90.0) as usize;
-        for _ in 0..n {
-            let p = axes.point(self.rng.random_range(a0..a1.max(a0 + 1e-3)), self.rng.random_range(b0..b1.max(b0 + 1e-3)));
-            let r = self.rng.random_range(2.5..5.5);
-            if placer.tree_fits(p, 0.5 * r) {
-                let h = self.rng.random_range(8.0..18.0);
-                self.tree(placer, p, r, h);
-            }
-        }
+        self.scatter_trees(placer, n, (2.0, 4.0), (6.0, 14.0));
     }
 
     fn suburban(&mut self, placer: &mut Placer<'_>, roads: &[Road], grid: Grid) {
@@ -518,14 +654,29 @@ impl Gen<'_, '_> {
                         }
                         let b = self.building(placer, parts, height, roof);
                         self.buildings.push(b);
-                        // Garden trees and the odd shed behind the house.
+                        // A car on the drive beside the house, nose to the road.
+                        if self.rng.random_bool(0.6) {
+                            let end = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                            let c = a + dir * (s + end * (width / 2.0 + 1.7))
+                                + dir.perp() * side * (road.reach() + self.rng.random_range(1.5..3.5) + 2.4);
+                            let heading = dir.perp() * -side;
+                            let drive = Footprint { centre: c, axis: heading, half: DVec2::new(2.5, 1.0) };
+                            if placer.fits(&drive, 0.3, 0.3) {
+                                placer.add(drive);
+                                self.car(placer, c, heading);
+                            }
+                        }
+                        // Garden trees (now and then an old, tall one) and the odd shed behind the house.
                         for _ in 0..self.rng.random_range(0..4) {
                             let back = centre
                                 + dir * self.rng.random_range(-width..width)
                                 + dir.perp() * side * (depth / 2.0 + self.rng.random_range(3.0..14.0));
-                            let r = self.rng.random_range(1.8..4.2);
+                            let (r, h) = if self.rng.random_bool(0.1) {
+                                (self.rng.random_range(4.0..6.5), self.rng.random_range(15.0..22.0))
+                            } else {
+                                (self.rng.random_range(1.8..4.2), self.rng.random_range(5.0..12.0))
+                            };
                             if placer.tree_fits(back, 0.6 * r) {
-                                let h = self.rng.random_range(5.0..12.0);
                                 self.tree(placer, back, r, h);
                             }
                         }
@@ -550,7 +701,7 @@ impl Gen<'_, '_> {
             }
         }
         let n = (placer.extent.area() / 900.0) as usize;
-        self.scatter_trees(placer, n, (1.8, 4.5), (5.0, 14.0));
+        self.scatter_trees(placer, n, (1.8, 4.5), (5.0, 16.0));
     }
 
     fn rural(&mut self, placer: &mut Placer<'_>, roads: &[Road], seeds: PatternSeeds) {
@@ -558,8 +709,10 @@ impl Gen<'_, '_> {
         // Farmsteads next to the main road.
         let farms = 1 + (e.area() / 120_000.0) as usize;
         let main = &roads[0];
-        for _ in 0..farms {
-            let k = self.rng.random_range(0..main.points.len() - 1);
+        // Along the stretch of the main road inside the extent (it starts and ends outside).
+        let inside: Vec<usize> = (0..main.points.len() - 1).filter(|&k| e.contains(main.points[k])).collect();
+        for _ in 0..if inside.is_empty() { 0 } else { farms } {
+            let k = inside[self.rng.random_range(0..inside.len())];
             let (a, b) = (main.points[k], main.points[k + 1]);
             let dir = (b - a).normalize_or_zero();
             let side = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
@@ -586,6 +739,15 @@ impl Gen<'_, '_> {
                         let roof = if i > 0 && self.rng.random_bool(0.2) { RoofShape::Flat } else { roof };
                         let b = self.building(placer, vec![f], height, roof);
                         self.buildings.push(b);
+                        // The farm's cars in the yard in front of the house.
+                        for k in 0..if i == 0 { self.rng.random_range(0..=2) } else { 0 } {
+                            let c = f.centre + axis.perp() * (f.half.y + 4.0) + axis * (k as f64 * 3.0 - 1.5);
+                            let yard = Footprint { centre: c, axis: axis.perp(), half: DVec2::new(2.5, 1.0) };
+                            if placer.fits(&yard, 0.3, 0.5) {
+                                placer.add(yard);
+                                self.car(placer, c, axis.perp());
+                            }
+                        }
                         break;
                     }
                 }
@@ -602,9 +764,16 @@ impl Gen<'_, '_> {
                 let wood = noise::fbm2(seeds.woods, p / WOOD_SCALE, 3, 2.0, 0.5) > WOOD_LEVEL;
                 let chance = if wood { 0.85 } else if hedge { 0.5 } else { 0.008 };
                 if self.rng.random_bool(chance) {
-                    let r = self.rng.random_range(2.0..4.8);
+                    // Woodland of mixed age up to 25 m; hedgerow trees and lone field trees.
+                    let (r, h) = if wood {
+                        let h: f64 = self.rng.random_range(7.0..25.0);
+                        ((0.18 * h + self.rng.random_range(-0.5..1.0)).clamp(2.0, 5.5), h)
+                    } else if hedge {
+                        (self.rng.random_range(2.0..4.0), self.rng.random_range(5.0..14.0))
+                    } else {
+                        (self.rng.random_range(3.5..6.5), self.rng.random_range(10.0..22.0))
+                    };
                     if placer.tree_fits(p, 0.6 * r) {
-                        let h = self.rng.random_range(6.0..17.0);
                         self.tree(placer, p, r, h);
                     }
                 }
