@@ -69,6 +69,10 @@ pub struct HoleSpec {
     pub canopy_edge_px: f64,
     /// ... with this probability.
     pub canopy_edge_probability: f64,
+    /// This share of still water is missing, in blobs of a few metres (feature matching finds almost
+    /// nothing on it, so a photogrammetric mesh has little surface there).
+    #[serde(default)]
+    pub water_hole_probability: f64,
 }
 
 impl CaptureSpec {
@@ -138,6 +142,7 @@ impl CaptureSpec {
                 ("dropout_fraction", h.dropout_fraction),
                 ("facade_hole_probability", h.facade_hole_probability),
                 ("canopy_edge_probability", h.canopy_edge_probability),
+                ("water_hole_probability", h.water_hole_probability),
             ] {
                 if !(0.0..=1.0).contains(&v) {
                     return Err(SynthError::bad_parameter(name, v, "must be a probability in [0, 1]"));
@@ -161,6 +166,7 @@ impl HoleSpec {
             canopy_edge_jump_m: 1.5,
             canopy_edge_px: 2.0,
             canopy_edge_probability: 0.6,
+            water_hole_probability: 0.7,
         }
     }
 }
@@ -273,6 +279,7 @@ fn hole_mask(spec: &HoleSpec, frame: &RenderedFrame, camera: &Camera, world_from
     let threshold = dropout_threshold(field_seed, 3, spec.dropout_fraction);
     // The value below which the facade field lies for the wanted share of a wall.
     let facade_threshold = dropout_threshold(derive_seed(seed, 78), 2, spec.facade_hole_probability);
+    let water_threshold = dropout_threshold(derive_seed(seed, 79), 2, spec.water_hole_probability);
     let jump_px = (spec.canopy_edge_px * pixel_scale).ceil() as i64;
     let mut mask = vec![false; w * h];
     for i in 0..w * h {
@@ -289,6 +296,7 @@ fn hole_mask(spec: &HoleSpec, frame: &RenderedFrame, camera: &Camera, world_from
                 let q = DVec2::new(p.x + p.y, p.z) / 1.2;
                 fbm2(derive_seed(seed, 78), q, 2, 2.0, 0.5) > facade_threshold
             }
+            Some(Surface::Water) => fbm2(derive_seed(seed, 79), DVec2::new(p.x, p.y) / 3.0, 2, 2.0, 0.5) > water_threshold,
             Some(Surface::Canopy(_)) => {
                 let mut edge = false;
                 'search: for dr in -jump_px..=jump_px {
