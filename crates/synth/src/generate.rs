@@ -222,10 +222,11 @@ impl GenConfig {
                 camera_mix: Vec::new(),
                 capture: CaptureSpec::clean(),
             },
+            // SensatUrban scanned Birmingham's and Cambridge's city centres and campuses.
             Preset::Sensat => Self {
                 seed: 0,
                 splits: vec![split("train", 14), split("val", 2), split("test", 4)],
-                scene_kinds: SceneKind::ALL.to_vec(),
+                scene_kinds: vec![SceneKind::Campus, SceneKind::Urban, SceneKind::Campus, SceneKind::Suburban, SceneKind::Urban],
                 camera: CameraSpec { altitude_range_m: Some([50.0, 90.0]), ..CameraSpec::sensat() },
                 trajectory: TrajectorySpec { attitude_noise_deg: 2.5, ..paper },
                 sparse_counts: SPARSE_COUNTS.to_vec(),
@@ -239,7 +240,7 @@ impl GenConfig {
             },
             Preset::SensatTiny => Self {
                 splits: vec![split("train", 1), split("test", 1)],
-                scene_kinds: vec![SceneKind::Urban, SceneKind::Suburban],
+                scene_kinds: vec![SceneKind::Campus, SceneKind::Urban],
                 trajectory: TrajectorySpec { per_row: 3, rows: 3, ..Self::preset(Preset::Sensat).trajectory },
                 ..Self::preset(Preset::Sensat)
             },
@@ -248,7 +249,8 @@ impl GenConfig {
                 let whu = CameraSpec { depth_scale: 100.0, ..CameraSpec::whu() }.resized(256, 256);
                 Self {
                     splits: vec![split("train", 10), split("val", 2), split("test", 4)],
-                    scene_kinds: SceneKind::ALL.to_vec(),
+                    // Five kinds against two cameras: every kind is flown with both.
+                    scene_kinds: vec![SceneKind::Campus, SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural, SceneKind::Campus],
                     camera: sensat,
                     camera_mix: vec![sensat, whu],
                     trajectory: TrajectorySpec { per_row: 6, rows: 5, ..Self::preset(Preset::Sensat).trajectory },

@@ -69,7 +69,7 @@ fn holes_in_rgb_and_depth_coincide_and_ground_truth_sparse_depth_avoids_them() {
     let clean = GenConfig { capture: CaptureSpec::clean(), ..cfg.clone() };
     let r = generate_dataset(&clean, clean_dir.path(), &NoProgress).unwrap();
     assert_eq!(r.manifest.hole_fraction, 0.0);
-    let img = Path::new("train/000_urban/Images/0000.png");
+    let img = Path::new("train/000_campus/Images/0000.png");
     assert_ne!(std::fs::read(dir.path().join(img)).unwrap(), std::fs::read(clean_dir.path().join(img)).unwrap());
 }
 
@@ -87,7 +87,7 @@ fn killed_and_resumed_generation_gives_the_bytes_of_an_uninterrupted_one() {
 
     // Kill a run as soon as the second sequence has begun, then resume it.
     let mut child = Command::new(bin).args(ARGS).arg("--out").arg(b.path()).spawn().unwrap();
-    let marker = b.path().join("test/001_suburban/Images/0000.png");
+    let marker = b.path().join("test/001_urban/Images/0000.png");
     let start = Instant::now();
     while !marker.is_file() && start.elapsed() < Duration::from_secs(120) {
         if child.try_wait().unwrap().is_some() {
