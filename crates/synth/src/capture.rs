@@ -166,7 +166,7 @@ impl HoleSpec {
             canopy_edge_jump_m: 1.5,
             canopy_edge_px: 2.0,
             canopy_edge_probability: 0.6,
-            water_hole_probability: 0.7,
+            water_hole_probability: 0.3,
         }
     }
 }

@@ -61,9 +61,9 @@ fn summary(w: &World) -> String {
 }
 
 /// The fixture: one world per kind, seeds picked so that each shows its kind's rarer elements (a
-/// pond in the urban and suburban worlds, courtyards and a pond on the campus, farm buildings in the
-/// rural world).
-const FIXTURE: [(SceneKind, u64); 4] = [(SceneKind::Urban, 6), (SceneKind::Suburban, 5), (SceneKind::Rural, 5), (SceneKind::Campus, 1)];
+/// pond in the urban and suburban worlds, a courtyard, a pond and new asphalt on the campus, farm
+/// buildings in the rural world).
+const FIXTURE: [(SceneKind, u64); 4] = [(SceneKind::Urban, 6), (SceneKind::Suburban, 5), (SceneKind::Rural, 5), (SceneKind::Campus, 8)];
 
 #[test]
 fn every_scene_kind_has_its_elements() {
@@ -71,7 +71,7 @@ fn every_scene_kind_has_its_elements() {
         "flat 170 parapet 66 pitched 32 court 2 trees 165 6.08-21.28 m cars 214 ponds 1 lawns 6/7 parks 5 new 7 plazas 0 terrain -2.03..0.78",
         "flat 19 parapet 6 pitched 110 court 0 trees 185 5.05-20.94 m cars 136 ponds 1 lawns 0/0 parks 0 new 2 plazas 0 terrain -5.90..1.00",
         "flat 0 parapet 0 pitched 4 court 0 trees 455 5.11-24.95 m cars 5 ponds 1 lawns 0/0 parks 0 new 0 plazas 0 terrain -11.14..2.58",
-        "flat 27 parapet 13 pitched 15 court 3 trees 179 6.27-24.32 m cars 219 ponds 1 lawns 23/39 parks 11 new 6 plazas 6 terrain -1.86..0.89",
+        "flat 25 parapet 12 pitched 21 court 1 trees 149 6.15-24.93 m cars 237 ponds 1 lawns 23/44 parks 10 new 7 plazas 6 terrain -0.92..1.97",
     ];
     for ((kind, seed), expect) in FIXTURE.into_iter().zip(expect) {
         assert_eq!(summary(&world(kind, seed)), expect, "{kind:?} seed {seed}");
@@ -111,7 +111,7 @@ fn parapets_rise_above_flat_roofs_ridges_above_eaves_and_courts_are_open() {
             }
         }
     }
-    assert_eq!((parapets, ridges, courts), (85, 132, 5));
+    assert_eq!((parapets, ridges, courts), (84, 137, 3));
 }
 
 #[test]
@@ -133,7 +133,7 @@ fn trees_of_5_to_25_m_hide_the_ground() {
     let n = above_ground_at_trunks.len();
     let q = |f: f64| above_ground_at_trunks[((n - 1) as f64 * f) as usize];
     let got = format!("{n} trees, canopy over the trunk {:.2} / {:.2} / {:.2} / {:.2} m (min / median / p90 / max)", q(0.0), q(0.5), q(0.9), q(1.0));
-    assert_eq!(got, "983 trees, canopy over the trunk 4.87 / 11.95 / 21.74 / 24.80 m (min / median / p90 / max)");
+    assert_eq!(got, "953 trees, canopy over the trunk 4.87 / 11.95 / 21.46 / 24.80 m (min / median / p90 / max)");
 }
 
 /// Coefficient of variation of the luminance of the ground's albedo over a 2 x 2 m square at
@@ -209,10 +209,10 @@ fn ponds_are_level_and_water_and_new_asphalt_have_little_texture() {
         "Urban new car park texture 0.0068",
         "Suburban pond 283 vertices, texture 0.0026",
         "Rural pond 434 vertices, texture 0.0040",
-        "Campus pond 481 vertices, texture 0.0030",
-        "Campus lawn texture 0.1828",
-        "Campus worn car park texture 0.1005",
-        "Campus new car park texture 0.0065",
+        "Campus pond 262 vertices, texture 0.0040",
+        "Campus lawn texture 0.1088",
+        "Campus new car park texture 0.0070",
+        "Campus worn car park texture 0.1057",
     ];
     assert_eq!(got, expect);
     // Water and new asphalt have a tenth of the texture of lawns and worn asphalt, or less.
@@ -246,7 +246,7 @@ fn cars_stand_on_the_ground_on_roads_drives_and_car_parks() {
         "Urban: 175 on roads, 39 in car parks, 0 on drives and yards",
         "Suburban: 78 on roads, 0 in car parks, 58 on drives and yards",
         "Rural: 4 on roads, 0 in car parks, 1 on drives and yards",
-        "Campus: 37 on roads, 182 in car parks, 0 on drives and yards",
+        "Campus: 37 on roads, 200 in car parks, 0 on drives and yards",
     ];
     assert_eq!(got, expect);
 }

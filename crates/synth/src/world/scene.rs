@@ -157,7 +157,7 @@ pub(super) fn plan(kind: SceneKind, extent: Rect, height: &dyn Fn(DVec2) -> f64,
         SceneKind::Urban => (0.0, 0.25, (8.0, 16.0)),
         SceneKind::Suburban => (0.0, 0.3, (6.0, 14.0)),
         SceneKind::Rural => (0.12, 0.5, (10.0, 28.0)),
-        SceneKind::Campus => (0.0, 0.6, (10.0, 24.0)),
+        SceneKind::Campus => (0.0, 0.6, (8.0, 18.0)),
     };
     let network = RoadNetwork::new(roads.roads.clone(), 12.0);
     let wanted = (per_ha * extent.area() / 1e4).floor() as usize + usize::from(rng.random_bool(chance));

@@ -117,7 +117,7 @@ impl Gen<'_, '_> {
     /// A paved plaza over `f` with a few trees in planters.
     pub(super) fn plaza(&mut self, placer: &mut Placer<'_>, f: Footprint) {
         self.areas.push(Area { shape: f, cover: Cover::Plaza, seed: self.rng.random() });
-        for _ in 0..self.rng.random_range(1..=5) {
+        for _ in 0..self.rng.random_range(2..=7) {
             let p = f.centre + f.axis * f.half.x * self.rng.random_range(-0.8..0.8) + f.axis.perp() * f.half.y * self.rng.random_range(-0.8..0.8);
             let h = self.rng.random_range(6.0..12.0);
             let r = crown_for(self.rng, h).min(4.0);
@@ -251,7 +251,8 @@ impl Gen<'_, '_> {
 
     /// A university campus: blocks between sparse roads split into large lots, each a building
     /// (often round a courtyard; flat with a parapet or pitched), a lawn with footpaths and mature
-    /// trees, a car park or a plaza; lots over a pond become parkland.
+    /// trees, a car park or a plaza (buildings and car parks keep off ponds, footpaths go round them,
+    /// a plaza can run down to the water).
     pub(super) fn campus(&mut self, placer: &mut Placer<'_>, roads: &[Road], grid: Grid) {
         let Grid { axes, pu, pv, ou, ov, reach } = grid;
         let (su, sv) = (Axes::span(placer.extent, axes.u), Axes::span(placer.extent, axes.v));
@@ -266,14 +267,10 @@ impl Gen<'_, '_> {
                     if !f.bounds().intersects(&placer.extent) {
                         continue;
                     }
-                    if self.over_pond(&f) {
-                        self.lawn(placer, f, 220.0, (8.0, 25.0));
-                        continue;
-                    }
                     match self.rng.random_range(0..100) {
-                        0..=54 => self.campus_building(placer, axes, lot),
-                        55..=76 => self.lawn(placer, f, 160.0, (8.0, 25.0)),
-                        77..=88 => self.car_park(placer, Footprint { half: f.half - 0.5, ..f }, 0.5),
+                        0..=61 => self.campus_building(placer, axes, lot),
+                        62..=79 => self.lawn(placer, f, 160.0, (8.0, 25.0)),
+                        80..=90 => self.car_park(placer, Footprint { half: f.half - 0.5, ..f }, 0.5),
                         _ => self.plaza(placer, f),
                     }
                 }
@@ -308,25 +305,25 @@ impl Gen<'_, '_> {
                 return;
             }
         }
-        // A range: the lot's long side, 13-19 m deep, set somewhere across the lot.
+        // A range along the lot's long side, 15-22 m deep, set somewhere across the lot.
         let f = f.long_axis_first();
-        let depth = self.rng.random_range(6.5..9.5f64).min(f.half.y);
+        let depth = self.rng.random_range(7.5..11.0f64).min(f.half.y);
         let shift = (f.half.y - depth) * self.rng.random_range(-1.0..1.0);
-        let main = Footprint { centre: f.centre + f.axis.perp() * shift, axis: f.axis, half: DVec2::new(f.half.x * self.rng.random_range(0.7..1.0), depth) };
+        let main = Footprint { centre: f.centre + f.axis.perp() * shift, axis: f.axis, half: DVec2::new(f.half.x * self.rng.random_range(0.85..1.0), depth) };
+        if !placer.fits(&main, 1.0, 1.0) {
+            return;
+        }
         let mut parts = vec![main];
-        if self.rng.random_bool(0.3) {
+        if self.rng.random_bool(0.35) {
             // A wing off one end, toward the open side of the lot.
             let toward = if shift > 0.0 { -1.0 } else { 1.0 };
             let wing_half = DVec2::new(self.rng.random_range(5.0..8.0), self.rng.random_range(6.0..12.0f64).min(f.half.y));
             let end = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
             let centre = main.centre + main.axis * end * (main.half.x - wing_half.x) + main.axis.perp() * toward * (main.half.y + wing_half.y - 0.5);
             let wing = Footprint { centre, axis: main.axis, half: wing_half };
-            if f.contains(centre, 0.0) {
+            if f.contains(centre, 0.0) && placer.fits(&wing, 1.0, 1.0) {
                 parts.push(wing);
             }
-        }
-        if !parts.iter().all(|p| placer.fits(p, 1.0, 1.0)) {
-            return;
         }
         for p in &parts {
             placer.add(*p);
