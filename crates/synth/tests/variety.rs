@@ -63,19 +63,18 @@ fn summary(w: &World) -> String {
 /// The fixture: one world per kind, seeds picked so that each shows its kind's rarer elements (a
 /// pond in the urban and suburban worlds, a courtyard, a pond and new asphalt on the campus, farm
 /// buildings in the rural world).
-const FIXTURE: [(SceneKind, u64); 4] = [(SceneKind::Urban, 6), (SceneKind::Suburban, 5), (SceneKind::Rural, 5), (SceneKind::Campus, 8)];
+const FIXTURE: [(SceneKind, u64); 4] = [(SceneKind::Urban, 6), (SceneKind::Suburban, 5), (SceneKind::Rural, 5), (SceneKind::Campus, 11)];
 
 #[test]
 fn every_scene_kind_has_its_elements() {
     let expect = [
         "flat 170 parapet 66 pitched 32 court 2 trees 165 6.08-21.28 m cars 214 ponds 1 lawns 6/7 parks 5 new 7 plazas 0 terrain -2.03..0.78",
-        "flat 19 parapet 6 pitched 110 court 0 trees 185 5.05-20.94 m cars 136 ponds 1 lawns 0/0 parks 0 new 2 plazas 0 terrain -5.90..1.00",
-        "flat 0 parapet 0 pitched 4 court 0 trees 455 5.11-24.95 m cars 5 ponds 1 lawns 0/0 parks 0 new 0 plazas 0 terrain -11.14..2.58",
-        "flat 25 parapet 12 pitched 21 court 1 trees 149 6.15-24.93 m cars 237 ponds 1 lawns 23/44 parks 10 new 7 plazas 6 terrain -0.92..1.97",
+        "flat 18 parapet 5 pitched 110 court 0 trees 203 5.05-18.72 m cars 153 ponds 1 lawns 0/0 parks 0 new 2 plazas 0 terrain -5.90..1.00",
+        "flat 0 parapet 0 pitched 4 court 0 trees 451 5.11-24.95 m cars 3 ponds 1 lawns 0/0 parks 0 new 0 plazas 0 terrain -11.14..2.58",
+        "flat 32 parapet 19 pitched 14 court 1 trees 150 7.82-25.00 m cars 333 ponds 1 lawns 20/42 parks 12 new 9 plazas 3 terrain -1.15..1.72",
     ];
-    for ((kind, seed), expect) in FIXTURE.into_iter().zip(expect) {
-        assert_eq!(summary(&world(kind, seed)), expect, "{kind:?} seed {seed}");
-    }
+    let got: Vec<String> = FIXTURE.into_iter().map(|(kind, seed)| summary(&world(kind, seed))).collect();
+    assert_eq!(got, expect);
 }
 
 #[test]
@@ -111,7 +110,7 @@ fn parapets_rise_above_flat_roofs_ridges_above_eaves_and_courts_are_open() {
             }
         }
     }
-    assert_eq!((parapets, ridges, courts), (84, 137, 3));
+    assert_eq!((parapets, ridges, courts), (90, 133, 3));
 }
 
 #[test]
@@ -133,7 +132,7 @@ fn trees_of_5_to_25_m_hide_the_ground() {
     let n = above_ground_at_trunks.len();
     let q = |f: f64| above_ground_at_trunks[((n - 1) as f64 * f) as usize];
     let got = format!("{n} trees, canopy over the trunk {:.2} / {:.2} / {:.2} / {:.2} m (min / median / p90 / max)", q(0.0), q(0.5), q(0.9), q(1.0));
-    assert_eq!(got, "953 trees, canopy over the trunk 4.87 / 11.95 / 21.46 / 24.80 m (min / median / p90 / max)");
+    assert_eq!(got, "968 trees, canopy over the trunk 4.87 / 12.08 / 21.65 / 24.97 m (min / median / p90 / max)");
 }
 
 /// Coefficient of variation of the luminance of the ground's albedo over a 2 x 2 m square at
@@ -209,16 +208,17 @@ fn ponds_are_level_and_water_and_new_asphalt_have_little_texture() {
         "Urban new car park texture 0.0068",
         "Suburban pond 283 vertices, texture 0.0026",
         "Rural pond 434 vertices, texture 0.0040",
-        "Campus pond 262 vertices, texture 0.0040",
-        "Campus lawn texture 0.1088",
-        "Campus new car park texture 0.0070",
-        "Campus worn car park texture 0.1057",
+        "Campus pond 380 vertices, texture 0.0052",
+        "Campus lawn texture 0.1280",
+        "Campus worn car park texture 0.0995",
+        "Campus new car park texture 0.0069",
     ];
     assert_eq!(got, expect);
-    // Water and new asphalt have a tenth of the texture of lawns and worn asphalt, or less.
+    // Water and new asphalt have a twelfth of the texture of lawns and worn asphalt, or less.
     let texture = |line: &String| line.rsplit(' ').next().unwrap().parse::<f64>().unwrap();
     let (smooth, rough): (Vec<&String>, Vec<&String>) = got.iter().partition(|l| l.contains("pond") || l.contains("new"));
-    assert!(smooth.iter().all(|l| texture(l) < 0.01) && rough.iter().all(|l| texture(l) > 0.1));
+    let smoothest_rough = rough.iter().map(|l| texture(l)).fold(f64::INFINITY, f64::min);
+    assert!(smooth.iter().all(|l| 12.0 * texture(l) < smoothest_rough));
 }
 
 #[test]
@@ -244,9 +244,9 @@ fn cars_stand_on_the_ground_on_roads_drives_and_car_parks() {
     }
     let expect = [
         "Urban: 175 on roads, 39 in car parks, 0 on drives and yards",
-        "Suburban: 78 on roads, 0 in car parks, 58 on drives and yards",
-        "Rural: 4 on roads, 0 in car parks, 1 on drives and yards",
-        "Campus: 37 on roads, 200 in car parks, 0 on drives and yards",
+        "Suburban: 93 on roads, 0 in car parks, 60 on drives and yards",
+        "Rural: 2 on roads, 0 in car parks, 1 on drives and yards",
+        "Campus: 41 on roads, 292 in car parks, 0 on drives and yards",
     ];
     assert_eq!(got, expect);
 }

@@ -98,10 +98,25 @@ impl Pond {
         if r < 1e-12 {
             return -1.0;
         }
-        let dir = e / r;
-        // Periodic in the angle: noise sampled on a circle.
-        let wave = 1.0 + 0.17 * noise::value2(self.seed, dir * 1.7 + 5.0) + 0.07 * noise::value2(self.seed ^ 1, dir * 4.3 - 2.0);
-        r / wave.clamp(0.6, SHORE_BULGE) - 1.0
+        r / self.wave(e / r) - 1.0
+    }
+
+    /// The shore's radius in direction `dir` (a unit vector in the ellipse's frame) relative to the
+    /// ellipse: periodic in the angle, as noise sampled on a circle.
+    fn wave(&self, dir: DVec2) -> f64 {
+        let w = 1.0 + 0.17 * noise::value2(self.seed, dir * 1.7 + 5.0) + 0.07 * noise::value2(self.seed ^ 1, dir * 4.3 - 2.0);
+        w.clamp(0.6, SHORE_BULGE)
+    }
+
+    /// Half-extents of the water along the pond's axes (its shore sampled every 1.4 degrees).
+    pub fn water_half(&self) -> DVec2 {
+        let reach = (0..256)
+            .map(|k| {
+                let dir = DVec2::from_angle(std::f64::consts::TAU * k as f64 / 256.0);
+                (dir * self.wave(dir)).abs()
+            })
+            .fold(DVec2::ZERO, DVec2::max);
+        reach * self.shape.half / SHORE_BULGE
     }
 }
 

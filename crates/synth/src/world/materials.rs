@@ -97,7 +97,7 @@ pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
         SceneKind::Campus => {
             let c = cellular2(ts.s(2), q / 42.0);
             match (unit(hash3(ts.s(3), c.cell.0, c.cell.1, 0)) * 20.0) as u32 {
-                0..=13 => grass(world, q, srgb(80, 116, 50)),
+                0..=13 => mown_grass(world, q, srgb(80, 116, 50)),
                 14..=16 => pavers(world, q, c.cell),
                 17..=18 => gravel(world, q),
                 _ => grass(world, q, srgb(140, 132, 82)),

@@ -219,12 +219,13 @@ pub(super) fn layout(
     let Plan { roads: plan, ponds } = plan;
     let network = RoadNetwork::new(plan.roads.clone(), 12.0);
     let mut placer = Placer::new(terrain, &network, extent.expand(-2.0));
+    // Nothing stands in the water or within a metre of it.
     for p in &ponds {
-        placer.add(Footprint { half: p.shape.half * (1.0 + 0.5 * super::BANK), ..p.shape });
+        placer.add(Footprint { half: super::cover::Pond::of(p).water_half() + 1.0, ..p.shape });
     }
     let (parapet_share, conifer_share, kerb_cars) = habits(kind);
     let mut out = Layout { roads: Vec::new(), buildings: Vec::new(), trees: Vec::new(), cars: Vec::new(), areas: ponds };
-    let ponds: Vec<Footprint> = out.areas.iter().map(|a| a.shape).collect();
+    let ponds: Vec<Footprint> = out.areas.iter().map(|a| Footprint { half: super::cover::Pond::of(a).water_half(), ..a.shape }).collect();
     let mut builder = Gen {
         rng,
         max_building_m,
@@ -370,7 +371,7 @@ struct Gen<'r, 'o> {
     parapet_share: f64,
     /// Share of conifers among new trees.
     conifer_share: f64,
-    /// Pond rectangles (blocks and lots over one become parkland).
+    /// Rectangles round the water of the ponds (an urban block over one becomes a park).
     ponds: Vec<Footprint>,
     buildings: &'o mut Vec<Building>,
     trees: &'o mut Vec<Tree>,

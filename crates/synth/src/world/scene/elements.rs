@@ -55,7 +55,7 @@ impl Gen<'_, '_> {
         for _ in 0..wanted {
             let k = self.rng.random_range(0..candidates.len());
             let [a, b] = candidates.swap_remove(k);
-            let dry = self.ponds.iter().all(|p| segment_distance(p.centre, a, b).0 > p.half.x * 1.2 + 2.0);
+            let dry = self.ponds.iter().all(|p| segment_distance(p.centre, a, b).0 > p.half.max_element() + 2.0);
             if dry {
                 paths.push([a, b]);
                 placer.paths.push(([a, b], half_width));
