@@ -41,13 +41,15 @@ pub enum Preset {
     /// The paper: 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512, WHU-like camera.
     Paper,
     /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100), gimbal
-    /// jitter and the drone capture model (sensor degradations, JPEG, photogrammetric holes).
+    /// jitter and the drone capture model (sensor degradations, JPEG, photogrammetric holes), over
+    /// campus, urban and suburban scenes as SensatUrban's Cambridge and Birmingham scans.
     Sensat,
-    /// `sensat` with two sequences (train, test) of 3 x 3 keyframes: tests and quick looks.
+    /// `sensat` with two sequences (train: campus, test: urban) of 3 x 3 keyframes: tests and quick
+    /// looks.
     SensatTiny,
     /// CPU training data mixing both camera models at 256 x 256 (SensatUrban-like f = 256 at 50-80 m,
     /// WHU-like f = 1280 at ~500 m), one depth scale (100), the drone capture model: 16 sequences
-    /// (10 / 2 / 4) of 6 x 5 keyframes, every split holding both cameras.
+    /// (10 / 2 / 4) of 6 x 5 keyframes, every split holding both cameras, all four scene kinds.
     TrainCpu,
 }
 

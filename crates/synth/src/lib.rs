@@ -1,5 +1,7 @@
 //! Synthetic aerial datasets for TerraMesh in the published TerrainMesh_Data layout: procedural worlds
-//! (terrain, buildings, trees, roads) rendered along the paper's sweeping grid trajectories, a drone
+//! (urban, suburban, rural and campus scenes: terrain with hills and slopes, buildings with parapeted
+//! flat, gabled and hipped roofs and courtyards, trees of 5-25 m, cars, roads, ponds, lawns with
+//! footpaths, car parks, plazas) rendered along the paper's sweeping grid trajectories, a drone
 //! capture model (sensor noise, blur, vignetting, exposure, JPEG, photogrammetric holes), noisy sparse
 //! depth from real structure from motion (COLMAP through pycolmap) with noiseless sparse depth at the
 //! same pixels, presets (`tiny`, `small`, `paper`, `sensat`, `sensat-tiny`, `train-cpu`), contact sheets,

@@ -20,9 +20,10 @@ enum PresetArg {
     /// The paper's 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512.
     Paper,
     /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100) and
-    /// the drone capture model (noise, blur, vignetting, exposure, JPEG 90, photogrammetric holes).
+    /// the drone capture model (noise, blur, vignetting, exposure, JPEG 90, photogrammetric holes),
+    /// over campus, urban and suburban scenes.
     Sensat,
-    /// `sensat` with 2 sequences (train, test) of 3 x 3 keyframes.
+    /// `sensat` with 2 sequences (train: campus, test: urban) of 3 x 3 keyframes.
     SensatTiny,
     /// CPU training: 16 sequences (10 / 2 / 4) of 6 x 5 keyframes at 256 x 256, SensatUrban-like and
     /// WHU-like cameras mixed in every split, depth scale 100, the drone capture model.
