@@ -23,12 +23,12 @@ use crate::render::{RenderSettings, SceneMotion, render_frame_moving, view_rect}
 use crate::sfm::{ExtraNoise, SfmConfig, SfmEvent, SfmJob, SfmOutput};
 use crate::sparse::{Dropped, Measurement, NoiseStats, pair_up, random_pixels, select};
 use crate::trajectory::{Trajectory, TrajectorySpec};
-use crate::world::{Rect, SceneKind, World, WorldParams};
+use crate::world::{Rect, SceneKind, SceneStats, World, WorldParams};
 use crate::{SynthError, Result};
 
 /// Bumped whenever generated content changes for the same parameters (it is part of every
 /// fingerprint, so a re-run after such a change regenerates instead of mixing versions).
-pub const GENERATOR_VERSION: u32 = 2;
+pub const GENERATOR_VERSION: u32 = 3;
 
 /// Dataset sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -41,13 +41,15 @@ pub enum Preset {
     /// The paper: 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512, WHU-like camera.
     Paper,
     /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100), gimbal
-    /// jitter and the drone capture model (sensor degradations, JPEG, photogrammetric holes).
+    /// jitter and the drone capture model (sensor degradations, JPEG, photogrammetric holes), over
+    /// campus, urban and suburban scenes as SensatUrban's Cambridge and Birmingham scans.
     Sensat,
-    /// `sensat` with two sequences (train, test) of 3 x 3 keyframes: tests and quick looks.
+    /// `sensat` with two sequences (train: campus, test: urban) of 3 x 3 keyframes: tests and quick
+    /// looks.
     SensatTiny,
     /// CPU training data mixing both camera models at 256 x 256 (SensatUrban-like f = 256 at 50-80 m,
     /// WHU-like f = 1280 at ~500 m), one depth scale (100), the drone capture model: 16 sequences
-    /// (10 / 2 / 4) of 6 x 5 keyframes, every split holding both cameras.
+    /// (10 / 2 / 4) of 6 x 5 keyframes, every split holding both cameras, all four scene kinds.
     TrainCpu,
 }
 
@@ -222,10 +224,11 @@ impl GenConfig {
                 camera_mix: Vec::new(),
                 capture: CaptureSpec::clean(),
             },
+            // SensatUrban scanned Birmingham's and Cambridge's city centres and campuses.
             Preset::Sensat => Self {
                 seed: 0,
                 splits: vec![split("train", 14), split("val", 2), split("test", 4)],
-                scene_kinds: SceneKind::ALL.to_vec(),
+                scene_kinds: vec![SceneKind::Campus, SceneKind::Urban, SceneKind::Campus, SceneKind::Suburban, SceneKind::Urban],
                 camera: CameraSpec { altitude_range_m: Some([50.0, 90.0]), ..CameraSpec::sensat() },
                 trajectory: TrajectorySpec { attitude_noise_deg: 2.5, ..paper },
                 sparse_counts: SPARSE_COUNTS.to_vec(),
@@ -239,7 +242,7 @@ impl GenConfig {
             },
             Preset::SensatTiny => Self {
                 splits: vec![split("train", 1), split("test", 1)],
-                scene_kinds: vec![SceneKind::Urban, SceneKind::Suburban],
+                scene_kinds: vec![SceneKind::Campus, SceneKind::Urban],
                 trajectory: TrajectorySpec { per_row: 3, rows: 3, ..Self::preset(Preset::Sensat).trajectory },
                 ..Self::preset(Preset::Sensat)
             },
@@ -248,7 +251,8 @@ impl GenConfig {
                 let whu = CameraSpec { depth_scale: 100.0, ..CameraSpec::whu() }.resized(256, 256);
                 Self {
                     splits: vec![split("train", 10), split("val", 2), split("test", 4)],
-                    scene_kinds: SceneKind::ALL.to_vec(),
+                    // Five kinds against two cameras: every kind is flown with both.
+                    scene_kinds: vec![SceneKind::Campus, SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural, SceneKind::Campus],
                     camera: sensat,
                     camera_mix: vec![sensat, whu],
                     trajectory: TrajectorySpec { per_row: 6, rows: 5, ..Self::preset(Preset::Sensat).trajectory },
@@ -498,6 +502,10 @@ pub struct WorldSummary {
     pub sun_elevation_deg: f64,
     /// Sun azimuth (counter-clockwise from east), degrees.
     pub sun_azimuth_deg: f64,
+    /// Its elements counted (roof kinds, parapets, courtyards, tree heights, cars, ponds, lawns,
+    /// footpaths, car parks, new asphalt, plazas, terrain range).
+    #[serde(default)]
+    pub elements: SceneStats,
 }
 
 /// A sequence's entry in the manifest.
@@ -1005,6 +1013,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
             z_range_m: world.z_range().into(),
             sun_elevation_deg: to_sun.z.asin().to_degrees(),
             sun_azimuth_deg: to_sun.y.atan2(to_sun.x).to_degrees(),
+            elements: world.stats(),
         },
         dsm: dsm_meta,
         sfm_succeeded,

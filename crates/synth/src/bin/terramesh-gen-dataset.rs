@@ -20,9 +20,10 @@ enum PresetArg {
     /// The paper's 20 sequences (14 / 2 / 4) of 10 x 20 keyframes at 512 x 512.
     Paper,
     /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100) and
-    /// the drone capture model (noise, blur, vignetting, exposure, JPEG 90, photogrammetric holes).
+    /// the drone capture model (noise, blur, vignetting, exposure, JPEG 90, photogrammetric holes),
+    /// over campus, urban and suburban scenes.
     Sensat,
-    /// `sensat` with 2 sequences (train, test) of 3 x 3 keyframes.
+    /// `sensat` with 2 sequences (train: campus, test: urban) of 3 x 3 keyframes.
     SensatTiny,
     /// CPU training: 16 sequences (10 / 2 / 4) of 6 x 5 keyframes at 256 x 256, SensatUrban-like and
     /// WHU-like cameras mixed in every split, depth scale 100, the drone capture model.
@@ -59,14 +60,16 @@ enum KindArg {
     Urban,
     Suburban,
     Rural,
+    Campus,
 }
 
 /// Generate a synthetic aerial dataset in the TerrainMesh_Data layout
 /// (split/seq/{Cams,Images,Depths,Pcds_N,Pcds_N_gt}/NNNN.*, plus dsm.png/dsm.json per sequence and
 /// manifest.json at the root).
 ///
-/// Every sequence is a procedural world (urban, suburban or rural; terrain relief, buildings with flat,
-/// gabled and hipped roofs, trees, roads) flown in the paper's sweeping grid pattern (75 % row and 80 %
+/// Every sequence is a procedural world (urban, suburban, rural or campus; terrain relief with hills and
+/// slopes, buildings with flat parapeted, gabled and hipped roofs, courtyard buildings, trees of mixed
+/// height with irregular crowns, roads, cars, ponds, lawns with footpaths, car parks, plazas) flown in the paper's sweeping grid pattern (75 % row and 80 %
 /// column overlap, near-nadir with small attitude noise). Noisy sparse depth comes from COLMAP
 /// (pycolmap 4.2.1) run on each keyframe and its four grid neighbours, aligned to the reference poses
 /// (Umeyama on the camera centres, then by default a rigid refinement against the ground-truth depth,
@@ -224,6 +227,7 @@ fn config(args: &Args) -> GenConfig {
                 KindArg::Urban => SceneKind::Urban,
                 KindArg::Suburban => SceneKind::Suburban,
                 KindArg::Rural => SceneKind::Rural,
+                KindArg::Campus => SceneKind::Campus,
             })
             .collect();
     }
