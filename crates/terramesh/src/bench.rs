@@ -128,6 +128,7 @@ struct MapRow {
     method: String,
     noisy: bool,
     keyframes: usize,
+    refused: usize,
     resolution_m: f64,
     merged_mesh: DsmError,
     kalman: DsmError,
@@ -189,7 +190,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
         _ => Vec::new(),
     };
     let maps = match (&dataset, a.skip_map) {
-        (Some(d), false) => map_rows(d, &a, &columns)?,
+        // A failure here must not cost the Table I already computed.
+        (Some(d), false) => map_rows(d, &a, &columns).unwrap_or_else(|e| {
+            notes.push(format!("the map rows failed: {e:#}"));
+            Vec::new()
+        }),
         _ => Vec::new(),
     };
     let timings = if a.skip_timing { Vec::new() } else { timings(&ours, a.stage_secs, &mut notes)? };
@@ -408,7 +413,7 @@ fn map_rows(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<MapRow
         for column in &picked {
             let mut maps: Option<(Map, Map)> = None;
             let mut rec: Option<Reconstructor> = None;
-            let mut used = 0;
+            let (mut used, mut refused) = (0, 0);
             for id in &ids {
                 let sample = seq.sample(id, 1000, noisy)?;
                 let meas = measurements(&sample.sparse);
@@ -428,8 +433,12 @@ fn map_rows(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<MapRow
                         maps.insert((Map::new(config(Fusion::Kalman, false))?, Map::new(config(Fusion::Robust, true))?))
                     }
                 };
-                kalman.insert(&mesh, &sample.world_from_camera)?;
-                robust.insert(&mesh, &sample.world_from_camera)?;
+                // A keyframe the map refuses (e.g. a mesh flung kilometres by outliers spans more cells
+                // than a keyframe may) is left out and counted, as a mapping run would.
+                if kalman.insert(&mesh, &sample.world_from_camera).is_err() || robust.insert(&mesh, &sample.world_from_camera).is_err() {
+                    refused += 1;
+                    continue;
+                }
                 used += 1;
             }
             let Some((kalman, robust)) = maps else {
@@ -443,6 +452,7 @@ fn map_rows(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<MapRow
                 method: column.key.clone(),
                 noisy,
                 keyframes: used,
+                refused,
                 resolution_m: robust.config().resolution_m,
                 merged_mesh: dsm_error(&merged.dsm()?, &truth),
                 kalman: dsm_error(&kalman.dsm()?, &truth),
@@ -826,17 +836,18 @@ fn report(r: &Results, columns: &[Column]) -> String {
             o,
             "Every keyframe of the sequence (noisy 1000 points unless marked *clean*) reconstructed, moved by its pose and fused; the DSM is compared with the generator's ground-truth DSM at every true cell. *merged mesh*: the paper's map (local meshes merged, no fusion), its top surface per cell; *Kalman*: the reference per-cell filter; *robust*: ours, the default. MAE / RMSE metres, coverage of the true cells.\n"
         );
-        let _ = writeln!(o, "| sequence | method | keyframes | cell (m) | merged mesh MAE / RMSE / cov | Kalman MAE / RMSE / cov | robust MAE / RMSE / cov | flat plane MAE |");
+        let _ = writeln!(o, "| sequence | method | keyframes (refused) | cell (m) | merged mesh MAE / RMSE / cov | Kalman MAE / RMSE / cov | robust MAE / RMSE / cov | flat plane MAE |");
         let _ = writeln!(o, "|---|---|---|---|---|---|---|---|");
         let cell = |e: &DsmError| format!("{:.3} / {:.3} / {:.3}", e.mae_m, e.rmse_m, e.coverage);
         for m in &r.map {
             let label = columns.iter().find(|c| c.key == m.method).map_or(m.method.clone(), |c| format!("{} {}", c.group, c.label).trim().to_string());
             let _ = writeln!(
                 o,
-                "| {}{} | {label} | {} | {} | {} | {} | {} | {:.3} |",
+                "| {}{} | {label} | {} ({}) | {} | {} | {} | {} | {:.3} |",
                 m.sequence,
                 if m.noisy { "" } else { " (clean)" },
                 m.keyframes,
+                m.refused,
                 m.resolution_m,
                 cell(&m.merged_mesh),
                 cell(&m.kalman),
