@@ -110,3 +110,47 @@ fn xtask_never_links_libtorch() {
         assert!(!text.contains(banned), "xtask must not depend on {banned}");
     }
 }
+
+/// Every `.rs` file under `dir`, recursively.
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+#[test]
+fn errors_say_each_cause_once() {
+    // The rule (docs/ARCHITECTURE.md, "Errors"): a library error's message includes its cause, so no
+    // variant also returns the cause from `source()` (the CLI prints `{:#}`, which would say it twice).
+    // Hence no `#[source]`, no field named `source` (thiserror's implicit source), and `#[from]` only on
+    // `#[error(transparent)]` variants, which forward message and source unchanged.
+    let mut files = Vec::new();
+    rust_files(&root().join("crates"), &mut files);
+    let mut checked = 0;
+    for file in files {
+        let text = std::fs::read_to_string(&file).unwrap();
+        if !text.contains("thiserror::Error") {
+            continue;
+        }
+        checked += 1;
+        let mut last_error_attr = String::new();
+        for (i, line) in text.lines().enumerate() {
+            let t = line.trim();
+            let at = format!("{}:{}", file.display(), i + 1);
+            if t.starts_with("#[error(") {
+                last_error_attr = t.to_string();
+            }
+            assert!(!t.contains("#[source]"), "{at}: `#[source]` on an error whose message already says its cause");
+            assert!(!(t.starts_with("source: ") && t.ends_with(',')), "{at}: a field named `source` is an implicit #[source]");
+            if t.contains("#[from]") {
+                assert!(last_error_attr.starts_with("#[error(transparent)]"), "{at}: `#[from]` outside an `#[error(transparent)]` variant");
+            }
+        }
+    }
+    assert!(checked >= 8, "found only {checked} error modules");
+}

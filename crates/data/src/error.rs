@@ -12,22 +12,32 @@ pub enum DataError {
         path: PathBuf,
     },
     /// A file or folder could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The cause (in the message, so not also a `source`).
+        error: std::io::Error,
     },
     /// An image file could not be decoded or encoded.
-    #[error("{path}: cannot decode/encode image: {source}")]
+    #[error("{path}: cannot decode/encode image: {error}")]
     Image {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: image::ImageError,
+        /// The cause (in the message, so not also a `source`).
+        error: image::ImageError,
+    },
+    /// An image file whose header declares no pixels, or more than [`crate::image_io::MAX_IMAGE_PIXELS`].
+    #[error("{path}: image is {width} x {height} pixels; readers accept 1 to {max_pixels} pixels")]
+    BadImageSize {
+        /// The file.
+        path: PathBuf,
+        /// Width in its header.
+        width: u32,
+        /// Height in its header.
+        height: u32,
+        /// The limit.
+        max_pixels: u64,
     },
     /// A depth or sparse-depth PNG that is not 16-bit single-channel.
     #[error("{path}: depth images must be 16-bit grey PNG, found {found}")]
@@ -81,13 +91,12 @@ pub enum DataError {
     #[error("depth scale must be finite and > 0 (values per metre), got {0}")]
     BadDepthScale(f64),
     /// A camera or pose from the mesh crate was rejected, with the file it came from.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Camera {
         /// The Cams file (or `<memory>`).
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: terramesh_mesh::MeshError,
+        /// The cause (in the message, so not also a `source`).
+        error: terramesh_mesh::MeshError,
     },
     /// A malformed Cams file.
     #[error("{path}:{line}: {message}")]
@@ -120,24 +129,24 @@ pub enum DataError {
 }
 
 impl DataError {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
         let path = path.into();
-        if source.kind() == std::io::ErrorKind::NotFound {
+        if error.kind() == std::io::ErrorKind::NotFound {
             return Self::Missing { path };
         }
-        Self::Io { path, source }
+        Self::Io { path, error }
     }
 
     pub(crate) fn bad_parameter(name: &'static str, value: impl ToString, rule: &'static str) -> Self {
         Self::BadParameter { name, value: value.to_string(), rule }
     }
 
-    pub(crate) fn mesh(path: impl Into<PathBuf>, source: terramesh_mesh::MeshError) -> Self {
+    pub(crate) fn mesh(path: impl Into<PathBuf>, error: terramesh_mesh::MeshError) -> Self {
         // The mesh crate's IO and parse errors already carry the path; keep the missing-file case typed.
-        match source {
-            terramesh_mesh::MeshError::Io { path, source } => Self::io(path, source),
+        match error {
+            terramesh_mesh::MeshError::Io { path, error } => Self::io(path, error),
             terramesh_mesh::MeshError::Parse { path, line, message } => Self::CamsParse { path, line, message },
-            source => Self::Camera { path: path.into(), source },
+            error => Self::Camera { path: path.into(), error },
         }
     }
 }

@@ -214,20 +214,36 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| DataError::io(path, e))
 }
 
-fn decode(path: &Path) -> Result<DynamicImage> {
-    let bytes = read_bytes(path)?;
-    image::ImageReader::new(Cursor::new(bytes))
+/// The most pixels an image file may declare (8192 x 8192): the readers refuse larger headers before
+/// allocating, so a corrupt or hostile size never asks for gigabytes. A 16-bit depth image of this size
+/// takes 128 MiB as stored and 512 MiB in metres.
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 26;
+
+/// Decodes an image file held in memory; `path` names it in errors.
+fn decode(bytes: &[u8], path: &Path) -> Result<DynamicImage> {
+    let image_err = |error| DataError::Image { path: path.to_path_buf(), error };
+    let decoder = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| DataError::io(path, e))?
-        .decode()
-        .map_err(|source| DataError::Image { path: path.to_path_buf(), source })
+        .into_decoder()
+        .map_err(image_err)?;
+    let (width, height) = image::ImageDecoder::dimensions(&decoder);
+    let pixels = u64::from(width) * u64::from(height);
+    if pixels == 0 || pixels > MAX_IMAGE_PIXELS {
+        return Err(bad_size(path, width, height));
+    }
+    DynamicImage::from_decoder(decoder).map_err(image_err)
+}
+
+fn bad_size(path: &Path, width: u32, height: u32) -> DataError {
+    DataError::BadImageSize { path: path.to_path_buf(), width, height, max_pixels: MAX_IMAGE_PIXELS }
 }
 
 fn encode_png(path: &Path, bytes: &[u8], width: u32, height: u32, color: image::ExtendedColorType) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     PngEncoder::new_with_quality(&mut out, CompressionType::Default, FilterType::Adaptive)
         .write_image(bytes, width, height, color)
-        .map_err(|source| DataError::Image { path: path.to_path_buf(), source })?;
+        .map_err(|error| DataError::Image { path: path.to_path_buf(), error })?;
     Ok(out)
 }
 
@@ -241,7 +257,12 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Reads an RGB image (PNG or JPEG; grey, alpha and 16-bit files are converted to 8-bit RGB).
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
-    let img = decode(path)?.to_rgb8();
+    parse_rgb(&read_bytes(path)?, path)
+}
+
+/// [`read_rgb`] of a file's bytes; `path` only names it in errors.
+pub fn parse_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage> {
+    let img = decode(bytes, path)?.to_rgb8();
     let (width, height) = img.dimensions();
     let pixels = img.into_raw().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
     RgbImage::new(width, height, pixels)
@@ -257,7 +278,12 @@ pub fn write_rgb_png(path: &Path, image: &RgbImage) -> Result<()> {
 
 /// Reads the raw 16-bit values of a depth PNG. Anything but 16-bit grey is an error naming the file.
 pub fn read_u16_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
-    match decode(path)? {
+    parse_u16_png(&read_bytes(path)?, path)
+}
+
+/// [`read_u16_png`] of a file's bytes; `path` only names it in errors.
+pub fn parse_u16_png(bytes: &[u8], path: &Path) -> Result<(u32, u32, Vec<u16>)> {
+    match decode(bytes, path)? {
         DynamicImage::ImageLuma16(img) => {
             let (w, h) = img.dimensions();
             Ok((w, h, img.into_raw()))
@@ -277,7 +303,13 @@ pub fn write_u16_png(path: &Path, width: u32, height: u32, values: &[u16]) -> Re
 /// Reads a dense depth PNG at `scale` (values per metre).
 pub fn read_depth_png(path: &Path, scale: f64) -> Result<DepthImage> {
     check_scale(scale)?;
-    let (width, height, values) = read_u16_png(path)?;
+    parse_depth_png(&read_bytes(path)?, path, scale)
+}
+
+/// [`read_depth_png`] of a file's bytes; `path` only names it in errors.
+pub fn parse_depth_png(bytes: &[u8], path: &Path, scale: f64) -> Result<DepthImage> {
+    check_scale(scale)?;
+    let (width, height, values) = parse_u16_png(bytes, path)?;
     DepthImage::new(width, height, dequantize(&values, scale))
 }
 
@@ -290,6 +322,11 @@ pub fn write_depth_png(path: &Path, image: &DepthImage, scale: f64) -> Result<()
 /// Reads a sparse depth PNG (0 = no measurement) at `scale`.
 pub fn read_sparse_png(path: &Path, scale: f64) -> Result<SparseDepthImage> {
     Ok(SparseDepthImage::from_image(&read_depth_png(path, scale)?))
+}
+
+/// [`read_sparse_png`] of a file's bytes; `path` only names it in errors.
+pub fn parse_sparse_png(bytes: &[u8], path: &Path, scale: f64) -> Result<SparseDepthImage> {
+    Ok(SparseDepthImage::from_image(&parse_depth_png(bytes, path, scale)?))
 }
 
 /// Writes a sparse depth PNG at `scale`.

@@ -72,6 +72,16 @@ pub enum InitError {
         /// What faer reported.
         reason: String,
     },
+    /// A grid whose sparse Cholesky factor needs more entries than the solver's 32-bit indices address.
+    #[error(
+        "a {n} x {n} grid is too large for the initialiser: its sparse Cholesky factor would need more entries than 32-bit indices address; the largest grid is {max_n} x {max_n} vertices"
+    )]
+    GridTooLarge {
+        /// Vertices per side asked for.
+        n: usize,
+        /// The largest side that fits ([`crate::MAX_GRID_SIDE`]).
+        max_n: usize,
+    },
     /// The solve produced a NaN or infinite inverse depth.
     #[error("the solve at iteration {iteration} produced a non-finite inverse depth at vertex {vertex}")]
     NonFiniteSolution {

@@ -38,6 +38,7 @@ pub use gradient::{
 };
 pub use sdtri::{SdTriDiagnostics, SdTriResult, sd_tri};
 pub use solver::{
-    Factorization, FillOrdering, InitDiagnostics, InitResult, Initializer, SolverOptions, interpolate_depth,
+    Factorization, FillOrdering, InitDiagnostics, InitResult, Initializer, MAX_GRID_SIDE, SolverOptions, check_grid_side,
+    interpolate_depth,
 };
 pub use sparse_depth::{DepthMeasurement, Rejection, Rejections, depth_image_from_sparse, sparse_from_depth_image};

@@ -105,6 +105,21 @@ pub enum FillOrdering {
     Amd,
 }
 
+/// The largest grid side (vertices per side) the initialiser solves: with the default solver options
+/// (nested dissection, supernodal) the Cholesky factor of a 2876 x 2876 grid (8.3 million unknowns) has
+/// just under 2^31 stored entries, and a 2877 x 2877 grid's overflows faer's 32-bit indices. Found by
+/// bisection (`symbolic analysis: IndexOverflow` from 2877 on); building the 2876 system takes about
+/// 10 GB and tens of seconds, so a grid anywhere near the limit is impractical well before it.
+pub const MAX_GRID_SIDE: usize = 2876;
+
+/// Checks a grid side against [`MAX_GRID_SIDE`] before anything of that size is allocated.
+pub fn check_grid_side(n: usize) -> Result<()> {
+    if n > MAX_GRID_SIDE {
+        return Err(InitError::GridTooLarge { n, max_n: MAX_GRID_SIDE });
+    }
+    Ok(())
+}
+
 /// How the initialiser's sparse Cholesky factorisation is set up.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SolverOptions {
@@ -143,6 +158,7 @@ struct GridSystem {
 
 impl GridSystem {
     fn new(grid: GridMesh, camera: Camera, options: SolverOptions) -> Result<Self> {
+        check_grid_side(grid.n())?;
         crate::error::check_grid_camera(&grid, &camera)?;
         let natural = grid.normalized_laplacian();
         let n = natural.nrows;
@@ -307,8 +323,16 @@ fn symbolic_factor(pattern: &SymbolicSparseColMat<u32>, factorization: Factoriza
     let upper = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
     let params =
         CholeskySymbolicParams { supernodal_flop_ratio_threshold: factorization.threshold(), ..Default::default() };
-    factorize_symbolic_cholesky(upper.rb(), Side::Upper, SymmetricOrdering::Identity, params)
-        .map_err(|e| InitError::Factorization { iteration: 0, reason: format!("symbolic analysis: {e:?}") })
+    factorize_symbolic_cholesky(upper.rb(), Side::Upper, SymmetricOrdering::Identity, params).map_err(|e| {
+        // Below MAX_GRID_SIDE only other orderings or factorisations than the default can get here.
+        let reason = match e {
+            faer::sparse::FaerError::IndexOverflow => {
+                "symbolic analysis: the factor needs more entries than 32-bit indices address".to_string()
+            }
+            e => format!("symbolic analysis: {e:?}"),
+        };
+        InitError::Factorization { iteration: 0, reason }
+    })
 }
 
 fn factor_scratch(symbolic: &SymbolicCholesky<u32>) -> StackReq {

@@ -179,3 +179,30 @@ fn a_numerically_failing_solve_is_a_typed_error() {
         assert!(matches!(err, InitError::Factorization { .. } | InitError::NonFiniteSolution { .. }), "{err}");
     }
 }
+
+#[test]
+fn a_grid_beyond_the_solver_limit_is_refused_before_it_is_built() {
+    use terramesh_init::{MAX_GRID_SIDE, check_grid_side};
+    assert_eq!(MAX_GRID_SIDE, 2876);
+    check_grid_side(MAX_GRID_SIDE).unwrap();
+    let e = check_grid_side(3000).unwrap_err();
+    assert!(matches!(e, InitError::GridTooLarge { n: 3000, max_n: 2876 }), "{e:?}");
+    assert_eq!(
+        e.to_string(),
+        "a 3000 x 3000 grid is too large for the initialiser: its sparse Cholesky factor would need more entries \
+         than 32-bit indices address; the largest grid is 2876 x 2876 vertices"
+    );
+}
+
+/// The limit is the solver's own: the largest grid's system builds (about 10 GB and a minute or more on two
+/// cores, so only with TERRAMESH_SLOW_TESTS=1); 2877 is where faer's symbolic analysis overflows.
+#[test]
+fn the_largest_grid_builds() {
+    if std::env::var("TERRAMESH_SLOW_TESTS").is_err() {
+        println!("skipped: set TERRAMESH_SLOW_TESTS=1 to build the 2876 x 2876 system (about 10 GB)");
+        return;
+    }
+    let camera = Camera::new(256.0, 256.0, 128.0, 128.0, 256, 256).unwrap();
+    let grid = GridMesh::new(terramesh_init::MAX_GRID_SIDE, 256, 256).unwrap();
+    Initializer::new(grid, camera).unwrap();
+}

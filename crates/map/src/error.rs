@@ -43,22 +43,20 @@ pub enum MapError {
     #[error(transparent)]
     Mesh(#[from] terramesh_mesh::MeshError),
     /// A file could not be written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The cause (in the message, so not also a `source`).
+        error: std::io::Error,
     },
     /// A JSON sidecar could not be encoded.
-    #[error("{path}: cannot encode JSON: {source}")]
+    #[error("{path}: cannot encode JSON: {error}")]
     Json {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: serde_json::Error,
+        /// The cause (in the message, so not also a `source`).
+        error: serde_json::Error,
     },
 }
 

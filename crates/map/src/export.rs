@@ -115,7 +115,7 @@ pub fn write_outputs(map: &Map, dir: &Path, options: &ExportOptions, progress: &
     }
     let sidecar = sidecar(map, &raster, names.iter().filter(|n| **n != "dsm.json").map(|n| n.to_string()).collect());
     let json_path = dir.join("dsm.json");
-    let text = serde_json::to_string_pretty(&sidecar).map_err(|source| MapError::Json { path: json_path.clone(), source })?;
+    let text = serde_json::to_string_pretty(&sidecar).map_err(|error| MapError::Json { path: json_path.clone(), error })?;
     put("dsm.json", text.as_bytes())?;
     Ok(ExportReport { files, sidecar })
 }

@@ -8,6 +8,9 @@ pub enum MeshError {
     /// A grid needs at least two vertices per side.
     #[error("a grid mesh needs n >= 2 vertices per side, got n = {0}")]
     GridTooSmall(usize),
+    /// Vertex indices are `u32`, so a grid has at most 65535 vertices per side.
+    #[error("a grid mesh has u32 vertex indices, so n <= 65535 vertices per side, got n = {0}")]
+    GridTooLarge(usize),
     /// An image must have a positive size.
     #[error("image size must be positive, got {width} x {height}")]
     EmptyImage {
@@ -143,13 +146,12 @@ pub enum MeshError {
         limit: u64,
     },
     /// An IO failure, with the file it concerned.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The cause (in the message, so not also a `source`: see [`crate`]'s note on errors).
+        error: std::io::Error,
     },
 }
 
@@ -163,8 +165,8 @@ impl MeshError {
     pub(crate) fn gltf(path: &std::path::Path, message: impl Into<String>) -> Self {
         Self::Gltf { path: path.to_path_buf(), message: message.into() }
     }
-    pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
-        Self::Io { path: path.to_path_buf(), source }
+    pub(crate) fn io(path: &std::path::Path, error: std::io::Error) -> Self {
+        Self::Io { path: path.to_path_buf(), error }
     }
 }
 

@@ -43,10 +43,16 @@ pub struct GridLocation {
 }
 
 impl GridMesh {
+    /// The largest grid side whose n * n vertices `u32` indices still number.
+    pub const MAX_SIDE: usize = 65535;
+
     /// Builds the topology for an n x n grid over a W x H image.
     pub fn new(n: usize, width: u32, height: u32) -> Result<Self> {
         if n < 2 {
             return Err(MeshError::GridTooSmall(n));
+        }
+        if n > Self::MAX_SIDE {
+            return Err(MeshError::GridTooLarge(n));
         }
         if width == 0 || height == 0 {
             return Err(MeshError::EmptyImage { width, height });

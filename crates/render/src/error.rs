@@ -6,8 +6,9 @@ use terramesh_mesh::MeshError;
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
     /// The mesh or the camera broke one of their own invariants.
+    /// (The cause is in the message, so it is not also a `source`; `From` is written out below.)
     #[error("invalid mesh or camera: {0}")]
-    Mesh(#[from] MeshError),
+    Mesh(MeshError),
     /// The near plane must be a finite positive distance.
     #[error("the near plane must be finite and > 0 m, got near_m = {0}")]
     NearPlane(f64),
@@ -80,4 +81,10 @@ pub enum RenderError {
         /// Near plane the fragments were rasterized with (metres).
         near_m: f64,
     },
+}
+
+impl From<MeshError> for RenderError {
+    fn from(error: MeshError) -> Self {
+        Self::Mesh(error)
+    }
 }

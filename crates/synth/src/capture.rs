@@ -400,9 +400,9 @@ pub fn jpeg_round_trip(pixels: &[[u8; 3]], width: u32, height: u32, quality: u8)
     let mut bytes = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality)
         .write_image(&raw, width, height, image::ExtendedColorType::Rgb8)
-        .map_err(|source| SynthError::Image { what: "jpeg round trip", source })?;
+        .map_err(|error| SynthError::Image { what: "jpeg round trip", error })?;
     let decoded = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg)
-        .map_err(|source| SynthError::Image { what: "jpeg round trip", source })?
+        .map_err(|error| SynthError::Image { what: "jpeg round trip", error })?
         .to_rgb8();
     Ok(decoded.pixels().map(|p| p.0).collect())
 }

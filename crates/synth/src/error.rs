@@ -12,31 +12,28 @@ pub enum SynthError {
     #[error(transparent)]
     Data(#[from] DataError),
     /// A file or folder could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The cause (in the message, so not also a `source`).
+        error: std::io::Error,
     },
     /// An image could not be encoded or decoded in memory.
-    #[error("{what}: cannot encode/decode image: {source}")]
+    #[error("{what}: cannot encode/decode image: {error}")]
     Image {
         /// What was being encoded.
         what: &'static str,
-        /// The underlying error.
-        #[source]
-        source: image::ImageError,
+        /// The cause (in the message, so not also a `source`).
+        error: image::ImageError,
     },
     /// A camera or pose from the mesh crate was rejected.
-    #[error("{what}: {source}")]
+    #[error("{what}: {error}")]
     Mesh {
         /// Which camera, pose or mesh (or its file).
         what: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: terramesh_mesh::MeshError,
+        /// The cause (in the message, so not also a `source`).
+        error: terramesh_mesh::MeshError,
     },
     /// The renderer rejected a mesh or camera.
     #[error("rendering {what}: {message}")]
@@ -75,12 +72,12 @@ pub enum SynthError {
 }
 
 impl SynthError {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
         let path = path.into();
-        if source.kind() == std::io::ErrorKind::NotFound {
+        if error.kind() == std::io::ErrorKind::NotFound {
             return Self::Data(DataError::Missing { path });
         }
-        Self::Io { path, source }
+        Self::Io { path, error }
     }
 
     pub(crate) fn json(path: impl Into<PathBuf>, message: impl ToString) -> Self {
@@ -91,8 +88,8 @@ impl SynthError {
         Self::BadParameter { name, value: value.to_string(), rule }
     }
 
-    pub(crate) fn mesh(what: impl Into<PathBuf>, source: terramesh_mesh::MeshError) -> Self {
-        Self::Mesh { what: what.into(), source }
+    pub(crate) fn mesh(what: impl Into<PathBuf>, error: terramesh_mesh::MeshError) -> Self {
+        Self::Mesh { what: what.into(), error }
     }
 }
 

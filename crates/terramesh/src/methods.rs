@@ -291,6 +291,8 @@ impl Reconstructor {
                 if grid < 2 {
                     bail!("--grid must be at least 2, got {grid}");
                 }
+                // Before the grid is built: a too large one would take gigabytes first.
+                terramesh_init::check_grid_side(grid)?;
                 Some(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?)
             }
         };

@@ -239,3 +239,50 @@ fn reconstruct_with_an_image_refines_with_the_bundled_model() {
     assert!(stderr.contains("--image") && stderr.lines().count() == 1, "{stderr}");
     assert!(!f.path("x.ply").exists());
 }
+
+/// Every error names its cause once: no library message repeats the error it wraps, and the CLI's
+/// `{:#}` adds only its own context. The exact stderr of a few failures of each kind (missing file,
+/// undecodable image, malformed mesh, unwritable output, a grid too large for the solver).
+#[test]
+fn each_cause_is_said_once() {
+    let f = Fixture::new();
+    let d = f.dir.path().display().to_string();
+    let sparse = f.path("sparse.png");
+    let truncated = f.path("truncated.png");
+    let bytes = std::fs::read(&sparse).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let bad_ply = f.path("bad.ply");
+    std::fs::write(&bad_ply, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n0\n").unwrap();
+    let depth = f.path("depth.png");
+    let reconstruct_args = |sparse: &Path, out: &Path, extra: &[&str]| {
+        let mut args = vec!["reconstruct", "--sparse", s(sparse), "--depth-scale", "100", "--intrinsics", INTRINSICS, "--method", "init", "--out", s(out)];
+        args.extend_from_slice(extra);
+        terramesh(&args)
+    };
+    let eval = |mesh: &Path| terramesh(&["eval", "--mesh", s(mesh), "--gt-depth", s(&depth), "--depth-scale", "100", "--intrinsics", INTRINSICS]);
+    let cases: Vec<(&str, Output, String)> = vec![
+        ("missing mesh", eval(&f.path("o9.obj")), format!("error: {d}/o9.obj: No such file or directory (os error 2)\n")),
+        (
+            "truncated PNG",
+            reconstruct_args(&truncated, &f.path("t.obj"), &[]),
+            format!("error: {d}/truncated.png: cannot decode/encode image: unexpected end of file\n"),
+        ),
+        ("malformed PLY", eval(&bad_ply), format!("error: {d}/bad.ply:3: vertex element has no scalar `y`\n")),
+        (
+            "unwritable output",
+            reconstruct_args(&sparse, &f.path("no/such/dir/m.obj"), &[]),
+            format!("error: {d}/no/such/dir/m.obj: No such file or directory (os error 2)\n"),
+        ),
+        (
+            "grid too large",
+            reconstruct_args(&sparse, &f.path("g.obj"), &["--grid", "3000"]),
+            "error: a 3000 x 3000 grid is too large for the initialiser: its sparse Cholesky factor would need more \
+             entries than 32-bit indices address; the largest grid is 2876 x 2876 vertices\n"
+                .to_string(),
+        ),
+    ];
+    for (what, out, expected) in cases {
+        assert_eq!(out.status.code(), Some(1), "{what}");
+        assert_eq!(String::from_utf8_lossy(&out.stderr), expected, "{what}");
+    }
+}
