@@ -122,3 +122,51 @@ fn bad_configurations_are_rejected_before_any_work() {
     }
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
 }
+
+/// A resumed generation recomputes its manifest statistics from `generation.json` (the SfM noise of
+/// frames done before the kill), so that record must give back exactly the f64 it was written with; the
+/// values are ones a parser without correct rounding returns one ulp off.
+#[test]
+fn generation_records_read_back_their_statistics_exactly() {
+    use terramesh_synth::generate::{FrameRecord, SequenceState, SfmRecord};
+    use terramesh_synth::sparse::NoiseStats;
+    let tricky = [1.7546217903306627, 7.2316896362404055, 0.1 + 0.2, 1e-300 / 3.0, 5e-324, 123456.78901234567];
+    let mut state = SequenceState::default();
+    for (k, &v) in tricky.iter().enumerate() {
+        let noise = NoiseStats {
+            points: k,
+            median_abs_error_m: v,
+            mean_abs_error_m: v * 3.0,
+            rmse_m: v / 7.0,
+            p90_abs_error_m: v * 1.1,
+            max_abs_error_m: v * 9.0,
+            median_rel_error: v / 500.0,
+            outlier_fraction: v / 11.0,
+            mean_gt_depth_m: 500.0 + v,
+        };
+        let sfm = SfmRecord {
+            ok: true,
+            reason: None,
+            attempts: 1,
+            registered: 5,
+            triangulated: 1000,
+            centre_rms_m: Some(v / 13.0),
+            centres_only_noise: Some(noise),
+            pipeline_noise: Some(noise),
+            refinement: Some([v, v / 17.0]),
+        };
+        let record = FrameRecord {
+            row: 0,
+            col: k,
+            render_fingerprint: "r".into(),
+            sparse_fingerprint: Some("s".into()),
+            sfm: Some(sfm),
+            counts: Default::default(),
+            dropped: None,
+        };
+        state.frames.insert(format!("{k:04}"), record);
+    }
+    let text = serde_json::to_string_pretty(&state).unwrap();
+    let back: SequenceState = serde_json::from_str(&text).unwrap();
+    assert_eq!(back, state);
+}

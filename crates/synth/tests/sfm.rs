@@ -1,5 +1,6 @@
 //! The real structure-from-motion path on the tiny preset (COLMAP through pycolmap), when the
-//! interpreter named by `TERRAMESH_PYTHON` has pycolmap; skipped with a message otherwise.
+//! interpreter named by `TERRAMESH_PYTHON` has pycolmap; skipped with a message otherwise. A resumed run
+//! writes the uninterrupted run's manifest, byte for byte.
 
 use terramesh_synth::generate::{GenConfig, Preset};
 use terramesh_data::layout::Dataset;
@@ -65,6 +66,15 @@ fn tiny_preset_with_pycolmap_gives_plausible_sfm_noise() {
     assert_eq!(cfg.sfm.as_ref().unwrap().alignment, Alignment::CentresThenDepth);
     assert!(m.noise_total[&1000].points == stats.points);
     assert!(m.sequences.iter().all(|s| s.centres_only_median_abs_error_m.is_some()));
+
+    // Resuming recomputes every statistic from generation.json (the SfM noise of each frame) and the
+    // files: with nothing left to do, the manifest comes out byte for byte as the uninterrupted run's.
+    let manifest = dir.path().join("manifest.json");
+    let written = std::fs::read(&manifest).unwrap();
+    std::fs::remove_file(&manifest).unwrap();
+    let again = generate_dataset(&cfg, dir.path(), &NoProgress).unwrap();
+    assert_eq!(again.timing.iter().map(|t| t.rendered + t.sparse_written).sum::<usize>(), 0);
+    assert!(std::fs::read(&manifest).unwrap() == written, "the resumed run's manifest differs from the uninterrupted run's");
 }
 
 /// `sensat-tiny` through real COLMAP: the drone capture (holes, noise, blur, JPEG) still reconstructs,
