@@ -50,18 +50,18 @@ fn overfitting_one_keyframe_halves_its_l2() {
     assert!(out.records.last().unwrap().train.total < out.records[0].train.total);
 }
 
-/// Stopping after 3 steps (mid second epoch) and resuming gives the uninterrupted run's epoch losses
-/// and weights.
+/// Stopping after 3 steps (mid second epoch of three) and resuming gives the uninterrupted run's losses
+/// for the epoch it stopped in and for the next one, to 1e-6, and its weights exactly.
 #[test]
 fn killed_training_resumes_to_the_same_result() {
     tch::set_num_threads(2);
     let model = small_model();
     let train_set = train_samples(&model, 4);
     let val_set = train_samples(&model, 2);
-    let cfg = config();
+    let cfg = TrainConfig { epochs: 3, ..config() };
     let a = tempfile::tempdir().unwrap();
     let whole = train(&cfg, &train_set, &val_set, &RunDir(a.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
-    assert!(whole.finished && whole.records.len() == 2);
+    assert!(whole.finished && whole.records.len() == 3);
 
     let b = tempfile::tempdir().unwrap();
     let run = RunDir(b.path().to_path_buf());
@@ -73,7 +73,7 @@ fn killed_training_resumes_to_the_same_result() {
     assert!(err.to_string().contains("--resume"), "{err}");
     let resume = RunOptions { resume: true, ..Default::default() };
     let rest = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &resume, &Silent).unwrap();
-    assert!(rest.finished && rest.records.len() == 2);
+    assert!(rest.finished && rest.records.len() == 3);
     for (x, y) in whole.records.iter().zip(&rest.records) {
         assert!((x.train.total - y.train.total).abs() < 1e-6, "{:?} vs {:?}", x.train, y.train);
         assert!((x.val.l2 - y.val.l2).abs() < 1e-6, "{:?} vs {:?}", x.val, y.val);
