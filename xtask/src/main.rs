@@ -1,6 +1,7 @@
 //! Project automation: `cargo xtask <command>`. Boring on purpose: it only orchestrates cargo and the
 //! Python virtual environment, has one dependency (anyhow) and never links libtorch.
 
+mod fuzz;
 mod setup;
 
 use std::path::{Path, PathBuf};
@@ -21,6 +22,7 @@ Commands:
                 fast initialiser, evaluate against ground truth (l2 / l3 table), fuse the test sequence
                 into the map (DSM, GeoTIFF, GLB, orthophoto, hillshade) and draw the Fig. 4 sheet
   bench         criterion benchmarks of every crate, then the dataset-scale table (see --help)
+  fuzz          run every cargo-fuzz target of fuzz/ for a while (see --help)
 
 Run `cargo xtask <command> --help` for the options of one command.
 
@@ -77,6 +79,11 @@ fn run() -> Result<()> {
             Ok(())
         }
         "bench" => bench(&args),
+        "fuzz" if wants_help => {
+            print!("{}", fuzz::HELP);
+            Ok(())
+        }
+        "fuzz" => fuzz::fuzz(&args),
         other => bail!("unknown command `{other}`\n\n{HELP}"),
     }
 }
@@ -108,7 +115,9 @@ cargo xtask test [-- <extra cargo test args>]
 
 Runs `cargo xtask setup` when needed (creates the Python environment on a new machine), then
 `cargo test --workspace --release` with the environment's interpreter in TERRAMESH_PYTHON (the dataset tests run
-real COLMAP through it), then `cargo bench --workspace --no-run` so the benchmarks keep compiling.
+real COLMAP through it), then `cargo bench --workspace --no-run` so the benchmarks keep compiling, then a
+fuzz smoke: every target of `cargo xtask fuzz` but the one that links libtorch, for TERRAMESH_FUZZ_SECS
+seconds each (default 15; set TERRAMESH_SKIP_FUZZ=1 to leave it out locally, CI always runs it).
 ";
 
 fn test(args: &[String]) -> Result<()> {
@@ -118,7 +127,16 @@ fn test(args: &[String]) -> Result<()> {
     // `--release` runs the tests under the bench profile, so the benchmark build below reuses every artifact.
     run_checked(cargo(&env).args(["test", "--workspace", "--release", "--"]).args(extra), "cargo test")?;
     run_checked(cargo(&env).args(["bench", "--workspace", "--no-run"]), "cargo bench --no-run")?;
-    eprintln!("xtask test: all tests passed and benchmarks compile ({:.0} s)", started.elapsed().as_secs_f64());
+    if std::env::var("TERRAMESH_SKIP_FUZZ").is_ok_and(|v| v == "1") {
+        eprintln!("xtask test: fuzz smoke skipped (TERRAMESH_SKIP_FUZZ=1)");
+    } else {
+        let secs = match std::env::var("TERRAMESH_FUZZ_SECS") {
+            Ok(s) => s.parse().with_context(|| format!("TERRAMESH_FUZZ_SECS={s} is not a whole number of seconds"))?,
+            Err(_) => 15,
+        };
+        fuzz::run_targets(&fuzz::smoke_targets(), secs, "address")?;
+    }
+    eprintln!("xtask test: all tests passed, benchmarks compile, fuzz targets ran clean ({:.0} s)", started.elapsed().as_secs_f64());
     Ok(())
 }
 

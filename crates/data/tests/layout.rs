@@ -158,3 +158,46 @@ fn bad_input_is_a_typed_error_naming_the_file() {
     assert!(matches!(Dataset::open(dir.path().join("nope"), 64.0), Err(DataError::Missing { .. })));
     assert!(matches!(Dataset::open(dir.path(), -1.0), Err(DataError::BadDepthScale(_))));
 }
+
+/// A PNG whose header declares more pixels than `MAX_IMAGE_PIXELS` is refused from the header, before
+/// the decoder allocates for it; one just at a sane size decodes.
+#[test]
+fn image_headers_over_the_pixel_limit_are_refused_before_decoding() {
+    use terramesh_data::image_io::{MAX_IMAGE_PIXELS, parse_depth_png};
+    fn png(width: u32, height: u32) -> Vec<u8> {
+        // IHDR of a 16-bit grey image, an IDAT holding an empty zlib stream, IEND.
+        fn chunk(out: &mut Vec<u8>, kind: &[u8], data: &[u8]) {
+            out.extend((data.len() as u32).to_be_bytes());
+            let start = out.len();
+            out.extend(kind);
+            out.extend(data);
+            let crc = crc32(&out[start..]);
+            out.extend(crc.to_be_bytes());
+        }
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut c = 0xFFFF_FFFFu32;
+            for &b in bytes {
+                c ^= u32::from(b);
+                for _ in 0..8 {
+                    c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                }
+            }
+            !c
+        }
+        let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+        let mut ihdr = Vec::new();
+        ihdr.extend(width.to_be_bytes());
+        ihdr.extend(height.to_be_bytes());
+        ihdr.extend([16, 0, 0, 0, 0]);
+        chunk(&mut out, b"IHDR", &ihdr);
+        chunk(&mut out, b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]);
+        chunk(&mut out, b"IEND", &[]);
+        out
+    }
+    let path = std::path::Path::new("huge.png");
+    let err = parse_depth_png(&png(100_000, 100_000), path, 64.0).unwrap_err();
+    assert!(matches!(err, DataError::BadImageSize { width: 100_000, height: 100_000, max_pixels: MAX_IMAGE_PIXELS, .. }), "{err:?}");
+    assert_eq!(err.to_string(), "huge.png: image is 100000 x 100000 pixels; readers accept 1 to 67108864 pixels");
+    // Within the limit the header passes and the missing data is the decoder's error.
+    assert!(matches!(parse_depth_png(&png(8192, 8192), path, 64.0), Err(DataError::Image { .. })));
+}

@@ -346,6 +346,27 @@ fn malformed_ply_names_the_line_or_byte() {
     }
 }
 
+/// Header counts are never trusted: 4 billion vertices declared over a 3-vertex body is an error at the
+/// byte where the data ends (no allocation for the count), and an element without properties costs
+/// nothing however many it declares (it used to be iterated, billions of empty rounds).
+#[test]
+fn hostile_ply_counts_neither_allocate_nor_hang() {
+    let vertices = b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\n\
+                     property float y\nproperty float z\nend_header\n";
+    let mut file = vertices.to_vec();
+    file.extend(std::iter::repeat_n(0u8, 3 * 12));
+    match ply_error(&file) {
+        MeshError::Binary { offset, message, .. } => {
+            assert_eq!((offset, message.as_str()), (file.len(), "file ends before all elements are read"));
+        }
+        other => panic!("{other:?}"),
+    }
+    let empty = "ply\nformat ascii 1.0\nelement nothing 18446744073709551615\nelement vertex 1\nproperty float x\n\
+                 property float y\nproperty float z\nend_header\n1 2 3\n";
+    let mesh = parse_ply(empty.as_bytes(), Path::new("empty-elements.ply")).unwrap();
+    assert_eq!(mesh.vertices, vec![DVec3::new(1.0, 2.0, 3.0)]);
+}
+
 // ---------------------------------------------------------------- GLB
 
 fn u32_at(b: &[u8], at: usize) -> u32 {

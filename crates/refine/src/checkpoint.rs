@@ -142,7 +142,12 @@ impl CheckpointMeta {
     /// Reads and checks the JSON half of a checkpoint.
     pub fn read(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| RefineError::io(path, e))?;
-        let meta: Self = serde_json::from_str(&text).map_err(|e| RefineError::Config { path: path.to_path_buf(), error: e })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks the text of a checkpoint's JSON half; `path` only names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let meta: Self = serde_json::from_str(text).map_err(|e| RefineError::Config { path: path.to_path_buf(), error: e })?;
         if meta.format != FORMAT {
             return Err(RefineError::Weights { path: path.to_path_buf(), what: format!("format `{}`, want `{FORMAT}`", meta.format) });
         }

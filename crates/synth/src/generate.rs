@@ -1116,5 +1116,10 @@ impl SparseWriter<'_> {
 pub fn read_manifest(dataset_dir: &Path) -> Result<Manifest> {
     let path = dataset_dir.join("manifest.json");
     let text = std::fs::read_to_string(&path).map_err(|e| SynthError::io(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| SynthError::json(&path, e))
+    parse_manifest(&text, &path)
+}
+
+/// Parses the text of a `manifest.json`; `path` only names it in errors.
+pub fn parse_manifest(text: &str, path: &Path) -> Result<Manifest> {
+    serde_json::from_str(text).map_err(|e| SynthError::json(path, e))
 }

@@ -144,7 +144,9 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<TriMesh> {
     let mut faces: Vec<[u32; 3]> = Vec::new();
     let mut seen_vertex = false;
     let mut n_vertices = 0usize;
-    for element in &header.elements {
+    // Another element without properties takes no bytes whatever its count, so skipping it costs no time.
+    let read = |e: &&Element| !e.props.is_empty() || e.name == "vertex" || e.name == "face";
+    for element in header.elements.iter().filter(read) {
         // Never trust a header count for allocation: a corrupt one could ask for terabytes.
         let reserve = element.count.min(body.len());
         match element.name.as_str() {
