@@ -334,3 +334,85 @@ fn bad_input_gives_one_line_naming_the_file_and_no_output() {
         assert!(left.is_empty(), "{what}: left {left:?}");
     }
 }
+
+/// Every file under `dir` (relative path -> bytes).
+fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<PathBuf, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+/// The products of one map run, without report.json (it records wall-clock seconds).
+fn products(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    let mut files = snapshot(dir);
+    assert!(files.remove(Path::new("report.json")).is_some(), "{} has no report.json", dir.display());
+    files
+}
+
+/// `terramesh map` killed (SIGKILL) at several points of its run: before the first run completes there
+/// is no output at all; once there is one, every kill leaves it exactly as it was; a rerun then
+/// completes with the products of an uninterrupted run and nothing else beside them.
+#[test]
+fn a_killed_map_never_leaves_a_corrupt_output_and_a_rerun_completes() {
+    let seq = sequence();
+    let dir = tempfile::tempdir().unwrap();
+    let reference = dir.path().join("reference");
+    let args = |out: &Path| vec!["map".to_string(), s(&seq).into(), "--out".into(), s(out).into(), "--clean".into(), "--method".into(), "init".into()];
+    let bin = terramesh_bin();
+    let t = std::time::Instant::now();
+    ok(&Command::new(bin).args(args(&reference)).output().unwrap(), "map");
+    let run_s = t.elapsed().as_secs_f64();
+    let expected = products(&reference);
+
+    let out = dir.path().join("out/map");
+    let kill_after = |fraction: f64| {
+        let mut child = Command::new(terramesh_bin()).args(args(&out)).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_secs_f64(fraction * run_s));
+        let killed = child.try_wait().unwrap().is_none();
+        child.kill().unwrap();
+        child.wait().unwrap();
+        killed
+    };
+    // No output yet: a killed first run leaves none (at most its hidden temporary folder).
+    let mut kills = 0;
+    for fraction in [0.3, 0.6] {
+        if kill_after(fraction) {
+            kills += 1;
+            assert!(!out.exists(), "a run killed after {:.0} % of its time left {}", 100.0 * fraction, out.display());
+        }
+    }
+    ok(&Command::new(terramesh_bin()).args(args(&out)).output().unwrap(), "map after kills");
+    assert_eq!(products(&out), expected);
+    let previous = snapshot(&out);
+    // With an output in place, a killed run leaves it as it was, whenever the kill comes.
+    for fraction in [0.1, 0.3, 0.5, 0.7, 0.9] {
+        if kill_after(fraction) {
+            kills += 1;
+            let at = 100.0 * fraction;
+            if out.is_dir() {
+                assert!(snapshot(&out) == previous || products(&out) == expected, "a run killed after {at:.0} % left a mixed output");
+            } else {
+                // Killed between moving the old output aside and renaming the new one in: the old one is
+                // whole beside it, and the next run puts it back.
+                let aside: Vec<PathBuf> = std::fs::read_dir(dir.path().join("out")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.to_string_lossy().contains(".map.old-")).collect();
+                assert!(aside.len() == 1 && snapshot(&aside[0]) == previous, "a run killed after {at:.0} % lost the previous output");
+            }
+        }
+    }
+    assert!(kills >= 3, "only {kills} of 7 runs were still going when killed");
+    ok(&Command::new(terramesh_bin()).args(args(&out)).output().unwrap(), "map rerun");
+    assert_eq!(products(&out), expected);
+    // The rerun tidied what the killed runs left beside the output.
+    let beside: Vec<_> = std::fs::read_dir(dir.path().join("out")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(beside, vec![std::ffi::OsString::from("map")]);
+}

@@ -20,7 +20,8 @@ pub struct MapArgs {
     #[arg(value_name = "SEQ_DIR")]
     pub seq: PathBuf,
     /// Output folder, replaced as a whole once every product is written: a failure leaves no partial
-    /// DIR (a killed run may leave a hidden `.DIR.partial-PID` folder beside it, never DIR itself).
+    /// DIR (a killed run may leave a hidden `.DIR.partial-PID` folder beside it, never DIR itself; the
+    /// next run for DIR removes it).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Reconstruction method per keyframe [default: refine when a trained model and the images are
@@ -150,6 +151,39 @@ impl Drop for TempDir {
     }
 }
 
+/// Whether the process `pid` is known to have ended (only where `/proc` tells; elsewhere nothing is).
+fn has_ended(pid: u32) -> bool {
+    let proc = Path::new("/proc");
+    proc.join("self").exists() && !proc.join(pid.to_string()).exists()
+}
+
+/// Tidies what killed runs for `out` left in `parent`: a `.NAME.partial-PID` folder is removed, and a
+/// `.NAME.old-PID` folder (the previous output, moved aside just before a kill) goes back to `out` when
+/// nothing took its place, else is removed. Folders of runs still going are left alone.
+fn recover_from_killed_runs(parent: &Path, name: &str, out: &Path) {
+    let Ok(entries) = std::fs::read_dir(parent) else { return };
+    let mut left: Vec<(PathBuf, bool)> = entries
+        .flatten()
+        .filter_map(|e| {
+            let file = e.file_name().to_string_lossy().into_owned();
+            let rest = file.strip_prefix('.')?.strip_prefix(name)?;
+            let (old, pid) = match (rest.strip_prefix(".partial-"), rest.strip_prefix(".old-")) {
+                (Some(pid), _) => (false, pid),
+                (None, Some(pid)) => (true, pid),
+                (None, None) => return None,
+            };
+            has_ended(pid.parse().ok()?).then(|| (e.path(), old))
+        })
+        .collect();
+    left.sort();
+    for (path, old) in left {
+        if old && !out.exists() && std::fs::rename(&path, out).is_ok() {
+            continue;
+        }
+        let _ = std::fs::remove_dir_all(&path);
+    }
+}
+
 /// Runs `terramesh map`.
 pub fn run(a: MapArgs) -> Result<()> {
     let scale = match a.depth_scale {
@@ -180,6 +214,7 @@ pub fn run(a: MapArgs) -> Result<()> {
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
     let name = out.file_name().with_context(|| format!("--out {} has no folder name", out.display()))?;
+    recover_from_killed_runs(parent, &name.to_string_lossy(), &out);
     let tmp = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
