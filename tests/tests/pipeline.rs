@@ -418,6 +418,7 @@ fn bench_times_every_stage_and_the_references() {
     assert_eq!(r["ratios"].as_array().unwrap().len(), 5, "{}", r["ratios"]);
     assert!(r["table1"].as_array().unwrap().is_empty());
     assert!(image::open(out.join("timings.png")).is_ok());
+}
 
 /// Every file under `dir` (relative path -> bytes).
 fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
