@@ -595,3 +595,19 @@ fn writes_are_atomic_and_validated() {
     assert_eq!(names, vec!["m.obj".to_string()]);
     assert!(matches!(io::write_atomic(&dir.path().join("no/such/dir/x.obj"), b"x"), Err(MeshError::Io { .. })));
 }
+
+#[test]
+fn a_glb_header_shorter_than_itself_is_an_error_not_a_panic() {
+    // Found by the `glb` fuzz target: gltf subtracts the 12-byte header from the declared length unchecked.
+    let mut bytes = b"glTF".to_vec();
+    bytes.extend_from_slice(&2u32.to_le_bytes());
+    for declared in [0u32, 11] {
+        let mut b = bytes.clone();
+        b.extend_from_slice(&declared.to_le_bytes());
+        b.extend_from_slice(&[0u8; 20]);
+        let e = parse_glb(&b, Path::new("x.glb")).unwrap_err().to_string();
+        assert!(e.contains(&format!("declares {declared} bytes, less than its own 12")), "{e}");
+    }
+    let e = parse_glb(b"glTF\x02\x00", Path::new("x.glb")).unwrap_err().to_string();
+    assert!(e.contains("shorter than its 12-byte header"), "{e}");
+}

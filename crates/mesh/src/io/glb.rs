@@ -288,6 +288,14 @@ fn open(bytes: &[u8], path: &Path) -> Result<gltf::Gltf> {
     if !bytes.starts_with(GLB_MAGIC) {
         return Err(MeshError::gltf(path, "not a binary glTF file (no `glTF` magic)"));
     }
+    // The header's total length must cover the 12-byte header itself: gltf 1.4 subtracts 12 from it
+    // unchecked (an overflow panic in builds with overflow checks; found by the `glb` fuzz target).
+    let declared = bytes.get(8..12).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+    match declared {
+        Some(len) if len >= 12 => {}
+        Some(len) => return Err(MeshError::gltf(path, format!("GLB header declares {len} bytes, less than its own 12"))),
+        None => return Err(MeshError::gltf(path, format!("GLB file of {} bytes is shorter than its 12-byte header", bytes.len()))),
+    }
     gltf::Gltf::from_slice(bytes).map_err(|e| MeshError::gltf(path, e.to_string()))
 }
 
