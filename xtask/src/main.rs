@@ -168,17 +168,7 @@ fn train(args: &[String]) -> Result<()> {
     let data_preset = if preset == "cpu" { "train-cpu" } else { preset.as_str() };
     let data = match flag_value(args, "--data") {
         Some(d) => PathBuf::from(d),
-        None => {
-            let data = workspace_root().join("out/datasets").join(data_preset);
-            run_checked(
-                cargo(&env)
-                    .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
-                    .args(["--preset", data_preset, "--out"])
-                    .arg(&data),
-                "terramesh-gen-dataset",
-            )?;
-            data
-        }
+        None => generated_dataset(&env, data_preset)?,
     };
     let out = flag_value(args, "--out").map(PathBuf::from).unwrap_or_else(|| workspace_root().join("out/train").join(&preset));
     let mut cmd = cargo(&env);
@@ -327,16 +317,9 @@ fn bench(args: &[String]) -> Result<()> {
     let data = match flag_value(args, "--data") {
         Some(d) => PathBuf::from(d),
         None => {
-            let data = root.join("out/datasets").join(data_preset);
-            eprintln!("xtask bench: dataset `{data_preset}` in {} (generated when missing, reused when present)", data.display());
-            run_checked(
-                cargo(&env)
-                    .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
-                    .args(["--preset", data_preset, "--out"])
-                    .arg(&data),
-                "terramesh-gen-dataset",
-            )?;
-            data
+            let at = workspace_root().join("out/datasets").join(data_preset);
+            eprintln!("xtask bench: dataset `{data_preset}` in {} (generated when missing, reused when present)", at.display());
+            generated_dataset(&env, data_preset)?
         }
     };
     let models = root.join("out/bench").join(&preset).join("models");
@@ -376,6 +359,19 @@ fn bench(args: &[String]) -> Result<()> {
         cmd.arg("--criterion").arg(root.join("target/criterion"));
     }
     run_checked(&mut cmd, "terramesh bench")
+}
+
+/// out/datasets/<preset>, generated (or resumed, or reused when complete) by terramesh-gen-dataset.
+fn generated_dataset(env: &setup::Env, preset: &str) -> Result<PathBuf> {
+    let data = workspace_root().join("out/datasets").join(preset);
+    run_checked(
+        cargo(env)
+            .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])
+            .args(["--preset", preset, "--out"])
+            .arg(&data),
+        "terramesh-gen-dataset",
+    )?;
+    Ok(data)
 }
 
 /// The value after `--name` in `args`.

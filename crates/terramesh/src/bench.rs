@@ -27,6 +27,7 @@ use terramesh_synth::dsm::Dsm;
 use crate::figure::Canvas;
 use crate::map_cmd::{DsmError, default_resolution, dsm_error};
 use crate::methods::{InitArgs, Method, ModelArgs, Reconstructor, measurement_mask, measurements};
+use crate::evaluate::median;
 use crate::metrics::{EVAL_SEED, Target};
 
 /// Options of `terramesh bench`.
@@ -105,6 +106,13 @@ struct Column {
     group: &'static str,
     label: String,
     kind: Kind,
+}
+
+impl Column {
+    /// The heading the tables and plots print: group and label, e.g. `1024 v: RGB (3D+2D)`.
+    fn title(&self) -> String {
+        format!("{} {}", self.group, self.label).trim().to_string()
+    }
 }
 
 /// One score of Table I.
@@ -209,7 +217,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         data: a.data.as_ref().map(|d| d.display().to_string()),
         eval_seed: EVAL_SEED,
         wall_secs: a.elapsed_before_secs + started.elapsed().as_secs_f64(),
-        columns: columns.iter().map(|c| (c.key.clone(), format!("{} {}", c.group, c.label))).collect(),
+        columns: columns.iter().map(|c| (c.key.clone(), c.title())).collect(),
         ratios: ratios(&timings),
         table1,
         map: maps,
@@ -708,15 +716,6 @@ fn collect_criterion(dir: &Path) -> Result<BTreeMap<String, f64>> {
     Ok(out)
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
-}
-
 fn git_commit() -> Option<String> {
     let out = std::process::Command::new("git").args(["rev-parse", "--short=12", "HEAD"]).output().ok()?;
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
@@ -784,7 +783,7 @@ fn report(r: &Results, columns: &[Column]) -> String {
         };
         for camera in &cameras {
             let _ = writeln!(o, "### {camera}\n");
-            let _ = writeln!(o, "| metric | N | {} |", columns.iter().map(|c| format!("{} {}", c.group, c.label).trim().to_string()).collect::<Vec<_>>().join(" | "));
+            let _ = writeln!(o, "| metric | N | {} |", columns.iter().map(Column::title).collect::<Vec<_>>().join(" | "));
             let _ = writeln!(o, "|---|---|{}", "---|".repeat(columns.len()));
             for (metric, pick) in [("l2", 0usize), ("l3", 1)] {
                 for noisy in [false, true] {
@@ -840,7 +839,7 @@ fn report(r: &Results, columns: &[Column]) -> String {
         let _ = writeln!(o, "|---|---|---|---|---|---|---|---|");
         let cell = |e: &DsmError| format!("{:.3} / {:.3} / {:.3}", e.mae_m, e.rmse_m, e.coverage);
         for m in &r.map {
-            let label = columns.iter().find(|c| c.key == m.method).map_or(m.method.clone(), |c| format!("{} {}", c.group, c.label).trim().to_string());
+            let label = columns.iter().find(|c| c.key == m.method).map_or(m.method.clone(), Column::title);
             let _ = writeln!(
                 o,
                 "| {}{} | {label} | {} ({}) | {} | {} | {} | {} | {:.3} |",
@@ -956,7 +955,7 @@ fn plot_l2(r: &Results, columns: &[Column]) -> Result<Vec<u8>> {
     for (k, col) in columns.iter().enumerate() {
         let (x, y) = (margin + (k % 2) * (pw + margin), ly + 18 * (k / 2));
         c.fill(x, y + 2, 24, 6, PALETTE[k % PALETTE.len()]);
-        c.text_small(x + 32, y, format!("{} {}", col.group, col.label).trim());
+        c.text_small(x + 32, y, &col.title());
     }
     c.png()
 }
