@@ -531,6 +531,33 @@ fn glb_errors() {
     assert!(matches!(parse_glb(&bad, Path::new("i.glb")), Err(MeshError::FaceIndexOutOfRange { index: 5000, .. })));
 }
 
+/// Found by the `glb` fuzz target: a header whose declared length is below its own 12 bytes made the
+/// gltf crate subtract past zero (a panic with overflow checks on); a file too short for the header.
+#[test]
+fn glb_headers_that_declare_less_than_themselves_are_errors() {
+    let mut good = glb_to_bytes(&plain(random_mesh(11, true, false)), &GlbOptions::default()).unwrap();
+    for declared in [0u32, 1, 11] {
+        good[8..12].copy_from_slice(&declared.to_le_bytes());
+        match parse_glb(&good, Path::new("h.glb")) {
+            Err(MeshError::Gltf { message, .. }) => assert_eq!(
+                message,
+                format!("the header declares a file of {declared} bytes, shorter than the 12-byte header")
+            ),
+            other => panic!("{other:?}"),
+        }
+    }
+    // The start of the fuzzer's input: version 0x01000002, declared length 0 (the subtraction came before
+    // the version check).
+    let crash = [103u8, 108, 84, 70, 2, 0, 0, 1, 0, 0, 0, 0, 0, 0, 9, 0, 74, 83, 79, 78, 123, 34];
+    assert!(matches!(parse_glb(&crash, Path::new("crash.glb")), Err(MeshError::Gltf { .. })));
+    match parse_glb(b"glTF\x02\x00", Path::new("short.glb")) {
+        Err(MeshError::Gltf { message, .. }) => {
+            assert_eq!(message, "a .glb file starts with a 12-byte header, this one has 6 bytes");
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
 #[test]
 fn texture_png_round_trip_and_conversions() {
     let t = texture(7, 5);

@@ -288,6 +288,14 @@ fn open(bytes: &[u8], path: &Path) -> Result<gltf::Gltf> {
     if !bytes.starts_with(GLB_MAGIC) {
         return Err(MeshError::gltf(path, "not a binary glTF file (no `glTF` magic)"));
     }
+    // The gltf crate subtracts the header size from the declared length unchecked (an overflow panic in
+    // builds with overflow checks), so the 12-byte header is checked here first.
+    let Some(declared) = bytes.get(8..12).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])) else {
+        return Err(MeshError::gltf(path, format!("a .glb file starts with a 12-byte header, this one has {} bytes", bytes.len())));
+    };
+    if declared < 12 {
+        return Err(MeshError::gltf(path, format!("the header declares a file of {declared} bytes, shorter than the 12-byte header")));
+    }
     gltf::Gltf::from_slice(bytes).map_err(|e| MeshError::gltf(path, e.to_string()))
 }
 
