@@ -531,6 +531,27 @@ fn glb_errors() {
     assert!(matches!(parse_glb(&bad, Path::new("i.glb")), Err(MeshError::FaceIndexOutOfRange { index: 5000, .. })));
 }
 
+/// Found by the `glb` fuzz target (its input had a mangled `accessors` key): a primitive whose POSITION
+/// names an accessor the file does not have made gltf-json's validation index past its accessor list.
+#[test]
+fn glb_attributes_naming_missing_accessors_are_errors() {
+    let mesh = plain(random_mesh(11, true, false));
+    let good = glb_to_bytes(&mesh, &GlbOptions { normals: false, ..GlbOptions::default() }).unwrap();
+    let json_len = u32_at(&good, 12) as usize;
+    let json = std::str::from_utf8(&good[20..20 + json_len]).unwrap();
+    assert!(json.contains("\"POSITION\":1"), "{json}");
+    // Same length, so every offset stays right: the accessor list is now an unknown key.
+    let mangled = json.replacen("\"accessors\"", "\"accessorz\"", 1);
+    let mut bad = good.clone();
+    bad[20..20 + json_len].copy_from_slice(mangled.as_bytes());
+    match parse_glb(&bad, Path::new("a.glb")) {
+        Err(MeshError::Gltf { message, .. }) => {
+            assert_eq!(message, "mesh 0 primitive 0 names accessor 1, but the file has 0 accessors");
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
 /// Found by the `glb` fuzz target: a header whose declared length is below its own 12 bytes made the
 /// gltf crate subtract past zero (a panic with overflow checks on); a file too short for the header.
 #[test]

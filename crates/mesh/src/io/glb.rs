@@ -296,7 +296,22 @@ fn open(bytes: &[u8], path: &Path) -> Result<gltf::Gltf> {
     if declared < 12 {
         return Err(MeshError::gltf(path, format!("the header declares a file of {declared} bytes, shorter than the 12-byte header")));
     }
-    gltf::Gltf::from_slice(bytes).map_err(|e| MeshError::gltf(path, e.to_string()))
+    let unchecked = gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| MeshError::gltf(path, e.to_string()))?;
+    // gltf-json's validation indexes the accessor of every POSITION attribute before checking that it
+    // exists (a panic), so attribute indices are checked here first.
+    let root = unchecked.document.as_json();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            if let Some(index) = primitive.attributes.values().map(|a| a.value()).find(|&a| a >= root.accessors.len()) {
+                return Err(MeshError::gltf(
+                    path,
+                    format!("mesh {m} primitive {p} names accessor {index}, but the file has {} accessors", root.accessors.len()),
+                ));
+            }
+        }
+    }
+    let document = gltf::Document::from_json(unchecked.document.into_json()).map_err(|e| MeshError::gltf(path, e.to_string()))?;
+    Ok(gltf::Gltf { document, blob: unchecked.blob })
 }
 
 fn read_primitives(gltf: &gltf::Gltf, path: &Path) -> Result<TriMesh> {
