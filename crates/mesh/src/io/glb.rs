@@ -288,15 +288,30 @@ fn open(bytes: &[u8], path: &Path) -> Result<gltf::Gltf> {
     if !bytes.starts_with(GLB_MAGIC) {
         return Err(MeshError::gltf(path, "not a binary glTF file (no `glTF` magic)"));
     }
-    // The header's total length must cover the 12-byte header itself: gltf 1.4 subtracts 12 from it
-    // unchecked (an overflow panic in builds with overflow checks; found by the `glb` fuzz target).
-    let declared = bytes.get(8..12).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]));
-    match declared {
-        Some(len) if len >= 12 => {}
-        Some(len) => return Err(MeshError::gltf(path, format!("GLB header declares {len} bytes, less than its own 12"))),
-        None => return Err(MeshError::gltf(path, format!("GLB file of {} bytes is shorter than its 12-byte header", bytes.len()))),
+    // The gltf crate subtracts the header size from the declared length unchecked (an overflow panic in
+    // builds with overflow checks), so the 12-byte header is checked here first.
+    let Some(declared) = bytes.get(8..12).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])) else {
+        return Err(MeshError::gltf(path, format!("a .glb file starts with a 12-byte header, this one has {} bytes", bytes.len())));
+    };
+    if declared < 12 {
+        return Err(MeshError::gltf(path, format!("the header declares a file of {declared} bytes, shorter than the 12-byte header")));
     }
-    gltf::Gltf::from_slice(bytes).map_err(|e| MeshError::gltf(path, e.to_string()))
+    let unchecked = gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| MeshError::gltf(path, e.to_string()))?;
+    // gltf-json's validation indexes the accessor of every POSITION attribute before checking that it
+    // exists (a panic), so attribute indices are checked here first.
+    let root = unchecked.document.as_json();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            if let Some(index) = primitive.attributes.values().map(|a| a.value()).find(|&a| a >= root.accessors.len()) {
+                return Err(MeshError::gltf(
+                    path,
+                    format!("mesh {m} primitive {p} names accessor {index}, but the file has {} accessors", root.accessors.len()),
+                ));
+            }
+        }
+    }
+    let document = gltf::Document::from_json(unchecked.document.into_json()).map_err(|e| MeshError::gltf(path, e.to_string()))?;
+    Ok(gltf::Gltf { document, blob: unchecked.blob })
 }
 
 fn read_primitives(gltf: &gltf::Gltf, path: &Path) -> Result<TriMesh> {
