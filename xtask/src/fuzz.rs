@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use crate::{flag_value, run_checked, workspace_root};
 
 pub const HELP: &str = "\
-cargo xtask fuzz [--secs N] [--target T] [--no-refine] [--sanitizer address|none]
+cargo xtask fuzz [--secs N] [--target T] [--no-refine] [--sanitizer address|none] [--seed S]
 
 Builds the cargo-fuzz targets of fuzz/ (debug assertions on) and runs each for N seconds (default 60),
 one after the other, or only target T. New inputs go to fuzz/corpus/<target>, seeded from the committed
@@ -26,8 +26,9 @@ leaves it out.
 
 Uses the nightly toolchain when rustup has one, else the default toolchain with RUSTC_BOOTSTRAP=1;
 installs cargo-fuzz with `cargo install cargo-fuzz` when it is missing. --sanitizer none builds without
-AddressSanitizer (faster; for toolchains without its runtime). `cargo xtask test` runs every target but
-refiner_config for TERRAMESH_FUZZ_SECS seconds (default 15) unless TERRAMESH_SKIP_FUZZ=1.
+AddressSanitizer (faster; for toolchains without its runtime). --seed S fixes libFuzzer's random seed
+(default: a new one per run). `cargo xtask test` runs every target but refiner_config for
+TERRAMESH_FUZZ_SECS seconds (default 15) with seed 1 unless TERRAMESH_SKIP_FUZZ=1.
 ";
 
 /// Every target of `fuzz/Cargo.toml`, in the order they run.
@@ -65,11 +66,16 @@ pub fn fuzz(args: &[String]) -> Result<()> {
     if !["address", "none"].contains(&sanitizer) {
         bail!("--sanitizer {sanitizer}: expected `address` or `none`");
     }
-    run_targets(&targets, secs, sanitizer)
+    let seed: Option<u64> = match flag_value(args, "--seed") {
+        Some(s) => Some(s.parse().with_context(|| format!("--seed {s} is not a whole number"))?),
+        None => None,
+    };
+    run_targets(&targets, secs, sanitizer, seed)
 }
 
-/// Builds and runs `targets` for `secs` seconds each.
-pub fn run_targets(targets: &[&'static str], secs: u64, sanitizer: &str) -> Result<()> {
+/// Builds and runs `targets` for `secs` seconds each; `seed` fixes libFuzzer's random choices (its
+/// default draws one per run), so a smoke run explores the same inputs first on every machine.
+pub fn run_targets(targets: &[&'static str], secs: u64, sanitizer: &str, seed: Option<u64>) -> Result<()> {
     let toolchain = Toolchain::detect();
     ensure_cargo_fuzz(&toolchain)?;
     let started = Instant::now();
@@ -99,6 +105,7 @@ pub fn run_targets(targets: &[&'static str], secs: u64, sanitizer: &str) -> Resu
             .arg("--")
             .arg(format!("-max_total_time={secs}"))
             .args(["-timeout=10", "-rss_limit_mb=2048", "-print_final_stats=1"])
+            .args(seed.map(|s| format!("-seed={s}")))
             .stdout(log_file.try_clone().context("cannot share the log file")?)
             .stderr(log_file);
         let t = Instant::now();

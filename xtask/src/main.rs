@@ -118,7 +118,7 @@ Runs `cargo xtask setup` when needed (creates the Python environment on a new ma
 `cargo test --workspace --release` with the environment's interpreter in TERRAMESH_PYTHON (the dataset tests run
 real COLMAP through it), then `cargo bench --workspace --no-run` so the benchmarks keep compiling, then a
 fuzz smoke: every target of `cargo xtask fuzz` but the one that links libtorch, for TERRAMESH_FUZZ_SECS
-seconds each (default 15; set TERRAMESH_SKIP_FUZZ=1 to leave it out locally, CI always runs it).
+seconds each with libFuzzer seed 1 (default 15; set TERRAMESH_SKIP_FUZZ=1 to leave it out locally, CI always runs it).
 ";
 
 fn test(args: &[String]) -> Result<()> {
@@ -135,7 +135,7 @@ fn test(args: &[String]) -> Result<()> {
             Ok(s) => s.parse().with_context(|| format!("TERRAMESH_FUZZ_SECS={s} is not a whole number of seconds"))?,
             Err(_) => 15,
         };
-        fuzz::run_targets(&fuzz::smoke_targets(), secs, "address")?;
+        fuzz::run_targets(&fuzz::smoke_targets(), secs, "address", Some(1))?;
     }
     eprintln!("xtask test: all tests passed, benchmarks compile, fuzz targets ran clean ({:.0} s)", started.elapsed().as_secs_f64());
     Ok(())
@@ -273,7 +273,7 @@ fn json_number(text: &str, key: &str) -> Option<f64> {
 }
 
 const BENCH_HELP: &str = "\
-cargo xtask bench [--preset small|paper] [--data DIR] [--micro] [--epochs N] [--out DIR]
+cargo xtask bench [--preset small|paper] [--data DIR] [--micro] [--epochs N] [--max-frames K] [--out DIR]
 
 Where TerraMesh stands, in one report (docs/results.md, docs/results.json, docs/l2-vs-points.png,
 docs/timings.png):
@@ -284,10 +284,13 @@ docs/timings.png):
 3. The paper's six trained variants (576 vertices RGB+RD and RGB+RD+EDT; 1024 vertices RGB, RGB+RD with
    the 3D-only loss, RGB+RD with 3D+2D, RGB+RD+EDT; all on the original initialiser's meshes, 1000 noisy
    points) are trained into out/bench/<preset>/models/<variant> when missing (small: the `cpu` training
-   preset for --epochs 6 each; paper: the `paper` preset), resumed after a kill, reused when done.
+   preset for --epochs 4 each; paper: the `paper` preset), resumed after a kill, reused when done.
 4. `terramesh bench` scores Table I (SD-tri, the paper's columns, ours: robust init and the shipped
-   refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model), the global map per test
-   sequence, and times every stage against the original dense solver and the paper's 100 Adam steps.
+   refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model) on the first K keyframes of
+   each test sequence (small: 10; paper: all; 0 = all), the global map per test sequence over the same
+   keyframes, and times every stage against the original dense solver and the paper's 100 Adam steps.
+The small preset fits in two hours on two cores (data about 35 min, training about 45 min, scoring about
+15 min).
 ";
 
 /// The paper's trained variants: run-folder name, grid side, channels, loss.
@@ -304,9 +307,11 @@ fn bench(args: &[String]) -> Result<()> {
     let started = std::time::Instant::now();
     let env = setup::setup(&[])?;
     let preset = flag_value(args, "--preset").unwrap_or("small").to_string();
-    let (data_preset, train_preset, default_epochs) = match preset.as_str() {
-        "small" => ("train-cpu", "cpu", Some("6")),
-        "paper" => ("paper", "paper", None),
+    // The small preset fits data, six trainings and the evaluation in under two hours on two cores: four
+    // epochs per variant and the first ten keyframes of each test sequence.
+    let (data_preset, train_preset, default_epochs, default_frames) = match preset.as_str() {
+        "small" => ("train-cpu", "cpu", Some("4"), "10"),
+        "paper" => ("paper", "paper", None, "0"),
         other => bail!("--preset {other}: expected small or paper"),
     };
     let root = workspace_root();
@@ -354,7 +359,8 @@ fn bench(args: &[String]) -> Result<()> {
         .arg(&models)
         .arg("--out")
         .arg(&out)
-        .args(["--preset", &preset, "--elapsed-before-secs", &format!("{:.0}", started.elapsed().as_secs_f64())]);
+        .args(["--preset", &preset, "--elapsed-before-secs", &format!("{:.0}", started.elapsed().as_secs_f64())])
+        .args(["--max-frames", flag_value(args, "--max-frames").unwrap_or(default_frames)]);
     if micro {
         cmd.arg("--criterion").arg(root.join("target/criterion"));
     }

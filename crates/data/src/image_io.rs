@@ -58,7 +58,7 @@ impl DepthImage {
 
     /// Depth at (row, col) in metres (0 = none).
     pub fn get(&self, row: u32, col: u32) -> f64 {
-        self.depth_m[(row * self.width + col) as usize]
+        self.depth_m[row as usize * self.width as usize + col as usize]
     }
 
     /// Number of pixels with a depth.
@@ -141,18 +141,21 @@ impl SparseDepthImage {
 
     /// The dense image with zeros off the measurements.
     pub fn to_image(&self) -> DepthImage {
-        let mut depth_m = vec![0.0; (self.width * self.height) as usize];
+        // In usize: width * height of a valid image may exceed u32 (from_points accepts any size).
+        let w = self.width as usize;
+        let mut depth_m = vec![0.0; w * self.height as usize];
         for p in &self.points {
-            depth_m[(p.row * self.width + p.col) as usize] = p.depth_m;
+            depth_m[p.row as usize * w + p.col as usize] = p.depth_m;
         }
         DepthImage { width: self.width, height: self.height, depth_m }
     }
 
     /// The measurement mask (true where a depth exists), row-major.
     pub fn mask(&self) -> Vec<bool> {
-        let mut m = vec![false; (self.width * self.height) as usize];
+        let w = self.width as usize;
+        let mut m = vec![false; w * self.height as usize];
         for p in &self.points {
-            m[(p.row * self.width + p.col) as usize] = true;
+            m[p.row as usize * w + p.col as usize] = true;
         }
         m
     }

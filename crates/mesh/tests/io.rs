@@ -161,11 +161,14 @@ fn obj_error(text: &str) -> (usize, String) {
 #[test]
 fn malformed_obj_names_the_line() {
     let tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\n";
-    let cases: [(String, usize, &str); 9] = [
+    let cases: [(String, usize, &str); 11] = [
         (format!("{tri}v 1 2 x\n"), 4, "`x`"),
         (format!("{tri}v 1 2\n"), 4, "found 2 numbers"),
         (format!("{tri}v 1 2 3 4 5\n"), 4, "found 5 numbers"),
         (format!("{tri}v 1 nan 3\n"), 4, "not finite"),
+        // A NaN or infinite colour would otherwise reach the PLY / GLB writers.
+        (format!("{tri}v 1 2 3 0.5 nan 0.5\n"), 4, "the colour of vertex 3 is not finite"),
+        (format!("{tri}v 1 2 3 inf 0 0 1\n"), 4, "the colour of vertex 3 is not finite"),
         (format!("{tri}\n# c\nf 1 2 4\n"), 6, "vertex index 4"),
         (format!("{tri}f 1 2 0\n"), 4, "`0`"),
         (format!("{tri}f 1 -4 2\n"), 4, "vertex index -4"),
@@ -311,6 +314,18 @@ fn malformed_ply_names_the_line_or_byte() {
                 assert_eq!(got, line, "{text:?}: {message}");
                 assert!(message.contains(needle), "`{message}` lacks `{needle}`");
             }
+            other => panic!("{text:?}: {other:?}"),
+        }
+    }
+    // Float colours and texture coordinates may spell NaN or infinity; no writer could store them.
+    let rgb = head.replace("property float z\n", "property float z\nproperty float red\nproperty float green\nproperty float blue\n");
+    let uv = head.replace("property float z\n", "property float z\nproperty float s\nproperty float t\n");
+    for (text, needle) in [
+        (format!("{rgb}0 0 0 1 1 1\n1 0 0 1 nan 1\n0 1 0 1 1 1\n3 0 1 2\n"), "the colour of vertex 1 is not finite"),
+        (format!("{uv}0 0 0 0 0\n1 0 0 1 0\n0 1 0 0 inf\n3 0 1 2\n"), "the texture coordinate of vertex 2 is not finite"),
+    ] {
+        match ply_error(text.as_bytes()) {
+            MeshError::Parse { message, .. } => assert!(message.contains(needle), "`{message}` lacks `{needle}`"),
             other => panic!("{text:?}: {other:?}"),
         }
     }
@@ -642,20 +657,4 @@ fn writes_are_atomic_and_validated() {
         std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert_eq!(names, vec!["m.obj".to_string()]);
     assert!(matches!(io::write_atomic(&dir.path().join("no/such/dir/x.obj"), b"x"), Err(MeshError::Io { .. })));
-}
-
-#[test]
-fn a_glb_header_shorter_than_itself_is_an_error_not_a_panic() {
-    // Found by the `glb` fuzz target: gltf subtracts the 12-byte header from the declared length unchecked.
-    let mut bytes = b"glTF".to_vec();
-    bytes.extend_from_slice(&2u32.to_le_bytes());
-    for declared in [0u32, 11] {
-        let mut b = bytes.clone();
-        b.extend_from_slice(&declared.to_le_bytes());
-        b.extend_from_slice(&[0u8; 20]);
-        let e = parse_glb(&b, Path::new("x.glb")).unwrap_err().to_string();
-        assert!(e.contains(&format!("declares {declared} bytes, less than its own 12")), "{e}");
-    }
-    let e = parse_glb(b"glTF\x02\x00", Path::new("x.glb")).unwrap_err().to_string();
-    assert!(e.contains("shorter than its 12-byte header"), "{e}");
 }

@@ -77,3 +77,38 @@ impl RefineError {
 
 /// Result with [`RefineError`].
 pub type Result<T, E = RefineError> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the CLI prints for an error (`{:#}`): its message and every `source()` after it.
+    fn chain(e: &dyn std::error::Error) -> String {
+        let mut text = e.to_string();
+        let mut cause = e.source();
+        while let Some(c) = cause {
+            text.push_str(": ");
+            text.push_str(&c.to_string());
+            cause = c.source();
+        }
+        text
+    }
+
+    /// libtorch's errors reach the CLI through `RefineError::Torch`; each says its cause once.
+    #[test]
+    fn libtorch_errors_say_their_cause_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "unexpected end of file");
+        let cases: [(RefineError, &str); 3] = [
+            (tch::TchError::Torch("shape '[2, 3]' is invalid".into()).into(), "shape '[2, 3]' is invalid"),
+            (tch::TchError::Io(io).into(), "unexpected end of file"),
+            (tch::TchError::FileFormat("no magic".into()).into(), "no magic"),
+        ];
+        for (e, cause) in cases {
+            let text = chain(&e);
+            assert_eq!(text.matches(cause).count(), 1, "{text}");
+        }
+        // Ours too: an I/O error keeps its cause in the message, not also in source().
+        let e = RefineError::io("w.safetensors", std::io::Error::from(std::io::ErrorKind::NotFound));
+        assert_eq!(chain(&e).matches("entity not found").count(), 1, "{}", chain(&e));
+    }
+}

@@ -242,6 +242,15 @@ struct TrainState {
     count: usize,
     /// Wall time already spent in the current epoch.
     epoch_secs: f64,
+    /// The file in the run folder that holds this state's tensors. Every save writes a new file and only
+    /// then replaces state.json, so a kill between the two leaves the old pair intact.
+    #[serde(default = "first_state_weights")]
+    weights: String,
+}
+
+/// The tensor file of states saved before `TrainState::weights` existed.
+fn first_state_weights() -> String {
+    "state.safetensors".to_string()
 }
 
 /// Where a training run writes: `best.*` and `last.*` checkpoints, `state.*`, `train.jsonl`.
@@ -257,8 +266,8 @@ impl RunDir {
     pub fn last(&self) -> PathBuf {
         self.0.join("last")
     }
-    fn state(&self) -> (PathBuf, PathBuf) {
-        (self.0.join("state.safetensors"), self.0.join("state.json"))
+    fn state_json(&self) -> PathBuf {
+        self.0.join("state.json")
     }
     /// The JSON-lines log.
     pub fn log(&self) -> PathBuf {
@@ -534,7 +543,7 @@ pub fn train(
     std::fs::create_dir_all(&run.0).map_err(|e| RefineError::io(&run.0, e))?;
     let refiner = Refiner::new(config.model, device, config.seed)?;
     let mut adam = Adam::new(refiner.var_store(), config.lr);
-    let (state_weights, state_json) = run.state();
+    let state_json = run.state_json();
     let mut state = TrainState {
         config: config.clone(),
         epoch: 0,
@@ -546,6 +555,7 @@ pub fn train(
         sums: [0.0; 5],
         count: 0,
         epoch_secs: 0.0,
+        weights: first_state_weights(),
     };
     if options.resume && state_json.exists() {
         let text = std::fs::read_to_string(&state_json).map_err(|e| RefineError::io(&state_json, e))?;
@@ -557,6 +567,7 @@ pub fn train(
                 state_json.display()
             )));
         }
+        let state_weights = run.0.join(&saved.weights);
         let mut tensors = checkpoint::read_tensors(&state_weights)?;
         let mut model: BTreeMap<String, Tensor> = BTreeMap::new();
         for key in tensors.keys().filter(|k| k.starts_with("model.")).cloned().collect::<Vec<_>>() {
@@ -673,15 +684,27 @@ pub fn train(
 }
 
 fn save_state(refiner: &Refiner, adam: &Adam, state: &TrainState, run: &RunDir) -> Result<()> {
-    let (weights, json) = run.state();
+    let mut state = state.clone();
+    state.weights = format!("state-e{}-s{}.safetensors", state.epoch, state.step_in_epoch);
+    let weights = run.0.join(&state.weights);
     let mut named: Vec<(String, Tensor)> = checkpoint::named_variables(refiner.var_store(), Precision::F32)
         .into_iter()
         .map(|(n, t)| (format!("model.{n}"), t))
         .collect();
     named.extend(adam.state());
     checkpoint::save_tensors(&named, &weights)?;
-    let text = serde_json::to_string_pretty(state).expect("training state serialises");
-    checkpoint::write_atomic(&json, |tmp| std::fs::write(tmp, text.as_bytes()).map_err(|e| RefineError::io(tmp, e)))
+    let json = run.state_json();
+    let text = serde_json::to_string_pretty(&state).expect("training state serialises");
+    checkpoint::write_atomic(&json, |tmp| std::fs::write(tmp, text.as_bytes()).map_err(|e| RefineError::io(tmp, e)))?;
+    // Only now is the previous state's tensor file unreferenced.
+    let entries = std::fs::read_dir(&run.0).map_err(|e| RefineError::io(&run.0, e))?;
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with("state") && name.ends_with(".safetensors") && name != state.weights {
+            std::fs::remove_file(entry.path()).map_err(|e| RefineError::io(&entry.path(), e))?;
+        }
+    }
+    Ok(())
 }
 
 /// The first `lines` records of the log (a resumed run drops what a killed epoch may have appended).

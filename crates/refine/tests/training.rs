@@ -71,6 +71,21 @@ fn killed_training_resumes_to_the_same_result() {
     // Without --resume the folder is refused rather than overwritten.
     let err = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
     assert!(err.to_string().contains("--resume"), "{err}");
+    // One tensor file beside state.json, the one it names. A kill after the next save's tensors were
+    // written but before state.json was replaced leaves a newer, unreferenced file: resuming ignores it.
+    let state_files = |dir: &std::path::Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("state") && n.ends_with(".safetensors"))
+            .collect();
+        v.sort();
+        v
+    };
+    let named = state_files(b.path());
+    assert_eq!(named.len(), 1, "{named:?}");
+    assert!(std::fs::read_to_string(b.path().join("state.json")).unwrap().contains(&named[0]));
+    std::fs::write(b.path().join("state-e1-s9.safetensors"), b"half a file").unwrap();
     let resume = RunOptions { resume: true, ..Default::default() };
     let rest = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &resume, &Silent).unwrap();
     assert!(rest.finished && rest.records.len() == 3);
@@ -81,4 +96,5 @@ fn killed_training_resumes_to_the_same_result() {
     let wa = std::fs::read(a.path().join("last.safetensors")).unwrap();
     let wb = std::fs::read(b.path().join("last.safetensors")).unwrap();
     assert!(wa == wb, "resumed weights differ from the uninterrupted run's");
+    assert_eq!(state_files(b.path()).len(), 1, "{:?}", state_files(b.path()));
 }

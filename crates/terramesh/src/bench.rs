@@ -179,6 +179,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
     terramesh_refine::set_threads_from_cores();
     let device = a.model.device()?;
     let mut notes = Vec::new();
+    if a.max_frames > 0 && !(a.skip_accuracy && a.skip_map) {
+        notes.push(format!("at most {} keyframes per test sequence scored (`--max-frames`), the first of each sequence", a.max_frames));
+    }
     let ours = a.model.load()?;
     let dataset = match &a.data {
         Some(root) => {
@@ -782,7 +785,8 @@ fn report(r: &Results, columns: &[Column]) -> String {
             c
         };
         for camera in &cameras {
-            let _ = writeln!(o, "### {camera}\n");
+            let keyframes = r.table1.iter().filter(|s| s.camera == *camera).map(|s| s.keyframes).max().unwrap_or(0);
+            let _ = writeln!(o, "### {camera}: {keyframes} keyframes\n");
             let _ = writeln!(o, "| metric | N | {} |", columns.iter().map(Column::title).collect::<Vec<_>>().join(" | "));
             let _ = writeln!(o, "|---|---|{}", "---|".repeat(columns.len()));
             for (metric, pick) in [("l2", 0usize), ("l3", 1)] {

@@ -122,6 +122,9 @@ pub fn parse_obj(text: &str, path: &Path) -> Result<TriMesh> {
                     if toks.len() == 7 {
                         parse_f32(toks[6], path, line_no)?;
                     }
+                    if !c.iter().all(|x| x.is_finite()) {
+                        return Err(MeshError::parse(path, line_no, format!("the colour of vertex {} is not finite", positions.len())));
+                    }
                     // Only a colour for every vertex is kept; pad so the index stays aligned.
                     colors.resize(positions.len(), [f32::NAN; 3]);
                     colors.push(c);

@@ -181,10 +181,19 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<TriMesh> {
                     }
                     vertices.push(p);
                     if let (Some(c), Some((ids, scale))) = (colors.as_mut(), layout.color) {
-                        c.push(ids.map(|k| scale_color(values[k], scale)));
+                        let rgb = ids.map(|k| scale_color(values[k], scale));
+                        // Float channels may hold NaN or infinities, which no writer can store.
+                        if !rgb.iter().all(|x| x.is_finite()) {
+                            return Err(reader.error(format!("the colour of vertex {index} is not finite: {rgb:?}")));
+                        }
+                        c.push(rgb);
                     }
                     if let (Some(t), Some([iu, iv])) = (uvs.as_mut(), layout.uv) {
-                        t.push([values[iu] as f32, v_up_to_down(values[iv])]);
+                        let uv = [values[iu] as f32, v_up_to_down(values[iv])];
+                        if !uv.iter().all(|x| x.is_finite()) {
+                            return Err(reader.error(format!("the texture coordinate of vertex {index} is not finite: {uv:?}")));
+                        }
+                        t.push(uv);
                     }
                 }
             }
