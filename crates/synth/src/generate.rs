@@ -659,11 +659,42 @@ fn remove_stale_temporaries_in(dir: &Path) {
     }
 }
 
+/// Removes the sequences an earlier generation wrote into `out_dir` (their folder holds its
+/// `generation.json`) that `config` does not plan, with their contact sheets: regenerating with another
+/// preset, seed or generator version must not leave old sequences for training to pick up. Folders the
+/// generator did not write are left alone.
+fn remove_unplanned_sequences(config: &GenConfig, out_dir: &Path, progress: &dyn Progress) -> Result<()> {
+    let planned: std::collections::BTreeSet<(String, String)> = config.sequences().into_iter().map(|p| (p.split, p.name)).collect();
+    let Ok(splits) = std::fs::read_dir(out_dir) else { return Ok(()) };
+    for split in splits.flatten() {
+        let split_name = split.file_name().to_string_lossy().into_owned();
+        if !split.path().is_dir() || split_name.starts_with('.') || split_name == "preview" {
+            continue;
+        }
+        let Ok(sequences) = std::fs::read_dir(split.path()) else { continue };
+        for seq in sequences.flatten() {
+            let name = seq.file_name().to_string_lossy().into_owned();
+            let dir = seq.path();
+            if planned.contains(&(split_name.clone(), name.clone())) || !dir.join("generation.json").is_file() {
+                continue;
+            }
+            progress.note(&format!("removing {split_name}/{name}: written by an earlier generation, not part of this one"));
+            std::fs::remove_dir_all(&dir).map_err(|e| SynthError::io(&dir, e))?;
+            let sheet = out_dir.join("preview").join(format!("{split_name}_{name}.png"));
+            if sheet.is_file() {
+                std::fs::remove_file(&sheet).map_err(|e| SynthError::io(&sheet, e))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Generates (or completes) the dataset of `config` in `out_dir`.
 pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progress) -> Result<GenReport> {
     config.validate()?;
     std::fs::create_dir_all(out_dir).map_err(|e| SynthError::io(out_dir, e))?;
     remove_stale_temporaries_in(out_dir);
+    remove_unplanned_sequences(config, out_dir, progress)?;
     let pycolmap_version = match &config.sfm {
         Some(sfm) => Some(crate::sfm::pycolmap_version(&sfm.python)?),
         None => None,

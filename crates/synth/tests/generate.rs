@@ -170,3 +170,36 @@ fn generation_records_read_back_their_statistics_exactly() {
     let back: SequenceState = serde_json::from_str(&text).unwrap();
     assert_eq!(back, state);
 }
+
+/// Regenerating into the folder of another configuration removes the sequences only the earlier one
+/// planned (they would otherwise be trained on), and keeps folders the generator never wrote.
+#[test]
+fn regenerating_removes_sequences_an_earlier_generation_left() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config();
+    let planned: Vec<String> = cfg.sequences().iter().map(|p| format!("{}/{}", p.split, p.name)).collect();
+    let old = dir.path().join("train/007_rural");
+    std::fs::create_dir_all(old.join("Images")).unwrap();
+    std::fs::write(old.join("generation.json"), b"{}").unwrap();
+    std::fs::write(old.join("Images/0000.png"), b"old").unwrap();
+    std::fs::create_dir_all(dir.path().join("preview")).unwrap();
+    std::fs::write(dir.path().join("preview/train_007_rural.png"), b"old").unwrap();
+    let foreign = dir.path().join("test/my_flight");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("notes.txt"), b"mine").unwrap();
+    generate_dataset(&cfg, dir.path(), &NoProgress).unwrap();
+    assert!(!old.exists() && !dir.path().join("preview/train_007_rural.png").exists());
+    assert!(foreign.join("notes.txt").is_file());
+    for p in &planned {
+        assert!(dir.path().join(p).join("generation.json").is_file(), "{p}");
+    }
+    let mut names: Vec<String> = ["train", "test"]
+        .iter()
+        .flat_map(|s| std::fs::read_dir(dir.path().join(s)).unwrap().map(move |e| format!("{s}/{}", e.unwrap().file_name().to_string_lossy())))
+        .collect();
+    names.sort();
+    let mut want = planned.clone();
+    want.push("test/my_flight".to_string());
+    want.sort();
+    assert_eq!(names, want);
+}
