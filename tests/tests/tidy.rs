@@ -24,12 +24,11 @@ fn dependencies() -> BTreeMap<String, Vec<String>> {
                 }
                 continue;
             }
-            if section == "dependencies" || section.starts_with("target.") && section.ends_with(".dependencies") {
-                if let Some((name, _)) = line.split_once('=') {
-                    let name = name.trim().trim_end_matches(".workspace").to_string();
-                    if !name.is_empty() && !name.starts_with('#') {
-                        deps.push(name);
-                    }
+            let in_dependencies = section == "dependencies" || section.starts_with("target.") && section.ends_with(".dependencies");
+            if in_dependencies && let Some((name, _)) = line.split_once('=') {
+                let name = name.trim().trim_end_matches(".workspace").to_string();
+                if !name.is_empty() && !name.starts_with('#') {
+                    deps.push(name);
                 }
             }
         }

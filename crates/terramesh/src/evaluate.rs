@@ -130,12 +130,16 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
     );
     bar.set_message("evaluate");
     let mut reconstructors: Vec<Reconstructor> = Vec::new();
+    let mut cameras: Vec<Camera> = Vec::new();
     let mut scores = Vec::new();
     let mut skipped: BTreeMap<String, usize> = BTreeMap::new();
     for (seq, id) in &frames {
         let cams = seq.read_cams(id)?;
         let depth = seq.read_depth(id)?;
         let camera = cams.camera;
+        if !cameras.contains(&camera) {
+            cameras.push(camera);
+        }
         let target = Target::new(&depth.depth_m, &camera, terramesh_loss::DEFAULT_SAMPLES, EVAL_SEED)
             .with_context(|| format!("{}/{id}: building the l3 target", seq.name()))?;
         if reconstructors.first().is_none_or(|r| r.camera() != &camera) {
@@ -198,8 +202,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
     if scores.is_empty() {
         bail!("nothing could be evaluated in split `{}` of {}", a.split, a.data.display());
     }
-    let camera = reconstructors.first().map(|r| *r.camera());
-    let table = summary_table(&scores, &a, camera, frames.len());
+    let table = summary_table(&scores, &a, &cameras, frames.len());
     print!("{table}");
     if let Some(path) = &a.table {
         terramesh_mesh::io::write_atomic(path, table.as_bytes())?;
@@ -222,8 +225,22 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
+/// ` of 512 x 512 px (f = 512 px)` for one camera model; a mixed split names every model, since the
+/// means then pool keyframes of different scales.
+fn camera_phrase(cameras: &[Camera]) -> String {
+    let one = |c: &Camera| format!("{} x {} px (f = {:.0} px)", c.width, c.height, c.fx);
+    match cameras {
+        [] => String::new(),
+        [c] => format!(" of {}", one(c)),
+        several if several.len() <= 3 => {
+            format!(" of {} camera models ({}; means pool them)", several.len(), several.iter().map(one).collect::<Vec<_>>().join("; "))
+        }
+        several => format!(" of {} camera models (means pool them)", several.len()),
+    }
+}
+
 /// Table I layout: one row per (metric, N, noise), one column per method; means over keyframes.
-fn summary_table(scores: &[FrameScore], a: &EvaluateArgs, camera: Option<Camera>, frames: usize) -> String {
+fn summary_table(scores: &[FrameScore], a: &EvaluateArgs, cameras: &[Camera], frames: usize) -> String {
     let methods: Vec<String> = a.methods.iter().map(ToString::to_string).collect();
     let mut groups: BTreeMap<(usize, bool, String), Vec<&FrameScore>> = BTreeMap::new();
     for s in scores {
@@ -237,7 +254,7 @@ fn summary_table(scores: &[FrameScore], a: &EvaluateArgs, camera: Option<Camera>
         "Split `{}` of `{}`: {frames} keyframes{}; grid {} x {} for the initialiser. Means over keyframes (metres); time = median per keyframe.\n",
         a.split,
         a.data.display(),
-        camera.map(|c| format!(" of {} x {} px (f = {:.0} px)", c.width, c.height, c.fx)).unwrap_or_default(),
+        camera_phrase(cameras),
         a.init.grid,
         a.init.grid,
     );
@@ -271,4 +288,24 @@ fn summary_table(scores: &[FrameScore], a: &EvaluateArgs, camera: Option<Camera>
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A split flown with two camera models says so instead of naming the first keyframe's camera.
+    #[test]
+    fn the_table_header_names_every_camera_model() {
+        let sensat = Camera::new(256.0, 256.0, 128.0, 128.0, 256, 256).unwrap();
+        let whu = Camera::new(1280.0, 1280.0, 128.0, 128.0, 256, 256).unwrap();
+        assert_eq!(camera_phrase(&[]), "");
+        assert_eq!(camera_phrase(&[sensat]), " of 256 x 256 px (f = 256 px)");
+        assert_eq!(
+            camera_phrase(&[sensat, whu]),
+            " of 2 camera models (256 x 256 px (f = 256 px); 256 x 256 px (f = 1280 px); means pool them)"
+        );
+        let many: Vec<Camera> = (0..4).map(|k| Camera::new(100.0 + f64::from(k), 100.0, 64.0, 64.0, 128, 128).unwrap()).collect();
+        assert_eq!(camera_phrase(&many), " of 4 camera models (means pool them)");
+    }
 }
