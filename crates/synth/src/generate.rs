@@ -716,6 +716,11 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
     let mut all_pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
     for plan in config.sequences() {
         let (entry, t, pairs) = generate_sequence(config, &plan, out_dir, progress)?;
+        // A contact sheet drawn before frames were re-rendered or re-sampled shows the old data.
+        let sheet = out_dir.join("preview").join(format!("{}_{}.png", plan.split, plan.name));
+        if (t.rendered > 0 || t.sparse_written > 0) && sheet.is_file() {
+            std::fs::remove_file(&sheet).map_err(|e| SynthError::io(&sheet, e))?;
+        }
         manifest.sequences.push(entry);
         timing.push(t);
         progress.sequence_done(&plan.name);

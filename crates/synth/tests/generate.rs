@@ -184,11 +184,15 @@ fn regenerating_removes_sequences_an_earlier_generation_left() {
     std::fs::write(old.join("Images/0000.png"), b"old").unwrap();
     std::fs::create_dir_all(dir.path().join("preview")).unwrap();
     std::fs::write(dir.path().join("preview/train_007_rural.png"), b"old").unwrap();
+    // The sheet of a planned sequence whose frames are (re)rendered now is stale too.
+    let redrawn = dir.path().join(format!("preview/{}.png", planned[0].replace('/', "_")));
+    std::fs::write(&redrawn, b"old").unwrap();
     let foreign = dir.path().join("test/my_flight");
     std::fs::create_dir_all(&foreign).unwrap();
     std::fs::write(foreign.join("notes.txt"), b"mine").unwrap();
     generate_dataset(&cfg, dir.path(), &NoProgress).unwrap();
     assert!(!old.exists() && !dir.path().join("preview/train_007_rural.png").exists());
+    assert!(!redrawn.exists());
     assert!(foreign.join("notes.txt").is_file());
     for p in &planned {
         assert!(dir.path().join(p).join("generation.json").is_file(), "{p}");
