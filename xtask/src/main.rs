@@ -286,11 +286,11 @@ docs/timings.png):
    points) are trained into out/bench/<preset>/models/<variant> when missing (small: the `cpu` training
    preset for --epochs 4 each; paper: the `paper` preset), resumed after a kill, reused when done.
 4. `terramesh bench` scores Table I (SD-tri, the paper's columns, ours: robust init and the shipped
-   refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model) on the first K keyframes of
-   each test sequence (small: 10; paper: all; 0 = all), the global map per test sequence over the same
+   refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model) on every test keyframe (or
+   the first K of each sequence with --max-frames K), the global map per test sequence over the same
    keyframes, and times every stage against the original dense solver and the paper's 100 Adam steps.
-The small preset fits in two hours on two cores (data about 35 min, training about 45 min, scoring about
-15 min).
+The small preset fits in two hours on two cores (data about 15 min, training about 45 min, scoring about
+35 min).
 ";
 
 /// The paper's trained variants: run-folder name, grid side, channels, loss.
@@ -308,9 +308,9 @@ fn bench(args: &[String]) -> Result<()> {
     let env = setup::setup(&[])?;
     let preset = flag_value(args, "--preset").unwrap_or("small").to_string();
     // The small preset fits data, six trainings and the evaluation in under two hours on two cores: four
-    // epochs per variant and the first ten keyframes of each test sequence.
+    // epochs per variant; every test keyframe is scored (`--max-frames K` scores the first K of each).
     let (data_preset, train_preset, default_epochs, default_frames) = match preset.as_str() {
-        "small" => ("train-cpu", "cpu", Some("4"), "10"),
+        "small" => ("train-cpu", "cpu", Some("4"), "0"),
         "paper" => ("paper", "paper", None, "0"),
         other => bail!("--preset {other}: expected small or paper"),
     };
