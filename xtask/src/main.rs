@@ -284,12 +284,12 @@ docs/timings.png):
 3. The paper's six trained variants (576 vertices RGB+RD and RGB+RD+EDT; 1024 vertices RGB, RGB+RD with
    the 3D-only loss, RGB+RD with 3D+2D, RGB+RD+EDT; all on the original initialiser's meshes, 1000 noisy
    points) are trained into out/bench/<preset>/models/<variant> when missing (small: the `cpu` training
-   preset for --epochs 4 each; paper: the `paper` preset), resumed after a kill, reused when done.
+   preset for --epochs 8 each; paper: the `paper` preset), resumed after a kill, reused when done.
 4. `terramesh bench` scores Table I (SD-tri, the paper's columns, ours: robust init and the shipped
    refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model) on every test keyframe (or
    the first K of each sequence with --max-frames K), the global map per test sequence over the same
    keyframes, and times every stage against the original dense solver and the paper's 100 Adam steps.
-The small preset fits in two hours on two cores (data about 15 min, training about 45 min, scoring about
+The small preset fits in two hours on two cores (data about 15 min, training about 35 min, scoring about
 35 min).
 ";
 
@@ -307,10 +307,10 @@ fn bench(args: &[String]) -> Result<()> {
     let started = std::time::Instant::now();
     let env = setup::setup(&[])?;
     let preset = flag_value(args, "--preset").unwrap_or("small").to_string();
-    // The small preset fits data, six trainings and the evaluation in under two hours on two cores: four
+    // The small preset fits data, six trainings and the evaluation in under two hours on two cores: eight
     // epochs per variant; every test keyframe is scored (`--max-frames K` scores the first K of each).
     let (data_preset, train_preset, default_epochs, default_frames) = match preset.as_str() {
-        "small" => ("train-cpu", "cpu", Some("4"), "0"),
+        "small" => ("train-cpu", "cpu", Some("8"), "0"),
         "paper" => ("paper", "paper", None, "0"),
         other => bail!("--preset {other}: expected small or paper"),
     };
