@@ -123,6 +123,8 @@ struct Score {
     points: usize,
     noisy: bool,
     keyframes: usize,
+    /// Mean number of sparse depths the keyframes actually have in `Pcds_N` (SfM may track fewer than N).
+    points_mean: f64,
     l2: f64,
     l3: f64,
     coverage: f64,
@@ -197,7 +199,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     };
     let columns = if a.skip_accuracy && a.skip_map { Vec::new() } else { columns(&a, &ours, device, &mut notes)? };
     let table1 = match (&dataset, a.skip_accuracy) {
-        (Some(d), false) => accuracy(d, &a, &columns)?,
+        (Some(d), false) => accuracy(d, &a, &columns, &mut notes)?,
         _ => Vec::new(),
     };
     let maps = match (&dataset, a.skip_map) {
@@ -330,11 +332,11 @@ fn bar(len: usize, what: &str) -> Result<ProgressBar> {
 }
 
 /// Table I: means over keyframes per (camera, method, N, noise).
-fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<Score>> {
+fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<String>) -> Result<Vec<Score>> {
     let frames = frames_of(d, a)?;
     let bar = bar(frames.len(), "table I")?;
     type Key = (String, String, usize, bool);
-    let mut sums: BTreeMap<Key, (usize, [f64; 3], Vec<f64>)> = BTreeMap::new();
+    let mut sums: BTreeMap<Key, (usize, [f64; 4], Vec<f64>)> = BTreeMap::new();
     let mut recs: Vec<Reconstructor> = Vec::new();
     let mut skipped: BTreeMap<String, usize> = BTreeMap::new();
     for (seq, id) in &frames {
@@ -368,11 +370,12 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<Score>
                             continue;
                         }
                     };
-                    let e = sums.entry((label.clone(), column.key.clone(), n, noisy)).or_insert((0, [0.0; 3], Vec::new()));
+                    let e = sums.entry((label.clone(), column.key.clone(), n, noisy)).or_insert((0, [0.0; 4], Vec::new()));
                     e.0 += 1;
                     e.1[0] += m.l2;
                     e.1[1] += m.l3;
                     e.1[2] += m.coverage;
+                    e.1[3] += meas.len() as f64;
                     e.2.push(ms);
                 }
             }
@@ -383,6 +386,16 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<Score>
     for (why, count) in &skipped {
         eprintln!("table I: skipped {count} x {why}");
     }
+    // Said once in the report: how many (keyframe, N, noise) cases a method could not score.
+    let mut per_method: BTreeMap<&str, usize> = BTreeMap::new();
+    for (why, count) in &skipped {
+        *per_method.entry(why.split(':').next().unwrap_or(why)).or_default() += count;
+    }
+    if let Some((_, most)) = per_method.iter().max_by_key(|(_, c)| **c) {
+        notes.push(format!(
+            "Table I leaves out up to {most} (keyframe, N, noise) cases per method in which the keyframe has no usable sparse depth (SfM tracked fewer than 3 points); `terramesh bench` prints each on stderr"
+        ));
+    }
     Ok(sums
         .into_iter()
         .map(|((camera, method, points, noisy), (k, s, ms))| Score {
@@ -391,6 +404,7 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column]) -> Result<Vec<Score>
             points,
             noisy,
             keyframes: k,
+            points_mean: s[3] / k as f64,
             l2: s[0] / k as f64,
             l3: s[1] / k as f64,
             coverage: s[2] / k as f64,
@@ -812,13 +826,17 @@ fn report(r: &Results, columns: &[Column]) -> String {
                                 None => "—".into(),
                             })
                             .collect();
-                        let label = if noisy { format!("{n} + noise") } else { n.to_string() };
+                        let have = row.iter().flatten().map(|s| s.points_mean).next().unwrap_or(0.0);
+                        let label = if noisy { format!("{n} + noise ({have:.0})") } else { format!("{n} ({have:.0})") };
                         let _ = writeln!(o, "| {metric} | {label} | {} |", cells.join(" | "));
                     }
                 }
             }
             let frames = r.table1.iter().filter(|s| s.camera == *camera).map(|s| s.keyframes).max().unwrap_or(0);
-            let _ = writeln!(o, "\n{frames} keyframes. Bold: the lowest in the row.\n");
+            let _ = writeln!(
+                o,
+                "\n{frames} keyframes. Bold: the lowest in the row. N: the `Pcds_N` folder and, in brackets, the mean number of sparse depths its keyframes hold; SfM tracks fewer points than 2000 on these images, so rows whose means agree differ only where a keyframe has more.\n"
+            );
         }
         let _ = writeln!(o, "### For reference: the paper's Table I (its WHU-derived data, not ours)\n");
         let _ = writeln!(
