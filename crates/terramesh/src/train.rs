@@ -1,7 +1,7 @@
 //! `terramesh train`: the learned refiner on a dataset's train / val splits, with a progress bar,
 //! checkpoints, a JSON-lines log and `--resume`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use anyhow::{Context, Result};
@@ -215,7 +215,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         resume: a.resume,
         stop_after_steps: None,
         git_commit: git_commit(),
-        data_name: a.data.display().to_string(),
+        data_name: dataset_description(&a.data),
     };
     let outcome = train(&config, &train_set, &val_set, &run, device, &options, &bars)?;
     let best = outcome.records.iter().rfind(|r| r.best).context("no epoch finished")?;
@@ -234,4 +234,40 @@ pub fn run(a: TrainArgs) -> Result<()> {
         eprintln!("half-precision copy written to {}", ship.display());
     }
     Ok(())
+}
+
+/// How a checkpoint names its training data: the dataset folder's name, plus the generator version and
+/// seed from its manifest.json when it has one (not the absolute path, which only means something on the
+/// machine that trained it).
+fn dataset_description(root: &Path) -> String {
+    let name = root
+        .canonicalize()
+        .ok()
+        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .or_else(|| root.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| root.display().to_string());
+    let manifest: Option<serde_json::Value> =
+        std::fs::read_to_string(root.join("manifest.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let version = manifest.as_ref().and_then(|m| m.get("generator_version")).and_then(serde_json::Value::as_u64);
+    let seed = manifest.as_ref().and_then(|m| m.pointer("/config/seed")).and_then(serde_json::Value::as_u64);
+    match (version, seed) {
+        (Some(v), Some(s)) => format!("{name} (terramesh-gen-dataset, generator version {v}, seed {s})"),
+        (Some(v), None) => format!("{name} (terramesh-gen-dataset, generator version {v})"),
+        _ => name,
+    }
+}
+
+#[cfg(test)]
+mod dataset_tests {
+    use super::*;
+
+    #[test]
+    fn a_checkpoint_names_its_data_by_folder_and_generator_not_by_absolute_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("train-cpu");
+        std::fs::create_dir_all(&root).unwrap();
+        assert_eq!(dataset_description(&root), "train-cpu");
+        std::fs::write(root.join("manifest.json"), br#"{"generator_version": 3, "config": {"seed": 0}}"#).unwrap();
+        assert_eq!(dataset_description(&root), "train-cpu (terramesh-gen-dataset, generator version 3, seed 0)");
+    }
 }
