@@ -289,8 +289,8 @@ docs/timings.png):
    refiner; 500 / 1000 / 2000 points, noiseless and noisy, per camera model) on every test keyframe (or
    the first K of each sequence with --max-frames K), the global map per test sequence over the same
    keyframes, and times every stage against the original dense solver and the paper's 100 Adam steps.
-The small preset fits in two hours on two cores (data about 15 min, training about 35 min, scoring about
-35 min).
+The small preset fits in two hours on two cores (data about 15 min, training about 45 min, scoring about
+6 min).
 ";
 
 /// The paper's trained variants: run-folder name, grid side, channels, loss.
@@ -307,11 +307,11 @@ fn bench(args: &[String]) -> Result<()> {
     let started = std::time::Instant::now();
     let env = setup::setup(&[])?;
     let preset = flag_value(args, "--preset").unwrap_or("small").to_string();
-    // The small preset fits data, six trainings and the evaluation in under two hours on two cores: eight
-    // epochs per variant; every test keyframe is scored (`--max-frames K` scores the first K of each).
-    let (data_preset, train_preset, default_epochs, default_frames) = match preset.as_str() {
-        "small" => ("train-cpu", "cpu", Some("8"), "0"),
-        "paper" => ("paper", "paper", None, "0"),
+    // The small preset fits data, six trainings of eight epochs and the evaluation of every test keyframe
+    // in under two hours on two cores.
+    let (data_preset, train_preset, default_epochs) = match preset.as_str() {
+        "small" => ("train-cpu", "cpu", Some("8")),
+        "paper" => ("paper", "paper", None),
         other => bail!("--preset {other}: expected small or paper"),
     };
     let root = workspace_root();
@@ -321,11 +321,7 @@ fn bench(args: &[String]) -> Result<()> {
     }
     let data = match flag_value(args, "--data") {
         Some(d) => PathBuf::from(d),
-        None => {
-            let at = workspace_root().join("out/datasets").join(data_preset);
-            eprintln!("xtask bench: dataset `{data_preset}` in {} (generated when missing, reused when present)", at.display());
-            generated_dataset(&env, data_preset)?
-        }
+        None => generated_dataset(&env, data_preset)?,
     };
     let models = root.join("out/bench").join(&preset).join("models");
     let epochs = flag_value(args, "--epochs").or(default_epochs);
@@ -359,8 +355,10 @@ fn bench(args: &[String]) -> Result<()> {
         .arg(&models)
         .arg("--out")
         .arg(&out)
-        .args(["--preset", &preset, "--elapsed-before-secs", &format!("{:.0}", started.elapsed().as_secs_f64())])
-        .args(["--max-frames", flag_value(args, "--max-frames").unwrap_or(default_frames)]);
+        .args(["--preset", &preset, "--elapsed-before-secs", &format!("{:.0}", started.elapsed().as_secs_f64())]);
+    if let Some(k) = flag_value(args, "--max-frames") {
+        cmd.args(["--max-frames", k]);
+    }
     if micro {
         cmd.arg("--criterion").arg(root.join("target/criterion"));
     }
@@ -370,6 +368,7 @@ fn bench(args: &[String]) -> Result<()> {
 /// out/datasets/<preset>, generated (or resumed, or reused when complete) by terramesh-gen-dataset.
 fn generated_dataset(env: &setup::Env, preset: &str) -> Result<PathBuf> {
     let data = workspace_root().join("out/datasets").join(preset);
+    eprintln!("xtask: dataset `{preset}` in {} (generated when missing, reused when present)", data.display());
     run_checked(
         cargo(env)
             .args(["run", "--quiet", "--release", "-p", "terramesh-synth", "--bin", "terramesh-gen-dataset", "--"])

@@ -680,7 +680,7 @@ fn remove_unplanned_sequences(config: &GenConfig, out_dir: &Path, progress: &dyn
             }
             progress.note(&format!("removing {split_name}/{name}: written by an earlier generation, not part of this one"));
             std::fs::remove_dir_all(&dir).map_err(|e| SynthError::io(&dir, e))?;
-            let sheet = out_dir.join("preview").join(format!("{split_name}_{name}.png"));
+            let sheet = crate::preview::sheet_path(out_dir, &split_name, &name);
             if sheet.is_file() {
                 std::fs::remove_file(&sheet).map_err(|e| SynthError::io(&sheet, e))?;
             }
@@ -717,7 +717,7 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
     for plan in config.sequences() {
         let (entry, t, pairs) = generate_sequence(config, &plan, out_dir, progress)?;
         // A contact sheet drawn before frames were re-rendered or re-sampled shows the old data.
-        let sheet = out_dir.join("preview").join(format!("{}_{}.png", plan.split, plan.name));
+        let sheet = crate::preview::sheet_path(out_dir, &plan.split, &plan.name);
         if (t.rendered > 0 || t.sparse_written > 0) && sheet.is_file() {
             std::fs::remove_file(&sheet).map_err(|e| SynthError::io(&sheet, e))?;
         }

@@ -19,6 +19,11 @@ const BAR_W: usize = 14;
 const LABEL_W: usize = 46;
 const GAP: usize = 6;
 
+/// Where the contact sheet of sequence `name` of `split` goes: `preview/<split>_<name>.png`.
+pub fn sheet_path(dataset_dir: &Path, split: &str, name: &str) -> PathBuf {
+    dataset_dir.join("preview").join(format!("{split}_{name}.png"))
+}
+
 /// Writes `preview/<split>_<sequence>.png` under `dataset_dir` for every sequence of `manifest`
 /// and returns their paths.
 pub fn write_previews(dataset_dir: &Path, manifest: &Manifest) -> Result<Vec<PathBuf>> {
@@ -28,7 +33,7 @@ pub fn write_previews(dataset_dir: &Path, manifest: &Manifest) -> Result<Vec<Pat
     for s in &manifest.sequences {
         let seq = Sequence::open(dataset_dir.join(&s.plan.split).join(&s.plan.name), manifest.dataset_depth_scale())?;
         let sheet = contact_sheet(&seq)?;
-        let path = dir.join(format!("{}_{}.png", s.plan.split, s.plan.name));
+        let path = sheet_path(dataset_dir, &s.plan.split, &s.plan.name);
         terramesh_data::image_io::write_rgb_png(&path, &sheet)?;
         out.push(path);
     }

@@ -339,6 +339,8 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<Stri
     let mut sums: BTreeMap<Key, (usize, [f64; 4], Vec<f64>)> = BTreeMap::new();
     let mut recs: Vec<Reconstructor> = Vec::new();
     let mut skipped: BTreeMap<String, usize> = BTreeMap::new();
+    // Cases left out, per column (or per keyframe setting when its sparse depth is unreadable).
+    let mut unscored: BTreeMap<String, usize> = BTreeMap::new();
     for (seq, id) in &frames {
         let camera = seq.read_cams(id)?.camera;
         let depth = seq.read_depth(id)?;
@@ -354,7 +356,9 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<Stri
                 let sparse = match seq.read_sparse(id, n, noisy) {
                     Ok(s) => s,
                     Err(e) => {
-                        *skipped.entry(format!("{} N = {n} noisy = {noisy}: {e}", seq.name())).or_default() += 1;
+                        let case = format!("{} N = {n} noisy = {noisy}", seq.name());
+                        *skipped.entry(format!("{case}: {e}")).or_default() += 1;
+                        *unscored.entry(case).or_default() += 1;
                         continue;
                     }
                 };
@@ -367,6 +371,7 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<Stri
                         Ok(m) => m,
                         Err(e) => {
                             *skipped.entry(format!("{}: {e:#}", column.key)).or_default() += 1;
+                            *unscored.entry(column.key.clone()).or_default() += 1;
                             continue;
                         }
                     };
@@ -387,11 +392,7 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<Stri
         eprintln!("table I: skipped {count} x {why}");
     }
     // Said once in the report: how many (keyframe, N, noise) cases a method could not score.
-    let mut per_method: BTreeMap<&str, usize> = BTreeMap::new();
-    for (why, count) in &skipped {
-        *per_method.entry(why.split(':').next().unwrap_or(why)).or_default() += count;
-    }
-    if let Some((_, most)) = per_method.iter().max_by_key(|(_, c)| **c) {
+    if let Some(most) = unscored.values().max() {
         notes.push(format!(
             "Table I leaves out up to {most} (keyframe, N, noise) cases per method in which the keyframe has no usable sparse depth (SfM tracked fewer than 3 points); `terramesh bench` prints each on stderr"
         ));
@@ -799,8 +800,8 @@ fn report(r: &Results, columns: &[Column]) -> String {
             c
         };
         for camera in &cameras {
-            let keyframes = r.table1.iter().filter(|s| s.camera == *camera).map(|s| s.keyframes).max().unwrap_or(0);
-            let _ = writeln!(o, "### {camera}: {keyframes} keyframes\n");
+            let frames = r.table1.iter().filter(|s| s.camera == *camera).map(|s| s.keyframes).max().unwrap_or(0);
+            let _ = writeln!(o, "### {camera}: {frames} keyframes\n");
             let _ = writeln!(o, "| metric | N | {} |", columns.iter().map(Column::title).collect::<Vec<_>>().join(" | "));
             let _ = writeln!(o, "|---|---|{}", "---|".repeat(columns.len()));
             for (metric, pick) in [("l2", 0usize), ("l3", 1)] {
@@ -832,7 +833,6 @@ fn report(r: &Results, columns: &[Column]) -> String {
                     }
                 }
             }
-            let frames = r.table1.iter().filter(|s| s.camera == *camera).map(|s| s.keyframes).max().unwrap_or(0);
             let _ = writeln!(
                 o,
                 "\n{frames} keyframes. Bold: the lowest in the row. N: the `Pcds_N` folder and, in brackets, the mean number of sparse depths its keyframes hold; SfM tracks fewer points than 2000 on these images, so rows whose means agree differ only where a keyframe has more.\n"
