@@ -473,7 +473,14 @@ fn a_killed_map_never_leaves_a_corrupt_output_and_a_rerun_completes() {
     for fraction in [0.3, 0.6] {
         if kill_after(fraction) {
             kills += 1;
-            assert!(!out.exists(), "a run killed after {:.0} % of its time left {}", 100.0 * fraction, out.display());
+            // Alive is not unfinished: a run may have renamed its whole output into place and still be
+            // tearing down (libtorch) when the kill comes. What must never exist is a partial output.
+            assert!(
+                !out.exists() || products(&out) == expected,
+                "a run killed after {:.0} % of its time left a partial {}",
+                100.0 * fraction,
+                out.display()
+            );
         }
     }
     ok(&Command::new(terramesh_bin()).args(args(&out)).output().unwrap(), "map after kills");
