@@ -63,6 +63,7 @@ fn grid_benches(c: &mut Criterion) {
     let cam = camera_512();
     let mesh = grid_32(&cam);
     c.bench_function("depth_grid32_512", |b| b.iter(|| render_depth(black_box(&mesh), &cam).unwrap()));
+    c.bench_function("rasterize_grid32_512", |b| b.iter(|| rasterize(black_box(&mesh), &cam).unwrap()));
     let frags = rasterize(&mesh, &cam).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let grad: Vec<f64> = (0..frags.len()).map(|_| rng.random_range(-1.0..1.0)).collect();

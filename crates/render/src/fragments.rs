@@ -286,9 +286,10 @@ pub fn render_depth(mesh: &TriMesh, camera: &Camera) -> Result<Vec<f64>, RenderE
     render_depth_with(mesh, camera, &RasterOptions::default())
 }
 
-/// Depth image of `mesh` with explicit options.
+/// Depth image of `mesh` with explicit options: the depths of [`crate::rasterize_with`], bit for bit,
+/// without its face-id buffer (use that when the fragments are needed too, for shading or gradients).
 pub fn render_depth_with(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> Result<Vec<f64>, RenderError> {
-    Ok(crate::rasterize_with(mesh, camera, opts)?.depth)
+    crate::raster::depth_only(mesh, camera, opts)
 }
 
 /// An RGB image and its depth image, as the dataset generator writes them.

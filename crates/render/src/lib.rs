@@ -31,9 +31,10 @@ pub struct RasterOptions {
     /// Near plane (camera z, metres, > 0): faces with any vertex at z < near_m are dropped whole,
     /// which keeps vertices on or behind the camera plane from projecting to garbage.
     pub near_m: f64,
-    /// Rasterize screen bands in parallel with rayon on images of 2^16 pixels or more (the result is
-    /// bit-identical either way; the default, since the 512 x 512 depth render's budget of 1 ms is for
-    /// two cores); also parallelises shading of the resulting fragments.
+    /// Rasterize screen bands in parallel with rayon when the job is large enough to pay for handing
+    /// it to the thread pool: images of 2^20 pixels or more, or meshes of 2^15 faces or more (the
+    /// 32 x 32 grid at 512 x 512 runs on one thread either way). The result is bit-identical with and
+    /// without it. Also parallelises shading of the resulting fragments.
     pub parallel: bool,
 }
 

@@ -23,9 +23,15 @@ use crate::{Fragments, NO_FACE, RasterOptions, RenderError};
 /// and the integer column arithmetic of a row's run cannot overflow.
 pub(crate) const MAX_SCREEN_COORD: f64 = (1u64 << 40) as f64;
 
-/// Images smaller than this are rasterised on one thread even when `parallel` is asked for (the
-/// result is the same; rayon's hand-off would cost more than it saves).
-const PARALLEL_MIN_PIXELS: usize = 1 << 16;
+/// A rasterization runs in parallel, when `parallel` is asked for, from this many pixels or from
+/// [`PARALLEL_MIN_ITEMS`] faces. Below both it runs on one thread (the result is the same): handing a
+/// job to the thread pool and back costs about 0.1 ms on the 2-core reference machine, and the
+/// 32 x 32 grid at 512 x 512 (1922 faces, 0.26 M pixels) measured slower in parallel than serial.
+const PARALLEL_MIN_PIXELS: usize = 1 << 20;
+
+/// Lists shorter than this (vertices, faces) are checked, projected and binned on one thread: a
+/// parallel pass over them would cost more in hand-off to the thread pool than it saves.
+const PARALLEL_MIN_ITEMS: usize = 1 << 15;
 
 /// Rows per screen band when rasterizing in parallel.
 const BAND_ROWS: usize = 16;
@@ -63,8 +69,8 @@ impl Projected {
 
 /// Projects every vertex (in parallel when asked).
 pub(crate) fn project_all(mesh: &TriMesh, camera: &Camera, near_m: f64, parallel: bool) -> Vec<Projected> {
-    if parallel {
-        mesh.vertices.par_iter().with_min_len(4096).map(|&p| Projected::new(camera, p, near_m)).collect()
+    if parallel && mesh.vertices.len() >= PARALLEL_MIN_ITEMS {
+        mesh.vertices.par_iter().with_min_len(PARALLEL_MIN_ITEMS / 2).map(|&p| Projected::new(camera, p, near_m)).collect()
     } else {
         mesh.vertices.iter().map(|&p| Projected::new(camera, p, near_m)).collect()
     }
@@ -290,53 +296,83 @@ fn raster_face(s: &FaceSetup, bbox: [usize; 4], rows: (usize, usize), extent: f6
         };
         Line { inv, c0, c1, affine, delta }
     });
+    // Edges whose crossing is the same in every row (vertical ones: dx = 0 makes r = 0, so both the
+    // crossing and the exact test at it are row-independent) bound the columns once, before the rows;
+    // horizontal edges only decide whether a row is covered at all.
+    let (mut lo0, mut hi0) = (c_lo, c_hi);
+    let (mut varying, mut n_varying) = ([0usize; 3], 0);
+    let (mut level, mut n_level) = ([0usize; 3], 0);
+    for (k, e) in s.edges.iter().enumerate() {
+        if e.dy == 0.0 {
+            level[n_level] = k;
+            n_level += 1;
+        } else if e.dx == 0.0 {
+            let (lo, hi) = crossing_bounds(e, &lines[k], py_lo);
+            lo0 = lo0.max(lo);
+            hi0 = hi0.min(hi);
+        } else {
+            varying[n_varying] = k;
+            n_varying += 1;
+        }
+    }
+    if lo0 > hi0 {
+        return;
+    }
     // Row centres are small integers + 0.5: stepping them by 1.0 is exact.
     let mut py = py_lo - 1.0;
     for row in r_lo..=r_hi {
         py += 1.0;
-        let (mut lo, mut hi) = (c_lo, c_hi);
-        let mut empty = false;
-        for (e, l) in s.edges.iter().zip(&lines) {
-            if e.dy == 0.0 {
-                empty |= !e.covers(e.dx * (py - e.ay));
-                continue;
-            }
-            // E(px) = r - dy (px - ax) >= 0  <=>  px <= ax + r / dy for dy > 0 (>= for dy < 0);
-            // column j has px = j + 0.5.
-            let t = if l.affine {
-                l.c0 + l.c1 * py
-            } else {
-                let t = e.ax + e.dx * (py - e.ay) * l.inv - 0.5;
-                // 0 * inf: the crossing of a row through the edge's own line is at ax.
-                if t.is_nan() { e.ax - 0.5 } else { t }
-            };
-            // Far outside the image a crossing only has to stay far outside.
-            let t = t.clamp(-TWO_POW_50, TWO_POW_50);
-            let near = round_half_even(t);
-            if (t - near).abs() > l.delta {
-                // Clear of every pixel centre: the rounded crossing decides.
-                if e.dy > 0.0 {
-                    hi = hi.min(if near > t { near - 1.0 } else { near });
-                } else {
-                    lo = lo.max(if near < t { near + 1.0 } else { near });
-                }
-            } else {
-                // Within rounding of pixel centre `near`: the exact edge test there decides.
-                let r = e.dx * (py - e.ay);
-                let inside = e.covers(r - e.dy * ((near + 0.5) - e.ax));
-                if e.dy > 0.0 {
-                    hi = hi.min(if inside { near } else { near - 1.0 });
-                } else {
-                    lo = lo.max(if inside { near } else { near + 1.0 });
-                }
-            }
+        if level[..n_level].iter().any(|&k| !s.edges[k].covers(s.edges[k].dx * (py - s.edges[k].ay))) {
+            continue;
         }
-        if !empty && lo <= hi {
+        let (mut lo, mut hi) = (lo0, hi0);
+        for &k in &varying[..n_varying] {
+            let (l, h) = crossing_bounds(&s.edges[k], &lines[k], py);
+            lo = lo.max(l);
+            hi = hi.min(h);
+        }
+        if lo <= hi {
             // lo, hi are exact integers in [0, width): the signed conversion is the cheap one.
             let (lo_i, hi_i) = (lo as i64 as usize, hi as i64 as usize);
             span(Span { row, lo: lo_i, hi: hi_i, px_lo: lo + 0.5, base: row_base(py), slope: g.x });
         }
     }
+}
+
+/// The columns that the non-horizontal edge `e` admits in the row with centre `py`, as inclusive
+/// `(lo, hi)` bounds (one of them infinite): `E(px) = r - dy (px - ax) >= 0` iff `px <= ax + r / dy`
+/// for `dy > 0` (`>=` for `dy < 0`), and column j has `px = j + 0.5`.
+#[inline(always)]
+fn crossing_bounds(e: &EdgeFn, l: &Line, py: f64) -> (f64, f64) {
+    let t = if l.affine {
+        l.c0 + l.c1 * py
+    } else {
+        let t = e.ax + e.dx * (py - e.ay) * l.inv - 0.5;
+        // 0 * inf: the crossing of a row through the edge's own line is at ax.
+        if t.is_nan() { e.ax - 0.5 } else { t }
+    };
+    // Far outside the image a crossing only has to stay far outside.
+    let t = t.clamp(-TWO_POW_50, TWO_POW_50);
+    let near = round_half_even(t);
+    let last = if (t - near).abs() > l.delta {
+        // Clear of every pixel centre: the rounded crossing decides.
+        if e.dy > 0.0 {
+            if near > t { near - 1.0 } else { near }
+        } else if near < t {
+            near + 1.0
+        } else {
+            near
+        }
+    } else {
+        // Within rounding of pixel centre `near`: the exact edge test there decides.
+        let inside = e.covers(e.dx * (py - e.ay) - e.dy * ((near + 0.5) - e.ax));
+        match (e.dy > 0.0, inside) {
+            (true, true) | (false, true) => near,
+            (true, false) => near - 1.0,
+            (false, false) => near + 1.0,
+        }
+    };
+    if e.dy > 0.0 { (f64::NEG_INFINITY, last) } else { (last, f64::INFINITY) }
 }
 
 /// 2^50: crossings are clamped to +-2^50 columns, where [`round_half_even`] is exact.
@@ -405,27 +441,28 @@ struct Bins {
 impl Bins {
     fn new(proj: &[Projected], faces: &[[u32; 3]], width: usize, height: usize) -> Self {
         let n_bands = height.div_ceil(BAND_ROWS);
-        let chunk = (faces.len() / (8 * rayon::current_num_threads()).max(1)).max(2048);
-        let per_chunk = faces
-            .par_chunks(chunk)
-            .enumerate()
-            .map(|(ci, fs)| {
-                let mut bins: Vec<Vec<u32>> = vec![Vec::new(); n_bands];
-                for (k, &[a, b, c]) in fs.iter().enumerate() {
-                    let p = [proj[a as usize], proj[b as usize], proj[c as usize]];
-                    if !(p[0].is_visible() && p[1].is_visible() && p[2].is_visible()) {
-                        continue;
-                    }
-                    if let Some([r0, r1, ..]) = pixel_box([p[0].uv, p[1].uv, p[2].uv], width, height) {
-                        let f = (ci * chunk + k) as u32;
-                        for bin in &mut bins[r0 / BAND_ROWS..=r1 / BAND_ROWS] {
-                            bin.push(f);
-                        }
+        let chunk = (faces.len() / (8 * rayon::current_num_threads()).max(1)).max(PARALLEL_MIN_ITEMS / 4);
+        let bin_chunk = |(ci, fs): (usize, &[[u32; 3]])| {
+            let mut bins: Vec<Vec<u32>> = vec![Vec::new(); n_bands];
+            for (k, &[a, b, c]) in fs.iter().enumerate() {
+                let p = [proj[a as usize], proj[b as usize], proj[c as usize]];
+                if !(p[0].is_visible() && p[1].is_visible() && p[2].is_visible()) {
+                    continue;
+                }
+                if let Some([r0, r1, ..]) = pixel_box([p[0].uv, p[1].uv, p[2].uv], width, height) {
+                    let f = (ci * chunk + k) as u32;
+                    for bin in &mut bins[r0 / BAND_ROWS..=r1 / BAND_ROWS] {
+                        bin.push(f);
                     }
                 }
-                bins
-            })
-            .collect();
+            }
+            bins
+        };
+        let per_chunk = if faces.len() > chunk {
+            faces.par_chunks(chunk).enumerate().map(bin_chunk).collect()
+        } else {
+            vec![bin_chunk((0, faces))]
+        };
         Self { per_chunk }
     }
 
@@ -440,10 +477,10 @@ fn check_mesh(mesh: &TriMesh, parallel: bool) -> Result<(), RenderError> {
     let n = mesh.vertices.len();
     let face_max = |f: &[u32; 3]| f[0].max(f[1]).max(f[2]);
     let finite = |v: &DVec3| v.x.is_finite() & v.y.is_finite() & v.z.is_finite();
-    let (max_index, finite) = if parallel {
+    let (max_index, finite) = if parallel && mesh.faces.len().max(n) >= PARALLEL_MIN_ITEMS {
         (
-            mesh.faces.par_iter().with_min_len(1 << 15).map(face_max).max().unwrap_or(0),
-            mesh.vertices.par_iter().with_min_len(1 << 15).map(finite).reduce(|| true, |a, b| a & b),
+            mesh.faces.par_iter().with_min_len(PARALLEL_MIN_ITEMS).map(face_max).max().unwrap_or(0),
+            mesh.vertices.par_iter().with_min_len(PARALLEL_MIN_ITEMS).map(finite).reduce(|| true, |a, b| a & b),
         )
     } else {
         (mesh.faces.iter().map(face_max).fold(0, u32::max), mesh.vertices.iter().fold(true, |ok, v| ok & finite(v)))
@@ -489,44 +526,123 @@ pub fn rasterize(mesh: &TriMesh, camera: &Camera) -> Result<Fragments, RenderErr
 /// exactly in depth keep the lower face id. The result is bit-identical with and without
 /// `opts.parallel`.
 pub fn rasterize_with(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> Result<Fragments, RenderError> {
+    let parallel = runs_parallel(mesh, camera, opts);
+    let (face, depth) = in_pool(parallel, || draw(mesh, camera, opts, parallel, true))?;
+    Ok(Fragments::from_buffers(camera, face.unwrap_or_default(), depth, mesh, opts))
+}
+
+/// The depth image alone: what [`rasterize_with`] gives as [`Fragments::depth`], bit for bit, without
+/// the face-id buffer (a third less memory traffic, and a depth test that vectorises).
+pub(crate) fn depth_only(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> Result<Vec<f64>, RenderError> {
+    let parallel = runs_parallel(mesh, camera, opts);
+    Ok(in_pool(parallel, || draw(mesh, camera, opts, parallel, false))?.1)
+}
+
+/// Runs `job` inside the thread pool when parallel. Called from outside it, the whole job is handed
+/// over once: each parallel pass started from outside would wait for the pool on its own (about
+/// 0.1 ms each on the 2-core reference machine).
+fn in_pool<R: Send>(parallel: bool, job: impl FnOnce() -> R + Send) -> R {
+    if parallel && rayon::current_thread_index().is_none() { rayon::scope(|_| job()) } else { job() }
+}
+
+/// Whether rasterizing `mesh` through `camera` runs in parallel (see [`PARALLEL_MIN_PIXELS`]).
+fn runs_parallel(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> bool {
+    let n_pixels = camera.width as u64 * camera.height as u64;
+    opts.parallel
+        && camera.height as usize > BAND_ROWS
+        && (n_pixels >= PARALLEL_MIN_PIXELS as u64 || mesh.faces.len() >= PARALLEL_MIN_ITEMS)
+}
+
+/// Face ids (when `faces` is asked for) and depth per pixel, band-parallel when `parallel`.
+fn draw(
+    mesh: &TriMesh,
+    camera: &Camera,
+    opts: &RasterOptions,
+    parallel: bool,
+    faces: bool,
+) -> Result<(Option<Vec<u32>>, Vec<f64>), RenderError> {
     let n_pixels = check_inputs(mesh, camera, opts)?;
     let (width, height) = (camera.width as usize, camera.height as usize);
-    let parallel = opts.parallel && height > BAND_ROWS && n_pixels >= PARALLEL_MIN_PIXELS;
     let proj = project_all(mesh, camera, opts.near_m, parallel);
-    // The z-buffer holds inverse depth (no division per fragment); this turns it into depth, branch-free
-    // so that it vectorises.
-    let to_depth = |zbuf: &mut [f64]| {
-        for z in zbuf.iter_mut() {
-            let d = 1.0 / *z;
-            *z = if *z > 0.0 { d } else { 0.0 };
-        }
-    };
-    let (face, inv_depth) = if parallel {
-        // Clearing, rasterising and converting run band by band on every core: at 512 x 512 the two
-        // whole-image passes (3 MB cleared, 2 MB converted) cost as much as the rasterisation itself.
-        let mut face: Vec<u32> = Vec::with_capacity(n_pixels);
-        face.par_extend(rayon::iter::repeat_n(NO_FACE, n_pixels));
+    // The z-buffer holds inverse depth (no division per fragment) and is turned into depth in place.
+    let (mut face, mut inv_depth) = if parallel {
         let mut inv_depth: Vec<f64> = Vec::with_capacity(n_pixels);
         inv_depth.par_extend(rayon::iter::repeat_n(0.0, n_pixels));
-        let bins = Bins::new(&proj, &mesh.faces, width, height);
-        face.par_chunks_mut(BAND_ROWS * width).zip(inv_depth.par_chunks_mut(BAND_ROWS * width)).enumerate().for_each(
-            |(b, (fbuf, zbuf))| {
-                let rows = (b * BAND_ROWS, ((b + 1) * BAND_ROWS).min(height) - 1);
-                let plot = depth_test(fbuf, zbuf, rows.0, width);
-                raster_band(&proj, &mesh.faces, bins.band(b), rows, width, height, plot);
-                to_depth(zbuf);
-            },
-        );
+        let face = faces.then(|| {
+            let mut face: Vec<u32> = Vec::with_capacity(n_pixels);
+            face.par_extend(rayon::iter::repeat_n(NO_FACE, n_pixels));
+            face
+        });
         (face, inv_depth)
     } else {
-        let mut face = vec![NO_FACE; n_pixels];
-        let mut inv_depth = vec![0.0f64; n_pixels];
-        let plot = depth_test(&mut face, &mut inv_depth, 0, width);
-        raster_band(&proj, &mesh.faces, 0..mesh.faces.len() as u32, (0, height - 1), width, height, plot);
-        to_depth(&mut inv_depth);
-        (face, inv_depth)
+        (faces.then(|| vec![NO_FACE; n_pixels]), vec![0.0f64; n_pixels])
     };
-    Ok(Fragments::from_buffers(camera, face, inv_depth, mesh, opts))
+    if parallel {
+        // Rasterising and converting run band by band on every core.
+        let bins = Bins::new(&proj, &mesh.faces, width, height);
+        let band = BAND_ROWS * width;
+        let face_bands: Vec<Option<&mut [u32]>> = match &mut face {
+            Some(f) => f.chunks_mut(band).map(Some).collect(),
+            None => (0..n_pixels.div_ceil(band)).map(|_| None).collect(),
+        };
+        inv_depth.par_chunks_mut(band).zip(face_bands).enumerate().for_each(|(b, (zbuf, fbuf))| {
+            let rows = (b * BAND_ROWS, ((b + 1) * BAND_ROWS).min(height) - 1);
+            draw_band(&proj, &mesh.faces, bins.band(b), rows, width, height, fbuf, zbuf);
+        });
+    } else {
+        let all = 0..mesh.faces.len() as u32;
+        draw_band(&proj, &mesh.faces, all, (0, height - 1), width, height, face.as_deref_mut(), &mut inv_depth);
+    }
+    Ok((face, inv_depth))
+}
+
+/// Rasterizes the faces `ids` into the cleared buffers of the image rows `rows` (the face ids only
+/// when `fbuf` is given) and turns the band's inverse depths into depths.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn draw_band(
+    proj: &[Projected],
+    faces: &[[u32; 3]],
+    ids: impl Iterator<Item = u32>,
+    rows: (usize, usize),
+    width: usize,
+    height: usize,
+    fbuf: Option<&mut [u32]>,
+    zbuf: &mut [f64],
+) {
+    match fbuf {
+        Some(fbuf) => raster_band(proj, faces, ids, rows, width, height, depth_test(fbuf, zbuf, rows.0, width)),
+        None => raster_band(proj, faces, ids, rows, width, height, depth_max(zbuf, rows.0, width)),
+    }
+    // Branch-free so that it vectorises.
+    for z in zbuf.iter_mut() {
+        let d = 1.0 / *z;
+        *z = if *z > 0.0 { d } else { 0.0 };
+    }
+}
+
+/// The depth-only z-buffer update: the larger inverse depth, as [`depth_test`] keeps it.
+#[inline(always)]
+fn depth_max(zbuf: &mut [f64], row0: usize, width: usize) -> impl FnMut(u32, Span) + '_ {
+    move |_, s| {
+        let start = (s.row - row0) * width;
+        // Two pixels a step, with their own exact running centres (small integers + 0.5, the values
+        // depth_test sums), so that the pair shares one vector register.
+        let row = &mut zbuf[start + s.lo..=start + s.hi];
+        let (mut pa, mut pb) = (s.px_lo, s.px_lo + 1.0);
+        let mut pairs = row.chunks_exact_mut(2);
+        for pair in &mut pairs {
+            let (ia, ib) = (s.base + s.slope * pa, s.base + s.slope * pb);
+            pair[0] = if ia > pair[0] { ia } else { pair[0] };
+            pair[1] = if ib > pair[1] { ib } else { pair[1] };
+            pa += 2.0;
+            pb += 2.0;
+        }
+        if let [z] = pairs.into_remainder() {
+            let iz = s.base + s.slope * pa;
+            *z = if iz > *z { iz } else { *z };
+        }
+    }
 }
 
 /// The z-buffer update for a band starting at image row `row0`: keep the larger inverse depth.
@@ -683,6 +799,21 @@ mod tests {
             covered += check_runs_match_per_pixel_test(q, w, h);
         }
         assert!(covered > 100_000, "{covered}");
+    }
+
+    #[test]
+    fn the_parallel_path_runs_for_many_faces_or_many_pixels_only() {
+        // The sizes of the parallel-equals-serial tests in tests/forward.rs, and the budgeted render.
+        let case = |n: usize, width: u32, height: u32| {
+            let cam = Camera::new(160.0, 160.0, width as f64 / 2.0, height as f64 / 2.0, width, height).unwrap();
+            let grid = terramesh_mesh::GridMesh::new(n, width, height).unwrap();
+            let mesh = grid.lift(&cam, &vec![30.0; grid.num_vertices()]).unwrap();
+            runs_parallel(&mesh, &cam, &RasterOptions { parallel: true, ..Default::default() })
+        };
+        assert!(case(130, 200, 150));
+        assert!(case(32, 1024, 1024));
+        assert!(!case(32, 512, 512));
+        assert!(!case(130, 200, BAND_ROWS as u32));
     }
 
     #[test]

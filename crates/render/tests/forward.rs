@@ -6,7 +6,8 @@ use rand_chacha::ChaCha8Rng;
 use terramesh_mesh::glam::{DVec2, DVec3};
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
 use terramesh_render::{
-    NO_FACE, RasterOptions, RenderError, Texture, coverage_counts, rasterize, rasterize_with, render_depth, render_rgbd,
+    NO_FACE, RasterOptions, RenderError, Texture, coverage_counts, rasterize, rasterize_with, render_depth, render_depth_with,
+    render_rgbd,
 };
 
 fn camera(fx: f64, width: u32, height: u32) -> Camera {
@@ -387,9 +388,10 @@ fn shading_reports_missing_attributes_and_paints_background_black() {
 
 #[test]
 fn parallel_rasterization_is_bit_identical_to_serial() {
-    // Two overlapping lifted grids (a terrain and a nearer sheet over part of it), many small faces.
+    // Two overlapping lifted grids (a terrain and a nearer sheet over part of it), many small faces:
+    // over 2^15 faces, so that the parallel path runs.
     let cam = camera(160.0, 200, 150);
-    let grid = GridMesh::new(90, 200, 150).unwrap();
+    let grid = GridMesh::new(130, 200, 150).unwrap();
     let mut mesh = grid.lift(&cam, &random_depths(grid.num_vertices(), 20.0, 40.0, 11)).unwrap();
     let sheet = GridMesh::new(30, 120, 90).unwrap();
     let sheet_cam = camera(160.0, 120, 90);
@@ -407,4 +409,24 @@ fn parallel_rasterization_is_bit_identical_to_serial() {
     assert!(serial.face_ids().iter().any(|&f| f != NO_FACE && f as usize >= grid.faces().len()));
     assert!(serial.face_ids().iter().any(|&f| f != NO_FACE && (f as usize) < grid.faces().len()));
     assert_eq!(serial.shade_vertex_colors(&mesh, &cam).unwrap(), parallel.shade_vertex_colors(&mesh, &cam).unwrap());
+    // The depth-only path gives the same depths, serial and parallel.
+    for parallel_depth in [false, true] {
+        let opts = RasterOptions { parallel: parallel_depth, ..Default::default() };
+        assert_eq!(render_depth_with(&mesh, &cam, &opts).unwrap().as_slice(), serial.depth());
+    }
+}
+
+#[test]
+fn a_large_image_of_few_faces_renders_the_same_in_parallel() {
+    // 2^20 pixels of a 32 x 32 grid: parallel by image size rather than face count.
+    let cam = camera(900.0, 1024, 1024);
+    let grid = GridMesh::new(32, 1024, 1024).unwrap();
+    let mesh = grid.lift(&cam, &random_depths(grid.num_vertices(), 20.0, 40.0, 3)).unwrap();
+    let serial = rasterize_with(&mesh, &cam, &RasterOptions { parallel: false, ..Default::default() }).unwrap();
+    let parallel = rasterize_with(&mesh, &cam, &RasterOptions { parallel: true, ..Default::default() }).unwrap();
+    assert_eq!(serial.face_ids(), parallel.face_ids());
+    assert_eq!(serial.depth(), parallel.depth());
+    assert!(serial.face_ids().iter().all(|&f| f != NO_FACE), "the lifted grid covers its whole image");
+    let depth = render_depth_with(&mesh, &cam, &RasterOptions { parallel: true, ..Default::default() }).unwrap();
+    assert_eq!(depth.as_slice(), serial.depth());
 }
