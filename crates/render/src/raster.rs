@@ -287,13 +287,16 @@ fn raster_face(s: &FaceSetup, bbox: [usize; 4], rows: (usize, usize), extent: f6
         let inv = if e.dy != 0.0 { 1.0 / e.dy } else { 0.0 };
         let c1 = e.dx * inv;
         let c0 = e.ax - 0.5 - c1 * e.ay;
-        // The affine form is used where it stays small over the face's rows.
-        let affine = (c0 + c1 * py_lo).abs().max((c0 + c1 * py_hi).abs()) < TWO_POW_50;
-        let delta = if affine {
-            direct_delta.max(1e-14 * (2.0 * e.ax.abs() + c1.abs() * (e.ay.abs() + extent + 2.0) + 2.0 * extent + 8.0))
-        } else {
-            direct_delta
-        };
+        // The affine form is used where it stays small over the face's rows and its rounding bound
+        // stays well under half a column. A nearly horizontal edge has a huge c1, and c0 then cancels
+        // catastrophically; the test at the nearest pixel centre only settles a crossing known to
+        // within half a column, so such an edge is computed directly (the face's row range alone
+        // used to decide, and a face clipped to a band of one or two rows could then take the affine
+        // form and lose pixels that its unclipped rows kept, or gain some).
+        let affine_delta =
+            direct_delta.max(1e-14 * (2.0 * e.ax.abs() + c1.abs() * (e.ay.abs() + extent + 2.0) + 2.0 * extent + 8.0));
+        let affine = (c0 + c1 * py_lo).abs().max((c0 + c1 * py_hi).abs()) < TWO_POW_50 && affine_delta < 0.25;
+        let delta = if affine { affine_delta } else { direct_delta };
         Line { inv, c0, c1, affine, delta }
     });
     // Edges whose crossing is the same in every row (vertical ones: dx = 0 makes r = 0, so both the
@@ -751,27 +754,31 @@ mod tests {
         assert!(FaceSetup::new([proj(0.0, 0.0), behind, proj(2.0, 0.0)]).is_none());
     }
 
-    /// The runs of `raster_face` against the per-pixel fill-rule test over the whole box.
-    fn check_runs_match_per_pixel_test(q: [DVec2; 3], width: usize, height: usize) -> usize {
+    /// The runs of `raster_face` against the per-pixel fill-rule test over the whole box, for all rows
+    /// and for the face clipped to the band of rows `band` (as the parallel path draws it).
+    fn check_runs_match_per_pixel_test(q: [DVec2; 3], width: usize, height: usize, band: (usize, usize)) -> usize {
         let Some(s) = FaceSetup::from_visible(q, [1.0, 0.5, 0.25]) else {
             return 0;
         };
         let Some(bbox) = pixel_box(q, width, height) else {
             return 0;
         };
-        let mut from_runs = vec![false; width * height];
-        raster_face(&s, bbox, (0, height - 1), width.max(height) as f64, |sp| {
-            for c in sp.lo..=sp.hi {
-                assert!(!from_runs[sp.row * width + c], "pixel in two runs");
-                from_runs[sp.row * width + c] = true;
-            }
-        });
         let mut n = 0;
-        for r in 0..height {
-            for c in 0..width {
-                let expect = s.covers(Camera::pixel_center(r, c));
-                assert_eq!(from_runs[r * width + c], expect, "face {q:?}, pixel ({r}, {c})");
-                n += expect as usize;
+        for rows in [(0, height - 1), band] {
+            let mut from_runs = vec![false; width * height];
+            raster_face(&s, bbox, rows, width.max(height) as f64, |sp| {
+                assert!(rows.0 <= sp.row && sp.row <= rows.1, "run outside the rows asked for");
+                for c in sp.lo..=sp.hi {
+                    assert!(!from_runs[sp.row * width + c], "pixel in two runs");
+                    from_runs[sp.row * width + c] = true;
+                }
+            });
+            for r in rows.0..=rows.1 {
+                for c in 0..width {
+                    let expect = s.covers(Camera::pixel_center(r, c));
+                    assert_eq!(from_runs[r * width + c], expect, "face {q:?}, rows {rows:?}, pixel ({r}, {c})");
+                    n += expect as usize;
+                }
             }
         }
         n
@@ -783,20 +790,32 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let (w, h) = (40usize, 30usize);
         let mut covered = 0;
-        for trial in 0..3000 {
+        for trial in 0..4000 {
             // Vertices on the half-pixel lattice (edges through pixel centres, exact ties), random
             // positions, and some far outside the image.
-            let mut q: [DVec2; 3] = std::array::from_fn(|_| match trial % 4 {
+            let mut q: [DVec2; 3] = std::array::from_fn(|_| match trial % 5 {
                 0 => DVec2::new(rng.random_range(-6..90) as f64 * 0.5, rng.random_range(-6..70) as f64 * 0.5),
                 1 => DVec2::new(rng.random_range(-5.0..45.0), rng.random_range(-5.0..35.0)),
                 _ => DVec2::new(rng.random_range(-1e4..1e4), rng.random_range(-1e4..1e4)),
             });
-            if trial % 4 == 3 {
+            if trial % 5 == 3 {
                 // Nearly horizontal edges far across the image (crossings beyond 2^50 columns).
                 q[1].y = q[0].y + rng.random_range(-1e-12..1e-12);
                 q[2] = DVec2::new(rng.random_range(-5.0..45.0), rng.random_range(-5.0..35.0));
             }
-            covered += check_runs_match_per_pixel_test(q, w, h);
+            if trial % 5 == 4 {
+                // Pixel centres that went through unproject and project (a few ulps off), two of them
+                // in one row: a nearly horizontal edge inside the image, as SD-tri meshes have.
+                let ulps = |rng: &mut rand_chacha::ChaCha8Rng| rng.random_range(-4..=4) as f64 * 1e-14;
+                let row = rng.random_range(0..h) as f64 + 0.5;
+                for (k, v) in q.iter_mut().enumerate() {
+                    let y = if k < 2 { row } else { rng.random_range(0..h) as f64 + 0.5 };
+                    *v = DVec2::new(rng.random_range(0..w) as f64 + 0.5 + ulps(&mut rng), y + ulps(&mut rng));
+                }
+            }
+            let a = rng.random_range(0..h);
+            let band = (a, (a + rng.random_range(0..3)).min(h - 1));
+            covered += check_runs_match_per_pixel_test(q, w, h, band);
         }
         assert!(covered > 100_000, "{covered}");
     }

@@ -417,6 +417,42 @@ fn parallel_rasterization_is_bit_identical_to_serial() {
 }
 
 #[test]
+fn vertices_at_pixel_centres_render_the_same_in_parallel() {
+    // As SD-tri builds its meshes: vertices at pixel centres (unprojected at random depths, so that
+    // they project back a few ulps off), rows of them sharing a pixel row, which makes nearly
+    // horizontal edges; the rows are one band apart, so faces are clipped at every band edge.
+    let cam = camera(700.0, 1024, 1024);
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let n = 64;
+    let mut vertices = Vec::with_capacity(n * n);
+    for r in 0..n {
+        let v = (16 * r + rng.random_range(0..3)) as f64 + 0.5;
+        for c in 0..n {
+            let u = (16 * c + rng.random_range(0..12)) as f64 + 0.5;
+            vertices.push(cam.unproject(DVec2::new(u, v), rng.random_range(50.0..90.0)));
+        }
+    }
+    let mut faces = Vec::with_capacity(2 * (n - 1) * (n - 1));
+    for r in 0..n - 1 {
+        for c in 0..n - 1 {
+            let (a, b, d, e) = ((r * n + c) as u32, (r * n + c + 1) as u32, ((r + 1) * n + c) as u32, ((r + 1) * n + c + 1) as u32);
+            faces.push([a, d, b]);
+            faces.push([b, d, e]);
+        }
+    }
+    let mesh = TriMesh::new(vertices, faces).unwrap();
+    let serial = rasterize_with(&mesh, &cam, &RasterOptions { parallel: false, ..Default::default() }).unwrap();
+    let parallel = rasterize_with(&mesh, &cam, &RasterOptions { parallel: true, ..Default::default() }).unwrap();
+    let differ = (0..serial.len()).filter(|&i| serial.face_ids()[i] != parallel.face_ids()[i]).count();
+    assert_eq!(differ, 0, "pixels whose face differs between the serial and parallel paths");
+    assert_eq!(serial.depth(), parallel.depth());
+    // Closed in the image: every pixel centre strictly inside the mesh's outline is hit exactly once.
+    let counts = coverage_counts(&mesh, &cam, &RasterOptions::default()).unwrap();
+    assert!(counts.iter().all(|&k| k <= 1), "a pixel covered twice");
+    assert_eq!(counts.iter().filter(|&&k| k == 1).count(), serial.face_ids().iter().filter(|&&f| f != NO_FACE).count());
+}
+
+#[test]
 fn a_large_image_of_few_faces_renders_the_same_in_parallel() {
     // 2^20 pixels of a 32 x 32 grid: parallel by image size rather than face count.
     let cam = camera(900.0, 1024, 1024);
