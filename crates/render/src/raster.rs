@@ -403,18 +403,20 @@ fn round_half_even(x: f64) -> f64 {
     (x + MAGIC) - MAGIC
 }
 
-/// Rasterizes the faces `ids` into the band of image rows `rows` (inclusive), calling
-/// `plot(face, span)` for every run of covered pixels, faces in the order given.
-#[inline(always)]
-fn raster_band(
-    proj: &[Projected],
-    faces: &[[u32; 3]],
-    ids: impl Iterator<Item = u32>,
-    rows: (usize, usize),
+/// What every band of one rasterization shares: the projected vertices, the faces, the image size.
+#[derive(Clone, Copy)]
+struct Scene<'a> {
+    proj: &'a [Projected],
+    faces: &'a [[u32; 3]],
     width: usize,
     height: usize,
-    mut plot: impl FnMut(u32, Span),
-) {
+}
+
+/// Rasterizes the faces `ids` of `scene` into the band of image rows `rows` (inclusive), calling
+/// `plot(face, span)` for every run of covered pixels, faces in the order given.
+#[inline(always)]
+fn raster_band(scene: Scene<'_>, ids: impl Iterator<Item = u32>, rows: (usize, usize), mut plot: impl FnMut(u32, Span)) {
+    let Scene { proj, faces, width, height } = scene;
     let extent = width.max(height) as f64;
     for f in ids {
         let [a, b, c] = faces[f as usize];
@@ -442,7 +444,8 @@ struct Bins {
 }
 
 impl Bins {
-    fn new(proj: &[Projected], faces: &[[u32; 3]], width: usize, height: usize) -> Self {
+    fn new(scene: Scene<'_>) -> Self {
+        let Scene { proj, faces, width, height } = scene;
         let n_bands = height.div_ceil(BAND_ROWS);
         let chunk = (faces.len() / (8 * rayon::current_num_threads()).max(1)).max(PARALLEL_MIN_ITEMS / 4);
         let bin_chunk = |(ci, fs): (usize, &[[u32; 3]])| {
@@ -567,6 +570,7 @@ fn draw(
     let n_pixels = check_inputs(mesh, camera, opts)?;
     let (width, height) = (camera.width as usize, camera.height as usize);
     let proj = project_all(mesh, camera, opts.near_m, parallel);
+    let scene = Scene { proj: &proj, faces: &mesh.faces, width, height };
     // The z-buffer holds inverse depth (no division per fragment) and is turned into depth in place.
     let (mut face, mut inv_depth) = if parallel {
         let mut inv_depth: Vec<f64> = Vec::with_capacity(n_pixels);
@@ -582,7 +586,7 @@ fn draw(
     };
     if parallel {
         // Rasterising and converting run band by band on every core.
-        let bins = Bins::new(&proj, &mesh.faces, width, height);
+        let bins = Bins::new(scene);
         let band = BAND_ROWS * width;
         let face_bands: Vec<Option<&mut [u32]>> = match &mut face {
             Some(f) => f.chunks_mut(band).map(Some).collect(),
@@ -590,32 +594,29 @@ fn draw(
         };
         inv_depth.par_chunks_mut(band).zip(face_bands).enumerate().for_each(|(b, (zbuf, fbuf))| {
             let rows = (b * BAND_ROWS, ((b + 1) * BAND_ROWS).min(height) - 1);
-            draw_band(&proj, &mesh.faces, bins.band(b), rows, width, height, fbuf, zbuf);
+            draw_band(scene, bins.band(b), rows, fbuf, zbuf);
         });
     } else {
         let all = 0..mesh.faces.len() as u32;
-        draw_band(&proj, &mesh.faces, all, (0, height - 1), width, height, face.as_deref_mut(), &mut inv_depth);
+        draw_band(scene, all, (0, height - 1), face.as_deref_mut(), &mut inv_depth);
     }
     Ok((face, inv_depth))
 }
 
 /// Rasterizes the faces `ids` into the cleared buffers of the image rows `rows` (the face ids only
 /// when `fbuf` is given) and turns the band's inverse depths into depths.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn draw_band(
-    proj: &[Projected],
-    faces: &[[u32; 3]],
+    scene: Scene<'_>,
     ids: impl Iterator<Item = u32>,
     rows: (usize, usize),
-    width: usize,
-    height: usize,
     fbuf: Option<&mut [u32]>,
     zbuf: &mut [f64],
 ) {
+    let width = scene.width;
     match fbuf {
-        Some(fbuf) => raster_band(proj, faces, ids, rows, width, height, depth_test(fbuf, zbuf, rows.0, width)),
-        None => raster_band(proj, faces, ids, rows, width, height, depth_max(zbuf, rows.0, width)),
+        Some(fbuf) => raster_band(scene, ids, rows, depth_test(fbuf, zbuf, rows.0, width)),
+        None => raster_band(scene, ids, rows, depth_max(zbuf, rows.0, width)),
     }
     // Branch-free so that it vectorises.
     for z in zbuf.iter_mut() {
@@ -675,7 +676,8 @@ pub fn coverage_counts(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) ->
     let (width, height) = (camera.width as usize, camera.height as usize);
     let proj = project_all(mesh, camera, opts.near_m, opts.parallel);
     let mut count = vec![0u32; n_pixels];
-    raster_band(&proj, &mesh.faces, 0..mesh.faces.len() as u32, (0, height - 1), width, height, |_, s| {
+    let scene = Scene { proj: &proj, faces: &mesh.faces, width, height };
+    raster_band(scene, 0..mesh.faces.len() as u32, (0, height - 1), |_, s| {
         count[s.row * width + s.lo..=s.row * width + s.hi].iter_mut().for_each(|c| *c += 1);
     });
     Ok(count)
