@@ -275,7 +275,7 @@ fn raster_face(s: &FaceSetup, bbox: [usize; 4], rows: (usize, usize), extent: f6
     }
     // Column bounds stay in f64 (small integers, exact) until the run is emitted.
     let (c_lo, c_hi) = (bbox[2] as i64 as f64, bbox[3] as i64 as f64);
-    let (py_lo, py_hi) = (r_lo as i64 as f64 + 0.5, r_hi as i64 as f64 + 0.5);
+    let py_lo = r_lo as i64 as f64 + 0.5;
     // Edge k meets a row at t = ax + r / dy - 0.5 in column units (r = dx (py - ay)). Its rounding
     // error, relative to the crossing that the exact edge test implies, is below ~8 eps (2 |ax| +
     // 2 |t| + 3) computed directly, and below ~9 eps (|ax| + |c1| (|ay| + |py|) + |t| + 1) as the
@@ -287,15 +287,16 @@ fn raster_face(s: &FaceSetup, bbox: [usize; 4], rows: (usize, usize), extent: f6
         let inv = if e.dy != 0.0 { 1.0 / e.dy } else { 0.0 };
         let c1 = e.dx * inv;
         let c0 = e.ax - 0.5 - c1 * e.ay;
-        // The affine form is used where it stays small over the face's rows and its rounding bound
-        // stays well under half a column. A nearly horizontal edge has a huge c1, and c0 then cancels
-        // catastrophically; the test at the nearest pixel centre only settles a crossing known to
-        // within half a column, so such an edge is computed directly (the face's row range alone
-        // used to decide, and a face clipped to a band of one or two rows could then take the affine
-        // form and lose pixels that its unclipped rows kept, or gain some).
+        // The affine form is used where its rounding bound stays well under half a column. A nearly
+        // horizontal edge has a huge c1, and c0 then cancels catastrophically; the test at the nearest
+        // pixel centre only settles a crossing known to within half a column, so such an edge is
+        // computed directly. (The face's row range used to decide, and a face clipped to a band of
+        // one or two rows could then take the affine form and lose or gain pixels against the fill
+        // rule.) The bound also keeps the affine crossing far below 2^50 on every row of the image:
+        // |c0 + c1 py| <= |ax| + 0.5 + |c1| (|ay| + extent) < 2.5e13.
         let affine_delta =
             direct_delta.max(1e-14 * (2.0 * e.ax.abs() + c1.abs() * (e.ay.abs() + extent + 2.0) + 2.0 * extent + 8.0));
-        let affine = (c0 + c1 * py_lo).abs().max((c0 + c1 * py_hi).abs()) < TWO_POW_50 && affine_delta < 0.25;
+        let affine = affine_delta < 0.25;
         let delta = if affine { affine_delta } else { direct_delta };
         Line { inv, c0, c1, affine, delta }
     });
@@ -532,24 +533,28 @@ pub fn rasterize(mesh: &TriMesh, camera: &Camera) -> Result<Fragments, RenderErr
 /// exactly in depth keep the lower face id. The result is bit-identical with and without
 /// `opts.parallel`.
 pub fn rasterize_with(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> Result<Fragments, RenderError> {
-    let parallel = runs_parallel(mesh, camera, opts);
-    let (face, depth) = in_pool(parallel, || draw(mesh, camera, opts, parallel, true))?;
+    let (face, depth) = draw(mesh, camera, opts, true)?;
     Ok(Fragments::from_buffers(camera, face.unwrap_or_default(), depth, mesh, opts))
 }
 
 /// The depth image alone: what [`rasterize_with`] gives as [`Fragments::depth`], bit for bit, without
 /// the face-id buffer (a third less memory traffic, and a depth test that vectorises).
 pub(crate) fn depth_only(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> Result<Vec<f64>, RenderError> {
-    let parallel = runs_parallel(mesh, camera, opts);
-    Ok(in_pool(parallel, || draw(mesh, camera, opts, parallel, false))?.1)
+    Ok(draw(mesh, camera, opts, false)?.1)
 }
 
-/// Runs `job` inside the thread pool when parallel. Called from outside it, the whole job is handed
-/// over once: each parallel pass started from outside would wait for the pool on its own (about
-/// 0.1 ms each on the 2-core reference machine).
-fn in_pool<R: Send>(parallel: bool, job: impl FnOnce() -> R + Send) -> R {
+/// Face ids (when `faces` is asked for) and depth per pixel, band-parallel when [`runs_parallel`].
+/// A parallel job called from outside the thread pool is handed over whole, once: each parallel pass
+/// started from outside would wait for the pool on its own (about 0.1 ms each on the 2-core
+/// reference machine).
+fn draw(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions, faces: bool) -> Result<Buffers, RenderError> {
+    let parallel = runs_parallel(mesh, camera, opts);
+    let job = || draw_here(mesh, camera, opts, parallel, faces);
     if parallel && rayon::current_thread_index().is_none() { rayon::scope(|_| job()) } else { job() }
 }
+
+/// Face ids (when asked for) and depth per pixel.
+type Buffers = (Option<Vec<u32>>, Vec<f64>);
 
 /// Whether rasterizing `mesh` through `camera` runs in parallel (see [`PARALLEL_MIN_PIXELS`]).
 fn runs_parallel(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> bool {
@@ -559,14 +564,14 @@ fn runs_parallel(mesh: &TriMesh, camera: &Camera, opts: &RasterOptions) -> bool 
         && (n_pixels >= PARALLEL_MIN_PIXELS as u64 || mesh.faces.len() >= PARALLEL_MIN_ITEMS)
 }
 
-/// Face ids (when `faces` is asked for) and depth per pixel, band-parallel when `parallel`.
-fn draw(
+/// [`draw`] on the current thread (band-parallel from it when `parallel`).
+fn draw_here(
     mesh: &TriMesh,
     camera: &Camera,
     opts: &RasterOptions,
     parallel: bool,
     faces: bool,
-) -> Result<(Option<Vec<u32>>, Vec<f64>), RenderError> {
+) -> Result<Buffers, RenderError> {
     let n_pixels = check_inputs(mesh, camera, opts)?;
     let (width, height) = (camera.width as usize, camera.height as usize);
     let proj = project_all(mesh, camera, opts.near_m, parallel);
