@@ -21,6 +21,7 @@ fn bench(c: &mut Criterion) {
             extent: traj.ground_extent(&camera, -40.0).unwrap().expand(20.0),
             terrain_spacing_m: 1.0,
             max_building_m: 60.0,
+            family: terramesh_synth::world::AppearanceFamily::Summer,
         })
         .unwrap();
         let settings = RenderSettings { supersample: 2, shadow_map_px: shadow, parallel: true };

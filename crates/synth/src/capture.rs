@@ -93,15 +93,15 @@ impl CaptureSpec {
     }
 
     /// A small drone camera on a breezy day: a third of a stop of exposure jitter, 3 % white balance,
-    /// 25 % vignetting, slight blur, visible noise, JPEG at 90, foliage moving by 0.4 m between
+    /// 25 % vignetting, slight blur (0.4 px defocus, motion streaks up to 1 px), visible noise, JPEG at 90, foliage moving by 0.4 m between
     /// exposures, and photogrammetric holes.
     pub fn drone() -> Self {
         Self {
             exposure_jitter_stops: 0.3,
             white_balance_jitter: 0.03,
             vignetting: 0.25,
-            defocus_blur_px: 0.6,
-            motion_blur_px: 1.5,
+            defocus_blur_px: 0.4,
+            motion_blur_px: 1.0,
             shot_noise: 0.03,
             read_noise: 0.004,
             jpeg_quality: Some(90),

@@ -20,15 +20,16 @@ use crate::dsm::{Dsm, DsmMeta};
 use terramesh_data::layout::{SPARSE_COUNTS, Sequence, frame_id};
 use crate::noise::derive_seed;
 use crate::render::{RenderSettings, SceneMotion, render_frame_moving, view_rect};
-use crate::sfm::{ExtraNoise, SfmConfig, SfmEvent, SfmJob, SfmOutput};
+use crate::sfm::{SfmConfig, SfmEvent, SfmJob, SfmOutput};
+use crate::realism::{ProfileAccumulator, ProfiledPoint, RealismAccumulator, RealismSummary};
 use crate::sparse::{Dropped, Measurement, NoiseStats, pair_up, random_pixels, select};
 use crate::trajectory::{Trajectory, TrajectorySpec};
-use crate::world::{Rect, SceneKind, SceneStats, World, WorldParams};
+use crate::world::{AppearanceFamily, Rect, SceneKind, SceneStats, World, WorldParams};
 use crate::{SynthError, Result};
 
 /// Bumped whenever generated content changes for the same parameters (it is part of every
 /// fingerprint, so a re-run after such a change regenerates instead of mixing versions).
-pub const GENERATOR_VERSION: u32 = 3;
+pub const GENERATOR_VERSION: u32 = 4;
 
 /// Dataset sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -143,6 +144,41 @@ pub struct SplitSpec {
     pub name: String,
     /// Number of sequences.
     pub sequences: usize,
+    /// Scene kinds of this split's sequences (cycled as [`GenConfig::scene_kinds`] are); empty: the
+    /// dataset's. A cross-domain split names a kind that the training split never has.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scene_kinds: Vec<SceneKind>,
+    /// Appearance families of this split's sequences (cycled); empty: the dataset's
+    /// [`GenConfig::families`].
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub families: Vec<AppearanceFamily>,
+}
+
+impl SplitSpec {
+    /// A split of `sequences` sequences with the dataset's kinds and families.
+    pub fn new(name: &str, sequences: usize) -> Self {
+        Self { name: name.to_string(), sequences, scene_kinds: Vec::new(), families: Vec::new() }
+    }
+
+    /// A cross-domain split: only `scene_kinds` and `families`.
+    pub fn held_out(name: &str, sequences: usize, scene_kinds: &[SceneKind], families: &[AppearanceFamily]) -> Self {
+        Self { name: name.to_string(), sequences, scene_kinds: scene_kinds.to_vec(), families: families.to_vec() }
+    }
+}
+
+/// The appearance families of the training presets' in-domain splits.
+pub const TRAIN_FAMILIES: [AppearanceFamily; 4] =
+    [AppearanceFamily::Summer, AppearanceFamily::Spring, AppearanceFamily::Autumn, AppearanceFamily::Overcast];
+
+/// The families held out of training for the cross-domain splits (`val-xd`, `test-xd`): a dry summer
+/// (bleached vegetation, hard shadows) and late winter (bare crowns, low sun, haze, low saturation).
+pub const HELD_OUT_FAMILIES: [AppearanceFamily; 2] = [AppearanceFamily::Dry, AppearanceFamily::Winter];
+
+/// The world kind held out of training for the cross-domain splits.
+pub const HELD_OUT_KIND: SceneKind = SceneKind::Campus;
+
+fn default_families() -> Vec<AppearanceFamily> {
+    vec![AppearanceFamily::Summer]
 }
 
 /// Everything that determines a generated dataset.
@@ -152,8 +188,13 @@ pub struct GenConfig {
     pub seed: u64,
     /// Splits in order; sequences are numbered across them.
     pub splits: Vec<SplitSpec>,
-    /// Scene kinds, cycled over the sequences (sequence i gets kinds[i % len]).
+    /// Scene kinds, cycled over the sequences (sequence i gets kinds[i % len]) of every split that
+    /// names none of its own.
     pub scene_kinds: Vec<SceneKind>,
+    /// Appearance families, cycled over the sequences (sequence i gets families[i % len]) of every
+    /// split that names none of its own.
+    #[serde(default = "default_families")]
+    pub families: Vec<AppearanceFamily>,
     /// Camera and depth encoding. Its depth scale is the dataset's (one for all sequences).
     pub camera: CameraSpec,
     /// Camera models cycled over the sequences of each split (the `j`-th sequence of a split gets
@@ -184,13 +225,16 @@ pub struct GenConfig {
 impl GenConfig {
     /// A preset (WHU-like camera, structure from motion on).
     pub fn preset(preset: Preset) -> Self {
-        let split = |name: &str, sequences| SplitSpec { name: name.to_string(), sequences };
+        let split = SplitSpec::new;
+        // The cross-domain splits of the training presets: a world kind and families training never sees.
+        let xd = |name: &str, sequences| SplitSpec::held_out(name, sequences, &[HELD_OUT_KIND], &HELD_OUT_FAMILIES);
         let paper = TrajectorySpec::paper();
         match preset {
             Preset::Tiny => Self {
                 seed: 0,
                 splits: vec![split("train", 1), split("test", 1)],
                 scene_kinds: vec![SceneKind::Suburban, SceneKind::Urban],
+                families: default_families(),
                 camera: CameraSpec::whu().resized(256, 256),
                 trajectory: TrajectorySpec { per_row: 3, rows: 3, ..paper },
                 sparse_counts: SPARSE_COUNTS.to_vec(),
@@ -213,6 +257,7 @@ impl GenConfig {
                 seed: 0,
                 splits: vec![split("train", 14), split("val", 2), split("test", 4)],
                 scene_kinds: SceneKind::ALL.to_vec(),
+                families: TRAIN_FAMILIES.to_vec(),
                 camera: CameraSpec::whu(),
                 trajectory: paper,
                 sparse_counts: SPARSE_COUNTS.to_vec(),
@@ -227,15 +272,17 @@ impl GenConfig {
             // SensatUrban scanned Birmingham's and Cambridge's city centres and campuses.
             Preset::Sensat => Self {
                 seed: 0,
-                splits: vec![split("train", 14), split("val", 2), split("test", 4)],
-                scene_kinds: vec![SceneKind::Campus, SceneKind::Urban, SceneKind::Campus, SceneKind::Suburban, SceneKind::Urban],
+                splits: vec![split("train", 14), split("val", 2), split("test", 4), xd("val-xd", 2), xd("test-xd", 4)],
+                // Campus is held out for the cross-domain splits; urban blocks stand in for it in training.
+                scene_kinds: vec![SceneKind::Urban, SceneKind::Suburban, SceneKind::Urban, SceneKind::Rural],
+                families: TRAIN_FAMILIES.to_vec(),
                 camera: CameraSpec { altitude_range_m: Some([50.0, 90.0]), ..CameraSpec::sensat() },
                 trajectory: TrajectorySpec { attitude_noise_deg: 2.5, ..paper },
                 sparse_counts: SPARSE_COUNTS.to_vec(),
                 terrain_spacing_m: 0.5,
                 dsm_resolution_m: 0.1,
                 render: RenderSettings { supersample: 2, shadow_map_px: 2048, parallel: true },
-                sfm: Some(SfmConfig { extra_noise: Some(ExtraNoise::sensat()), ..SfmConfig::drone() }),
+                sfm: Some(SfmConfig::realistic()),
                 write_meshes: false,
                 camera_mix: Vec::new(),
                 capture: CaptureSpec::drone(),
@@ -243,6 +290,7 @@ impl GenConfig {
             Preset::SensatTiny => Self {
                 splits: vec![split("train", 1), split("test", 1)],
                 scene_kinds: vec![SceneKind::Campus, SceneKind::Urban],
+                families: vec![AppearanceFamily::Summer, AppearanceFamily::Autumn],
                 trajectory: TrajectorySpec { per_row: 3, rows: 3, ..Self::preset(Preset::Sensat).trajectory },
                 ..Self::preset(Preset::Sensat)
             },
@@ -250,16 +298,16 @@ impl GenConfig {
                 let sensat = CameraSpec { altitude_range_m: Some([50.0, 80.0]), ..CameraSpec::sensat() }.resized(256, 256);
                 let whu = CameraSpec { depth_scale: 100.0, ..CameraSpec::whu() }.resized(256, 256);
                 Self {
-                    splits: vec![split("train", 10), split("val", 2), split("test", 4)],
-                    // Five kinds against two cameras: every kind is flown with both.
-                    scene_kinds: vec![SceneKind::Campus, SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural, SceneKind::Campus],
+                    splits: vec![split("train", 10), split("val", 2), split("test", 4), xd("val-xd", 2), xd("test-xd", 4)],
+                    // Three kinds against two cameras: every kind is flown with both; campus is held out.
+                    scene_kinds: vec![SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural],
                     camera: sensat,
                     camera_mix: vec![sensat, whu],
                     trajectory: TrajectorySpec { per_row: 6, rows: 5, ..Self::preset(Preset::Sensat).trajectory },
                     terrain_spacing_m: 1.0,
                     dsm_resolution_m: 0.25,
                     render: RenderSettings { supersample: 2, shadow_map_px: 1024, parallel: true },
-                    sfm: Some(SfmConfig { image_scale: 2, extra_noise: Some(ExtraNoise::sensat()), ..SfmConfig::drone() }),
+                    sfm: Some(SfmConfig { image_scale: 2, ..SfmConfig::realistic() }),
                     ..Self::preset(Preset::Sensat)
                 }
             }
@@ -300,6 +348,9 @@ impl GenConfig {
         if self.scene_kinds.is_empty() {
             return Err(SynthError::bad_parameter("scene_kinds", "[]", "need at least one scene kind"));
         }
+        if self.families.is_empty() {
+            return Err(SynthError::bad_parameter("families", "[]", "need at least one appearance family"));
+        }
         if self.sparse_counts.is_empty() || self.sparse_counts.contains(&0) {
             return Err(SynthError::bad_parameter("sparse_counts", format!("{:?}", self.sparse_counts), "need one or more N > 0"));
         }
@@ -312,6 +363,12 @@ impl GenConfig {
             }
             if let Some(extra) = &sfm.extra_noise {
                 extra.validate()?;
+            }
+            if let Some(d) = &sfm.densify {
+                d.validate()?;
+            }
+            if let Some(n) = &sfm.structured_noise {
+                n.validate()?;
             }
         }
         if !(self.terrain_spacing_m >= 0.1 && self.terrain_spacing_m <= 20.0) {
@@ -329,7 +386,10 @@ impl GenConfig {
         for split in &self.splits {
             for j in 0..split.sequences {
                 let index = out.len();
-                let kind = self.scene_kinds[index % self.scene_kinds.len()];
+                let kinds = if split.scene_kinds.is_empty() { &self.scene_kinds } else { &split.scene_kinds };
+                let families = if split.families.is_empty() { &self.families } else { &split.families };
+                let kind = kinds[index % kinds.len()];
+                let family = families[index % families.len()];
                 let world_seed = derive_seed(self.seed, 1000 + index as u64);
                 let model = if self.camera_mix.is_empty() { self.camera } else { self.camera_mix[j % self.camera_mix.len()] };
                 out.push(SequencePlan {
@@ -337,6 +397,7 @@ impl GenConfig {
                     split: split.name.clone(),
                     name: format!("{index:03}_{}", kind.name()),
                     kind,
+                    family,
                     world_seed,
                     camera: model.for_sequence(derive_seed(world_seed, 4)),
                 });
@@ -359,6 +420,9 @@ pub struct SequencePlan {
     pub name: String,
     /// Scene kind.
     pub kind: SceneKind,
+    /// Appearance family its capture conditions are drawn from.
+    #[serde(default = "AppearanceFamily::default_family")]
+    pub family: AppearanceFamily,
     /// Seed of its world, trajectory and sampling.
     pub world_seed: u64,
     /// Its camera, flying height fixed (see [`CameraSpec::for_sequence`]).
@@ -434,12 +498,15 @@ pub struct SfmRecord {
     /// Noise of all triangulated keyframe points after the centre similarity alone, against the
     /// ground truth at their pixels (what [`crate::sfm::Alignment::Centres`] would have written).
     pub centres_only_noise: Option<NoiseStats>,
-    /// Noise of all triangulated keyframe points as aligned, before any [`ExtraNoise`] top-up:
+    /// Noise of all triangulated keyframe points as aligned, before any top-up ([`crate::sfm::ExtraNoise`], [`crate::realism`]):
     /// what the pipeline alone measured.
     #[serde(default)]
     pub pipeline_noise: Option<NoiseStats>,
     /// The rigid correction of the depth refinement: translation (metres) and rotation (degrees).
     pub refinement: Option<[f64; 2]>,
+    /// Points added by the [`crate::realism::Densify`] top-up.
+    #[serde(default)]
+    pub densified: usize,
 }
 
 /// What was written for one frame.
@@ -533,11 +600,15 @@ pub struct SequenceManifest {
     /// Fraction of the keyframes' pixels without data (depth 0, black RGB), as written.
     #[serde(default)]
     pub hole_fraction: f64,
-    /// What the pipeline alone measured, before any [`ExtraNoise`] top-up (see
+    /// What the pipeline alone measured, before any top-up ([`crate::sfm::ExtraNoise`], [`crate::realism`]) (see
     /// [`SfmRecord::pipeline_noise`]): median over keyframes of their median relative error, and
     /// the fraction of all their points more than 5 % off. `None` without SfM.
     #[serde(default)]
     pub pipeline_noise: Option<PipelineNoise>,
+    /// The real-data tables of DESIGN.md measured on the sequence as written (see
+    /// [`crate::realism`]).
+    #[serde(default)]
+    pub realism: RealismSummary,
 }
 
 /// Summary of [`SfmRecord::pipeline_noise`] over a sequence.
@@ -577,6 +648,9 @@ pub struct Manifest {
     /// The depth scale of every depth PNG of the dataset (values per metre).
     #[serde(default)]
     pub depth_scale: f64,
+    /// The real-data tables of DESIGN.md per split.
+    #[serde(default)]
+    pub realism_by_split: BTreeMap<String, RealismSummary>,
 }
 
 impl Manifest {
@@ -710,12 +784,16 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
         noise_by_split_and_camera: BTreeMap::new(),
         hole_fraction: 0.0,
         depth_scale: config.camera.depth_scale,
+        realism_by_split: BTreeMap::new(),
     };
+    let mut realism: BTreeMap<String, RealismAccumulator> = BTreeMap::new();
     let mut by_group: BTreeMap<String, BTreeMap<usize, Vec<(f64, f64)>>> = BTreeMap::new();
     let mut timing = Vec::new();
     let mut all_pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
     for plan in config.sequences() {
-        let (entry, t, pairs) = generate_sequence(config, &plan, out_dir, progress)?;
+        let (entry, t, pairs, seq_realism) = generate_sequence(config, &plan, out_dir, progress)?;
+        realism.entry(plan.split.clone()).or_default().merge(&seq_realism);
+        manifest.realism_by_split = realism.iter().map(|(k, v)| (k.clone(), v.finish())).collect();
         // A contact sheet drawn before frames were re-rendered or re-sampled shows the old data.
         let sheet = crate::preview::sheet_path(out_dir, &plan.split, &plan.name);
         if (t.rendered > 0 || t.sparse_written > 0) && sheet.is_file() {
@@ -753,7 +831,7 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
     Ok(GenReport { manifest, timing })
 }
 
-type SequenceOutcome = (SequenceManifest, SequenceTiming, BTreeMap<usize, Vec<(f64, f64)>>);
+type SequenceOutcome = (SequenceManifest, SequenceTiming, BTreeMap<usize, Vec<(f64, f64)>>, RealismAccumulator);
 
 fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, progress: &dyn Progress) -> Result<SequenceOutcome> {
     let camera = plan.camera.camera()?;
@@ -775,6 +853,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         extent,
         terrain_spacing_m: config.terrain_spacing_m,
         max_building_m: plan.max_building_m(),
+        family: plan.family,
     })?;
     timing.world_s = t.elapsed().as_secs_f64();
 
@@ -876,7 +955,8 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         .collect();
     let poses: BTreeMap<String, Pose> =
         trajectory.keyframes.iter().map(|k| (format!("{}.png", ids[k.index]), k.world_from_camera)).collect();
-    let mut writer = SparseWriter { config, seq: &seq, plan, ids: &ids, poses: &poses, state: &mut state, state_path: &state_path, sparse_fp: &sparse_fp };
+    let mut writer =
+        SparseWriter { config, seq: &seq, plan, ids: &ids, poses: &poses, world: &world, state: &mut state, state_path: &state_path, sparse_fp: &sparse_fp };
     if !pending.is_empty() {
         match &config.sfm {
             Some(sfm) => {
@@ -984,6 +1064,7 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         empty_px += d.depth_m.len() - d.valid_count();
     }
     let hole_fraction = empty_px as f64 / (ids.len() * (camera.width * camera.height) as usize).max(1) as f64;
+    let realism = realism_of(config, &seq, &ids, &trajectory, &camera)?;
     for &n in &config.sparse_counts {
         let mut s = SparseSummary { min_points: usize::MAX, ..Default::default() };
         let mut pairs = Vec::new();
@@ -1058,8 +1139,35 @@ fn generate_sequence(config: &GenConfig, plan: &SequencePlan, out_dir: &Path, pr
         centres_only_median_abs_error_m,
         hole_fraction,
         pipeline_noise,
+        realism: realism.finish(),
     };
-    Ok((entry, timing, pairs_by_n))
+    Ok((entry, timing, pairs_by_n, realism))
+}
+
+/// The real-data tables of a sequence's files as written: its images, and, with SfM, where its
+/// `Pcds_N` points are and how their errors are shaped (N = 1000 where generated, else the largest).
+fn realism_of(config: &GenConfig, seq: &Sequence, ids: &[String], trajectory: &Trajectory, camera: &Camera) -> Result<RealismAccumulator> {
+    let n = if config.sparse_counts.contains(&1000) { 1000 } else { config.sparse_counts.iter().copied().max().unwrap_or(0) };
+    let mut acc = RealismAccumulator { points_n: n, profile: config.sfm.as_ref().map(|_| ProfileAccumulator::default()), ..Default::default() };
+    for (k, id) in ids.iter().enumerate() {
+        let depth = seq.read_depth(id)?;
+        let image = seq.read_image(id)?;
+        let valid: Vec<bool> = depth.depth_m.iter().map(|&d| d > 0.0).collect();
+        acc.images.add(&image, Some(&valid));
+        if let Some(profile) = &mut acc.profile {
+            let noisy = seq.read_sparse(id, n, true)?;
+            let gt = seq.read_sparse(id, n, false)?;
+            let points: Vec<ProfiledPoint> = noisy
+                .points
+                .iter()
+                .zip(&gt.points)
+                .map(|(a, b)| ProfiledPoint { row: a.row, col: a.col, measured_m: a.depth_m, truth_m: b.depth_m })
+                .collect();
+            let structure = crate::realism::structure_mask(&depth, camera, &trajectory.keyframes[k].world_from_camera);
+            profile.add(&points, &depth, &structure)?;
+        }
+    }
+    Ok(acc)
 }
 
 /// Writes the sparse depth of one frame and records it.
@@ -1069,6 +1177,7 @@ struct SparseWriter<'a> {
     plan: &'a SequencePlan,
     ids: &'a [String],
     poses: &'a BTreeMap<String, Pose>,
+    world: &'a World,
     state: &'a mut SequenceState,
     state_path: &'a Path,
     sparse_fp: &'a [String],
@@ -1140,11 +1249,27 @@ impl SparseWriter<'_> {
             centres_only_noise,
             pipeline_noise,
             refinement,
+            densified: 0,
         };
         match aligned {
             Ok(mut a) => {
+                let mut record = record;
                 if let Some(extra) = &sfm.extra_noise {
                     extra.apply(&mut a.measurements, derive_seed(self.frame_seed(k), 7));
+                }
+                if sfm.densify.is_some() || sfm.structured_noise.is_some() {
+                    let pose = self.poses[&format!("{}.png", self.ids[k])];
+                    let image = self.seq.read_image(&self.ids[k])?;
+                    let structure = crate::realism::structure_mask(&gt, &camera, &pose);
+                    let surfaces = crate::render::surface_map(self.world, &camera, &pose)?;
+                    let glass: Vec<bool> = surfaces.iter().map(|s| s.is_some_and(|s| self.world.is_glass(s))).collect();
+                    let scene = crate::realism::KeyframeScene { depth: &gt, image: &image, structure: &structure, glass: &glass };
+                    if let Some(d) = &sfm.densify {
+                        record.densified = d.apply(&mut a.measurements, &scene, derive_seed(self.frame_seed(k), 8))?;
+                    }
+                    if let Some(noise) = &sfm.structured_noise {
+                        noise.apply(&mut a.measurements, &scene, derive_seed(self.frame_seed(k), 9))?;
+                    }
                 }
                 self.write_pairs(k, &a.measurements, true, Some(record))
             }
@@ -1167,4 +1292,46 @@ pub fn read_manifest(dataset_dir: &Path) -> Result<Manifest> {
 /// Parses the text of a `manifest.json`; `path` only names it in errors.
 pub fn parse_manifest(text: &str, path: &Path) -> Result<Manifest> {
     serde_json::from_str(text).map_err(|e| SynthError::json(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeSet;
+
+    #[test]
+    fn cross_domain_splits_share_no_family_or_kind_with_training() {
+        for preset in [Preset::Sensat, Preset::TrainCpu] {
+            let c = GenConfig::preset(preset);
+            c.validate().unwrap();
+            let plans = c.sequences();
+            let of = |split: &str| -> (BTreeSet<AppearanceFamily>, BTreeSet<SceneKind>) {
+                let p: Vec<&SequencePlan> = plans.iter().filter(|p| p.split == split).collect();
+                assert!(!p.is_empty(), "{preset:?} has no {split} sequences");
+                (p.iter().map(|p| p.family).collect(), p.iter().map(|p| p.kind).collect())
+            };
+            let (train_f, train_k) = of("train");
+            for split in ["val-xd", "test-xd"] {
+                let (f, k) = of(split);
+                assert!(f.is_disjoint(&train_f), "{preset:?} {split} families {f:?} meet training's {train_f:?}");
+                assert!(k.is_disjoint(&train_k), "{preset:?} {split} kinds {k:?} meet training's {train_k:?}");
+            }
+            // The in-domain splits stay in the training domain, and training sees several families.
+            for split in ["val", "test"] {
+                let (f, k) = of(split);
+                assert!(f.is_subset(&train_f) && k.is_subset(&train_k), "{preset:?} {split}");
+            }
+            assert!(train_f.len() >= 3, "{train_f:?}");
+        }
+        // A split may name its own kinds and families; the dataset's apply otherwise.
+        let mut c = GenConfig::preset(Preset::Tiny);
+        c.splits = vec![SplitSpec::new("train", 2), SplitSpec::held_out("val-xd", 1, &[SceneKind::Rural], &[AppearanceFamily::Winter])];
+        let plans = c.sequences();
+        assert_eq!(plans[2].kind, SceneKind::Rural);
+        assert_eq!(plans[2].family, AppearanceFamily::Winter);
+        assert_eq!(plans[0].family, AppearanceFamily::Summer);
+        let mut bad = c.clone();
+        bad.families.clear();
+        assert!(bad.validate().is_err());
+    }
 }

@@ -17,6 +17,7 @@ mod error;
 pub mod generate;
 pub mod noise;
 pub mod preview;
+pub mod realism;
 pub mod render;
 pub mod sfm;
 pub mod sparse;

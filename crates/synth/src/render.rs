@@ -1,6 +1,7 @@
 //! Renders a keyframe of a world through `terramesh-render`: the dense depth at pixel centres, and an
 //! RGB image shaded from the world's procedural materials under its sun, with cast shadows from a
-//! shadow map and supersampling for anti-aliasing.
+//! shadow map, ambient occlusion, the camera response of the world's appearance and supersampling for
+//! anti-aliasing.
 //!
 //! Colour is evaluated at the exact surface point of every (sub)pixel — the renderer interpolates the
 //! world position and normal as vertex attributes — instead of from a texture image, so the texture
@@ -156,7 +157,7 @@ pub fn render_frame_moving(
         };
         let albedo = world.albedo(surface, p_texture, n);
         let lit = shadow.as_ref().map_or(1.0, |s| s.sunlit(p, n));
-        world.shade(albedo, n, lit)
+        world.shade(albedo, n, lit, world.sky_visibility(p))
     };
     let n_fine = (fine.width * fine.height) as usize;
     let radiance: Vec<[f64; 3]> =
@@ -176,7 +177,7 @@ pub fn render_frame_moving(
                     acc = [acc[0] + s[0], acc[1] + s[1], acc[2] + s[2]];
                 }
             }
-            acc.map(|v| encode_srgb(v * inv))
+            world.appearance.respond(acc.map(|v| v * inv)).map(encode_srgb)
         })
         .collect();
     Ok(RenderedFrame {
@@ -185,6 +186,17 @@ pub fn render_frame_moving(
         surfaces,
         visible_mesh,
     })
+}
+
+/// What every pixel centre of the keyframe seen by `camera` at `world_from_camera` hits (`None`:
+/// nothing), without shading: the surface map the sparse-depth top-ups look up.
+pub fn surface_map(world: &World, camera: &Camera, world_from_camera: &Pose) -> Result<Vec<Option<Surface>>> {
+    let rect = view_rect(world, camera, world_from_camera)?;
+    let view = world.mesh_in(rect);
+    let mesh_cam = view.mesh.transformed(&world_from_camera.inverse());
+    let opts = RasterOptions { near_m: 1e-3, parallel: true };
+    let frags = terramesh_render::rasterize_with(&mesh_cam, camera, &opts).map_err(|e| render_error("surface map", e))?;
+    Ok(frags.face_ids().iter().map(|&f| (f != terramesh_render::NO_FACE).then(|| view.surfaces[f as usize])).collect())
 }
 
 /// The faces of `mesh` listed in `face_ids` (each once, in face order; [`terramesh_render::NO_FACE`]

@@ -75,6 +75,15 @@ pub struct SfmConfig {
     /// (see [`ExtraNoise`]); `None` (the default) writes what COLMAP measured.
     #[serde(default)]
     pub extra_noise: Option<ExtraNoise>,
+    /// Tracked-feature points added where COLMAP found too few, in proportion to the area of
+    /// structures and ground (see [`crate::realism::Densify`]); `None` (the default) adds none.
+    #[serde(default)]
+    pub densify: Option<crate::realism::Densify>,
+    /// Errors shaped like real SfM's, by distance to depth edges, behind the surface, clustered, bad on
+    /// glass (see [`crate::realism::StructuredNoise`]); applied after `extra_noise`. `None` (the
+    /// default) writes what COLMAP measured.
+    #[serde(default)]
+    pub structured_noise: Option<crate::realism::StructuredNoise>,
 }
 
 /// An extra-noise model applied to every aligned SfM depth, fitted to a real SensatUrban-derived
@@ -150,6 +159,8 @@ impl Default for SfmConfig {
             alignment: Alignment::CentresThenDepth,
             image_scale: 1,
             extra_noise: None,
+            densify: None,
+            structured_noise: None,
         }
     }
 }
@@ -162,6 +173,16 @@ impl SfmConfig {
     /// the 1000 the layout wants).
     pub fn drone() -> Self {
         Self { peak_threshold: 0.002, max_num_features: 8192, init_min_tri_angle_deg: 4.0, ..Self::default() }
+    }
+
+    /// [`SfmConfig::drone`] with the top-ups that give real SfM's statistics where COLMAP on generated
+    /// worlds cannot: [`crate::realism::Densify::sensat`] and [`crate::realism::StructuredNoise::sensat`].
+    pub fn realistic() -> Self {
+        Self {
+            densify: Some(crate::realism::Densify::sensat()),
+            structured_noise: Some(crate::realism::StructuredNoise::sensat()),
+            ..Self::drone()
+        }
     }
 }
 

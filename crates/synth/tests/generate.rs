@@ -16,7 +16,7 @@ use common::files;
 fn config() -> GenConfig {
     let mut c = GenConfig::preset(Preset::Tiny);
     c.seed = 17;
-    c.splits = vec![SplitSpec { name: "train".into(), sequences: 1 }, SplitSpec { name: "test".into(), sequences: 1 }];
+    c.splits = vec![SplitSpec::new("train", 1), SplitSpec::new("test", 1)];
     c.camera = c.camera.resized(96, 96);
     c.trajectory = TrajectorySpec { per_row: 3, rows: 2, ..c.trajectory };
     c.sparse_counts = vec![50, 200];
@@ -154,6 +154,7 @@ fn generation_records_read_back_their_statistics_exactly() {
             centres_only_noise: Some(noise),
             pipeline_noise: Some(noise),
             refinement: Some([v, v / 17.0]),
+            densified: k * 3,
         };
         let record = FrameRecord {
             row: 0,

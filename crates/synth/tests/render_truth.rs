@@ -51,6 +51,7 @@ fn rendered_depth_is_the_world_surface() {
             extent,
             terrain_spacing_m: 2.0,
             max_building_m: 50.0,
+            family: terramesh_synth::world::AppearanceFamily::Summer,
         })
         .unwrap();
         let key = &traj.keyframes[i % traj.keyframes.len()];
@@ -109,6 +110,7 @@ fn the_same_seed_renders_the_same_image() {
             extent: traj.ground_extent(&camera, -40.0).unwrap().expand(20.0),
             terrain_spacing_m: 1.0,
             max_building_m: 40.0,
+            family: terramesh_synth::world::AppearanceFamily::Summer,
         })
         .unwrap()
     };

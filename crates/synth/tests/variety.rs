@@ -19,6 +19,7 @@ fn world(kind: SceneKind, seed: u64) -> World {
         extent: Rect::new(DVec2::new(-150.0, -150.0), DVec2::new(150.0, 150.0)),
         terrain_spacing_m: 1.0,
         max_building_m: 40.0,
+        family: terramesh_synth::world::AppearanceFamily::Summer,
     })
     .unwrap()
 }
@@ -61,17 +62,17 @@ fn summary(w: &World) -> String {
 }
 
 /// The fixture: one world per kind, seeds picked so that each shows its kind's rarer elements (a
-/// pond in the urban and suburban worlds, a courtyard, a pond and new asphalt on the campus, farm
+/// pond in the urban and suburban worlds, courtyards in the urban one, a pond and new asphalt on the campus, farm
 /// buildings in the rural world).
 const FIXTURE: [(SceneKind, u64); 4] = [(SceneKind::Urban, 6), (SceneKind::Suburban, 5), (SceneKind::Rural, 5), (SceneKind::Campus, 11)];
 
 #[test]
 fn every_scene_kind_has_its_elements() {
     let expect = [
-        "flat 170 parapet 66 pitched 32 court 2 trees 165 6.08-21.28 m cars 214 ponds 1 lawns 6/7 parks 5 new 7 plazas 0 terrain -2.03..0.78",
-        "flat 18 parapet 5 pitched 110 court 0 trees 203 5.05-18.72 m cars 153 ponds 1 lawns 0/0 parks 0 new 2 plazas 0 terrain -5.90..1.00",
+        "flat 274 parapet 47 pitched 25 court 3 trees 216 7.06-21.99 m cars 248 ponds 1 lawns 6/14 parks 7 new 6 plazas 1 terrain -2.03..0.78",
+        "flat 14 parapet 5 pitched 114 court 0 trees 174 5.00-20.47 m cars 137 ponds 1 lawns 0/0 parks 0 new 2 plazas 0 terrain -5.90..1.00",
         "flat 0 parapet 0 pitched 4 court 0 trees 451 5.11-24.95 m cars 3 ponds 1 lawns 0/0 parks 0 new 0 plazas 0 terrain -11.14..2.58",
-        "flat 32 parapet 19 pitched 14 court 1 trees 150 7.82-25.00 m cars 333 ponds 1 lawns 20/42 parks 12 new 9 plazas 3 terrain -1.15..1.72",
+        "flat 85 parapet 19 pitched 21 court 0 trees 168 6.01-24.64 m cars 280 ponds 1 lawns 9/15 parks 8 new 8 plazas 7 terrain -1.15..1.72",
     ];
     let got: Vec<String> = FIXTURE.into_iter().map(|(kind, seed)| summary(&world(kind, seed))).collect();
     assert_eq!(got, expect);
@@ -110,7 +111,7 @@ fn parapets_rise_above_flat_roofs_ridges_above_eaves_and_courts_are_open() {
             }
         }
     }
-    assert_eq!((parapets, ridges, courts), (90, 133, 3));
+    assert_eq!((parapets, ridges, courts), (71, 133, 3));
 }
 
 #[test]
@@ -132,7 +133,7 @@ fn trees_of_5_to_25_m_hide_the_ground() {
     let n = above_ground_at_trunks.len();
     let q = |f: f64| above_ground_at_trunks[((n - 1) as f64 * f) as usize];
     let got = format!("{n} trees, canopy over the trunk {:.2} / {:.2} / {:.2} / {:.2} m (min / median / p90 / max)", q(0.0), q(0.5), q(0.9), q(1.0));
-    assert_eq!(got, "968 trees, canopy over the trunk 4.87 / 12.08 / 21.65 / 24.97 m (min / median / p90 / max)");
+    assert_eq!(got, "1009 trees, canopy over the trunk 4.87 / 12.05 / 21.14 / 24.80 m (min / median / p90 / max)");
 }
 
 /// Coefficient of variation of the luminance of the ground's albedo over a 2 x 2 m square at
@@ -204,14 +205,14 @@ fn ponds_are_level_and_water_and_new_asphalt_have_little_texture() {
     }
     let expect = [
         "Urban pond 323 vertices, texture 0.0080",
-        "Urban lawn texture 0.1042",
-        "Urban new car park texture 0.0068",
+        "Urban lawn texture 0.1731",
+        "Urban worn car park texture 0.1407",
         "Suburban pond 283 vertices, texture 0.0026",
         "Rural pond 434 vertices, texture 0.0040",
         "Campus pond 380 vertices, texture 0.0052",
-        "Campus lawn texture 0.1280",
-        "Campus worn car park texture 0.0995",
-        "Campus new car park texture 0.0069",
+        "Campus lawn texture 0.1728",
+        "Campus worn car park texture 0.1483",
+        "Campus new car park texture 0.0071",
     ];
     assert_eq!(got, expect);
     // Water and new asphalt have a twelfth of the texture of lawns and worn asphalt, or less.
@@ -243,10 +244,10 @@ fn cars_stand_on_the_ground_on_roads_drives_and_car_parks() {
         got.push(format!("{kind:?}: {road} on roads, {park} in car parks, {other} on drives and yards"));
     }
     let expect = [
-        "Urban: 175 on roads, 39 in car parks, 0 on drives and yards",
-        "Suburban: 93 on roads, 0 in car parks, 60 on drives and yards",
+        "Urban: 191 on roads, 57 in car parks, 0 on drives and yards",
+        "Suburban: 86 on roads, 0 in car parks, 51 on drives and yards",
         "Rural: 2 on roads, 0 in car parks, 1 on drives and yards",
-        "Campus: 41 on roads, 292 in car parks, 0 on drives and yards",
+        "Campus: 40 on roads, 240 in car parks, 0 on drives and yards",
     ];
     assert_eq!(got, expect);
 }

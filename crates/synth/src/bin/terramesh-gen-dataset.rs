@@ -9,7 +9,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use terramesh_synth::capture::CaptureSpec;
 use terramesh_synth::generate::{CameraSpec, GenConfig, Preset, Progress, SplitSpec, Stage};
 use terramesh_synth::sfm::{Alignment, default_python};
-use terramesh_synth::world::SceneKind;
+use terramesh_synth::world::{AppearanceFamily, SceneKind};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum PresetArg {
@@ -110,9 +110,21 @@ struct Args {
     /// Sequences in the test split.
     #[arg(long)]
     test: Option<usize>,
-    /// Scene kinds cycled over the sequences (comma-separated).
+    /// Sequences in the cross-domain validation split (val-xd: the held-out world kind, campus, and
+    /// appearance families, dry and winter, that the other splits never have).
+    #[arg(long)]
+    val_xd: Option<usize>,
+    /// Sequences in the cross-domain test split (test-xd, as val-xd).
+    #[arg(long)]
+    test_xd: Option<usize>,
+    /// Scene kinds cycled over the sequences of the in-domain splits (comma-separated).
     #[arg(long, value_enum, value_delimiter = ',')]
     kinds: Option<Vec<KindArg>>,
+    /// Appearance families cycled over the sequences of the in-domain splits (comma-separated: summer,
+    /// spring, autumn, dry, overcast, winter). Each fixes the ranges of sun elevation, skylight (shadow
+    /// darkness), season of the vegetation, haze and camera response.
+    #[arg(long, value_delimiter = ',')]
+    families: Option<Vec<AppearanceFamily>>,
     /// Keyframes per row of the sweep.
     #[arg(long)]
     per_row: Option<usize>,
@@ -154,7 +166,8 @@ struct Args {
     /// Also write one contact sheet PNG per sequence (preview/<split>_<seq>.png in the output folder).
     #[arg(long)]
     preview: bool,
-    /// No extra-noise top-up of the SfM depths (write what COLMAP measured).
+    /// No top-ups of the SfM depths (no densification to the full N, no real-shaped structured errors,
+    /// no i.i.d. extra noise): write what COLMAP measured.
     #[arg(long)]
     no_extra_noise: bool,
     /// Print the configuration as JSON and exit.
@@ -209,15 +222,24 @@ fn config(args: &Args) -> GenConfig {
             m.depth_scale = s;
         }
     }
-    for (name, n) in [("train", args.train), ("val", args.val), ("test", args.test)] {
+    for (name, n) in [("train", args.train), ("val", args.val), ("test", args.test), ("val-xd", args.val_xd), ("test-xd", args.test_xd)] {
         if let Some(n) = n {
             match c.splits.iter_mut().find(|s| s.name == name) {
                 Some(s) => s.sequences = n,
-                None => c.splits.push(SplitSpec { name: name.to_string(), sequences: n }),
+                None if name.ends_with("-xd") => c.splits.push(SplitSpec::held_out(
+                    name,
+                    n,
+                    &[terramesh_synth::generate::HELD_OUT_KIND],
+                    &terramesh_synth::generate::HELD_OUT_FAMILIES,
+                )),
+                None => c.splits.push(SplitSpec::new(name, n)),
             }
         }
     }
-    let order = |s: &SplitSpec| ["train", "val", "test"].iter().position(|&k| k == s.name).unwrap_or(3);
+    if let Some(f) = &args.families {
+        c.families = f.clone();
+    }
+    let order = |s: &SplitSpec| ["train", "val", "test", "val-xd", "test-xd"].iter().position(|&k| k == s.name).unwrap_or(5);
     c.splits.sort_by_key(order);
     c.splits.retain(|s| s.sequences > 0);
     if let Some(kinds) = &args.kinds {
@@ -254,6 +276,8 @@ fn config(args: &Args) -> GenConfig {
         }
         if args.no_extra_noise {
             s.extra_noise = None;
+            s.densify = None;
+            s.structured_noise = None;
         }
         if let Some(k) = args.sfm_image_scale {
             s.image_scale = k;
@@ -267,6 +291,45 @@ fn config(args: &Args) -> GenConfig {
         Some(s)
     };
     c
+}
+
+/// The real-data tables of DESIGN.md per split, beside the real SensatUrban keyframe's numbers.
+fn print_realism(by_split: &std::collections::BTreeMap<String, terramesh_synth::realism::RealismSummary>) {
+    let pct = |v: f64| format!("{:.1} %", 100.0 * v);
+    println!("  against real capture (real SensatUrban keyframe / 7 real photos in brackets):");
+    for (split, r) in by_split {
+        let i = &r.images;
+        println!(
+            "  {split:<8} images: dark {} (15 / 7.3), gradient median {:.3} p90 {:.3} (0.021-0.022 / 0.088-0.092), |laplacian| {:.3} (0.071-0.084), saturation {:.2} (0.41 / 0.20)",
+            pct(i.dark_share),
+            i.median_gradient,
+            i.p90_gradient,
+            i.mean_abs_laplacian,
+            i.mean_saturation
+        );
+        if let Some(p) = &r.profile {
+            let b = |v: [f64; 4]| v.map(pct).join(" / ");
+            println!(
+                "  {split:<8} Pcds_{}: {} points; structures {} of the pixels (45 %) carry {} of the points (54 %)",
+                r.points_n,
+                p.points,
+                pct(p.structure_pixel_share),
+                pct(p.structure_point_share)
+            );
+            println!(
+                "  {split:<8} by distance to a depth edge (0-2 / 2-5 / 5-10 / >10 px): share {} (26 / 22 / 19 / 33 %), > 5 % off {} (28 / 20 / 18 / 7 %), median rel {} (1.5 / 0.9 / 0.56 / 0.21 %)",
+                b(p.band_share),
+                b(p.band_outlier_rate),
+                p.band_median_rel_error.map(|v| format!("{:.2} %", 100.0 * v)).join(" / ")
+            );
+            println!(
+                "  {split:<8} outliers {} (17 %), behind the surface {} (91 %), nearest neighbour also an outlier {} (55 %)",
+                pct(p.outlier_rate),
+                pct(p.behind_share),
+                pct(p.outlier_neighbour_rate)
+            );
+        }
+    }
 }
 
 /// indicatif bars: one per stage of the current sequence under an overall sequence counter.
@@ -345,6 +408,7 @@ fn main() -> anyhow::Result<()> {
         );
     }
     println!("  pixels without data: {:.2} %", 100.0 * report.manifest.hole_fraction);
+    print_realism(&report.manifest.realism_by_split);
     if args.preview {
         let written = terramesh_synth::preview::write_previews(&args.out, &report.manifest)
             .with_context(|| format!("writing contact sheets in {}", args.out.display()))?;

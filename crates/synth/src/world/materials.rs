@@ -50,7 +50,12 @@ impl TextureSeeds {
 }
 
 /// Ground albedo at a world point.
-pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
+/// Share of the world's grain on freshly laid, nearly textureless surfaces.
+const SMOOTH_GRAIN: f64 = 0.03;
+
+/// Ground albedo at a world point, and how much of the world's sub-pixel grain it takes (0 on still
+/// water, little on new asphalt, 1 elsewhere).
+pub(super) fn ground(world: &World, p: DVec3) -> ([f64; 3], f64) {
     let q = p.truncate();
     let ts = world.texture_seeds;
     if let Some(hit) = world.roads.nearest(q) {
@@ -58,24 +63,24 @@ pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
         let edge = road.half_width + 0.12 * value2(ts.s(1), q * 1.7);
         if hit.distance < edge {
             return match road.surface {
-                RoadSurface::Asphalt => asphalt(world, q, hit, road.half_width),
-                RoadSurface::NewAsphalt => new_asphalt(world, q, hit, road.half_width),
-                RoadSurface::Dirt => dirt_track(world, q, hit),
+                RoadSurface::Asphalt => (asphalt(world, q, hit, road.half_width), 1.0),
+                RoadSurface::NewAsphalt => (new_asphalt(world, q, hit, road.half_width), SMOOTH_GRAIN),
+                RoadSurface::Dirt => (dirt_track(world, q, hit), 1.0),
             };
         }
         if road.sidewalk > 0.0 {
-            return sidewalk(world, q, hit, road.half_width);
+            return (sidewalk(world, q, hit, road.half_width), 1.0);
         }
     }
     if let Some(area) = world.cover.at(q) {
         return match &area.cover {
-            Cover::Water { .. } => water(world, q, area),
-            Cover::Lawn { paths, path_half_width_m } => lawn(world, q, area, paths, *path_half_width_m),
-            Cover::CarPark { fresh } => car_park(world, q, area, *fresh),
-            Cover::Plaza => plaza(world, q, area),
+            Cover::Water { .. } => (water(world, q, area), 0.0),
+            Cover::Lawn { paths, path_half_width_m } => (lawn(world, q, area, paths, *path_half_width_m), 1.0),
+            Cover::CarPark { fresh } => (car_park(world, q, area, *fresh), if *fresh { SMOOTH_GRAIN } else { 1.0 }),
+            Cover::Plaza => (plaza(world, q, area), 1.0),
         };
     }
-    match world.kind {
+    let albedo = match world.kind {
         SceneKind::Urban => {
             let c = cellular2(ts.s(2), q / 38.0);
             match (unit(hash3(ts.s(3), c.cell.0, c.cell.1, 0)) * 10.0) as u32 {
@@ -105,11 +110,11 @@ pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
         }
         SceneKind::Rural => {
             if fbm2(world.patterns.woods, q / WOOD_SCALE, 3, 2.0, 0.5) > WOOD_LEVEL {
-                return forest_floor(world, q);
+                return (forest_floor(world, q), 1.0);
             }
             let c = cellular2(world.patterns.fields, q / FIELD_SIZE);
             if (c.f2 - c.f1) * FIELD_SIZE < 2.5 {
-                return grass(world, q, srgb(84, 104, 50));
+                return (grass(world, q, srgb(84, 104, 50)), 1.0);
             }
             match (unit(hash3(ts.s(3), c.cell.0, c.cell.1, 1)) * 20.0) as u32 {
                 0..=6 => crop(world, q, c.cell),
@@ -118,7 +123,8 @@ pub(super) fn ground(world: &World, p: DVec3) -> [f64; 3] {
                 _ => grass(world, q, srgb(160, 146, 92)),
             }
         }
-    }
+    };
+    (albedo, 1.0)
 }
 
 fn grain(world: &World, q: DVec2, layer: u64, size: f64) -> f64 {
@@ -387,7 +393,8 @@ pub(super) fn roof(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
     let (ca, cb) = ((along / 2.5).floor(), (across / 2.5).floor());
     let cell_hash = unit(hash3(seed ^ 12, ca as i64, cb as i64, 0));
     let (fa, fb) = ((along / 2.5).rem_euclid(1.0), (across / 2.5).rem_euclid(1.0));
-    let margin_ok = edge_m > 1.0;
+    let plain = matches!(b.roof_material, RoofMaterial::Concrete | RoofMaterial::Gravel | RoofMaterial::Metal);
+    let margin_ok = edge_m > 1.0 && plain;
     if margin_ok && !hip_end && cell_hash < 0.07 && (0.2..0.8).contains(&fa) && (0.25..0.75).contains(&fb) {
         let frame = !(0.26..0.74).contains(&fa) || !(0.31..0.69).contains(&fb);
         return if frame { srgb(200, 200, 196) } else { scale(srgb(30, 36, 46), 1.0 + 0.3 * fine) };
@@ -421,6 +428,39 @@ pub(super) fn roof(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
             let seam = (along / 0.55).rem_euclid(1.0) < 0.07;
             let streak = value2(seed ^ 6, DVec2::new(along / 0.4, across / 4.0));
             scale(c, if seam { 1.22 } else { 1.0 + 0.1 * streak + 0.06 * fine })
+        }
+        RoofMaterial::Glass => {
+            // Mullions on a 1.5 x 3 m grid over a smooth sky reflection (a slow gradient, no texture).
+            let mullion = (along / 1.5).rem_euclid(1.0) < 0.05 || (across / 3.0).rem_euclid(1.0) < 0.03;
+            if mullion {
+                srgb(70, 74, 78)
+            } else {
+                scale(b.roof_color, 1.0 + 0.05 * value2(seed ^ 16, q / 25.0))
+            }
+        }
+        RoofMaterial::Green => {
+            // Sedum patches (green, reddish in spots), moss and bare substrate, dense at the pixel scale.
+            let patch = fbm2(seed ^ 17, q / 0.9, 4, 2.0, 0.6);
+            let red = smoothstep(0.25, 0.55, fbm2(seed ^ 18, q / 2.5, 3, 2.0, 0.5));
+            let base = mix(b.roof_color, srgb(126, 84, 66), red);
+            let bare = smoothstep(0.35, 0.6, value2(seed ^ 19, q / 3.0));
+            let k = 1.0 + 0.45 * patch + 0.35 * value2(seed ^ 20, q / 0.18);
+            mix(scale(base, k.max(0.2)), srgb(120, 108, 92), 0.5 * bare)
+        }
+        RoofMaterial::Solar => {
+            // Panel rows 1.1 m deep with 0.5 m walkways along the long axis, 1.7 m panels, light frames.
+            let row = (across / 1.6).rem_euclid(1.0);
+            let panel = (along / 1.75).rem_euclid(1.0);
+            if edge_m > 1.2 && row < 0.68 {
+                if row < 0.03 || row > 0.65 || panel < 0.02 {
+                    srgb(178, 180, 182)
+                } else {
+                    let cell = (across / 0.16).rem_euclid(1.0) < 0.08 || (along / 0.16).rem_euclid(1.0) < 0.08;
+                    scale(srgb(22, 28, 44), if cell { 1.6 } else { 1.0 + 0.15 * fine })
+                }
+            } else {
+                scale(c, (1.0 + 0.14 * fine) * clutter(seed, q))
+            }
         }
     };
     clamp01(scale(out, gutter))
@@ -458,11 +498,15 @@ pub(super) fn wall(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
 pub(super) fn canopy(t: &Tree, p: DVec3) -> [f64; 3] {
     let clumps = fbm3(t.seed, p / 1.1, 3, 2.0, 0.55);
     let leaves = value3(t.seed ^ 9, p / 0.3);
-    let mut k = 1.0 + 0.6 * clumps + 0.35 * leaves;
-    if clumps < -0.35 {
-        k *= 0.5;
+    let twigs = value3(t.seed ^ 21, p / 0.14);
+    let mut k = 1.0 + 0.7 * clumps + 0.4 * leaves + 0.25 * twigs;
+    // Gaps between leaf clumps see into the shaded crown: much darker.
+    if clumps < -0.3 {
+        k *= 0.35;
     }
-    clamp01(scale(t.color, k.max(0.1)))
+    // Sunlit tops of clumps are lighter and yellower.
+    let c = if clumps > 0.35 { mix(t.color, srgb(150, 160, 70), 0.25) } else { t.color };
+    clamp01(scale(c, k.max(0.06)))
 }
 
 /// Car paintwork, with dark tyres and bumpers low on the sides.

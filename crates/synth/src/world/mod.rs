@@ -5,6 +5,7 @@
 //! surface is a [`TriMesh`] (terrain grid + building boxes and roofs + canopy blobs + cars), which is
 //! both what the camera renders and the ground truth every depth comes from.
 
+pub mod appearance;
 pub mod cover;
 pub mod objects;
 pub mod roads;
@@ -18,9 +19,10 @@ use rand_chacha::rand_core::SeedableRng;
 use terramesh_mesh::TriMesh;
 use terramesh_mesh::glam::{DVec2, DVec3};
 
+pub use self::appearance::{Appearance, AppearanceFamily};
 use self::cover::{Cover, LandCover};
 use self::materials::TextureSeeds;
-use self::objects::{Building, Car, MeshBuilder, RoofShape, Tree};
+use self::objects::{Building, Car, MeshBuilder, RoofMaterial, RoofShape, Tree};
 use self::roads::{RoadNetwork, RoadSurface};
 use self::scene::PatternSeeds;
 use self::terrain::Heightfield;
@@ -88,7 +90,7 @@ impl Rect {
 }
 
 /// The character of a scene.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SceneKind {
     /// Street grid, dense blocks of mostly flat-roofed buildings, street trees and parks.
@@ -131,6 +133,9 @@ pub struct WorldParams {
     pub terrain_spacing_m: f64,
     /// Tallest building above its ground (metres); keeps roofs well below a low-flying camera.
     pub max_building_m: f64,
+    /// The family the sequence's capture conditions (sun, skylight, season, haze, camera response)
+    /// are drawn from with the seed.
+    pub family: AppearanceFamily,
 }
 
 /// Sun and sky.
@@ -204,13 +209,21 @@ pub struct World {
     pub cars: Vec<Car>,
     /// Ponds, lawns, car parks and plazas.
     pub cover: LandCover,
-    /// Sun and sky.
+    /// Sun and sky (from `appearance`).
     pub light: Lighting,
+    /// The capture conditions drawn for this world.
+    pub appearance: Appearance,
     patterns: PatternSeeds,
     texture_seeds: TextureSeeds,
     objects: Vec<ObjectMesh>,
     top_z: f64,
+    /// Top surface (terrain and objects) at [`OCCLUSION_CELL_M`], built on first use by
+    /// [`World::sky_visibility`].
+    occluders: std::sync::OnceLock<Option<crate::dsm::Dsm>>,
 }
+
+/// Cell size of the height grid that ambient occlusion looks up, metres.
+pub const OCCLUSION_CELL_M: f64 = 0.5;
 
 /// Most terrain vertices a world may have (about 380 MB of heights beyond this).
 const MAX_TERRAIN_VERTICES: f64 = 5.0e7;
@@ -334,7 +347,7 @@ pub struct SceneStats {
 impl World {
     /// Generates the world of `params`.
     pub fn generate(params: &WorldParams) -> Result<World> {
-        let WorldParams { kind, seed, extent, terrain_spacing_m, max_building_m } = *params;
+        let WorldParams { kind, seed, extent, terrain_spacing_m, max_building_m, family } = *params;
         let size = extent.max - extent.min;
         if !(size.x > 0.0 && size.y > 0.0 && size.is_finite()) {
             return Err(SynthError::bad_parameter("world extent", format!("{extent:?}"), "must be a finite, non-empty rectangle"));
@@ -360,16 +373,8 @@ impl World {
         });
         let layout = scene::layout(kind, plan, extent, &terrain, max_building_m, patterns, &mut rng);
 
-        let light = {
-            let h = noise::derive_seed(seed, 5);
-            let elevation = (35.0 + 27.0 * noise::unit(h)).to_radians();
-            let azimuth = noise::unit(noise::mix64(h)) * std::f64::consts::TAU;
-            Lighting {
-                to_sun: DVec3::new(elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()),
-                sun: [1.1, 1.06, 0.98],
-                sky: [0.42, 0.46, 0.56],
-            }
-        };
+        let appearance = Appearance::draw(family, noise::derive_seed(seed, 5));
+        let light = appearance.lighting();
 
         let mut objects = Vec::with_capacity(layout.buildings.len() + layout.trees.len() + layout.cars.len());
         let mut top_z = f64::NEG_INFINITY;
@@ -407,11 +412,13 @@ impl World {
             cars: layout.cars,
             cover: LandCover::new(layout.areas),
             light,
+            appearance,
             patterns,
             texture_seeds: TextureSeeds::new(seed),
             objects,
             top_z: top_z.max(terrain_max),
             terrain,
+            occluders: std::sync::OnceLock::new(),
         })
     }
 
@@ -489,23 +496,47 @@ impl World {
         self.mesh_in(self.terrain.extent())
     }
 
-    /// Albedo (linear RGB in [0, 1]) of `surface` at world point `p` with unit normal `n`.
+    /// Albedo (linear RGB in [0, 1]) of `surface` at world point `p` with unit normal `n`, with the
+    /// season of [`World::appearance`] applied to the ground's and the crowns' vegetation.
     pub fn albedo(&self, surface: Surface, p: DVec3, n: DVec3) -> [f64; 3] {
+        let (base, grain) = match surface {
+            Surface::Terrain | Surface::Water => {
+                let (albedo, grain) = materials::ground(self, p);
+                (self.appearance.vegetation(albedo), grain)
+            }
+            Surface::Roof(i) => (materials::roof(&self.buildings[i as usize], p, n), 1.0),
+            Surface::Wall(i) => (materials::wall(&self.buildings[i as usize], p, n), 1.0),
+            Surface::Canopy(i) => (self.appearance.vegetation(materials::canopy(&self.trees[i as usize], p)), 1.0),
+            Surface::Trunk(i) => (materials::trunk(&self.trees[i as usize], p), 1.0),
+            Surface::Car(i) => (materials::car_paint(&self.cars[i as usize], p, n), 1.0),
+            Surface::CarWindow(i) => (materials::car_window(&self.cars[i as usize], p), 1.0),
+        };
+        if grain <= 0.0 || self.is_glass(surface) {
+            return base;
+        }
+        // Grain at and below the pixel scale of every camera: grit, lichen, wear and dirt, which real
+        // photographs have on every surface (1.6x the texture of the materials alone, DESIGN.md).
+        let q = p.truncate() + DVec2::splat(p.z * 0.37);
+        let k = 1.0
+            + grain * (0.2 * noise::value2(self.seed ^ 0x6A1A, q / 0.08) + 0.12 * noise::value2(self.seed ^ 0x6A1B, q / 0.21));
+        base.map(|v| (v * k).clamp(0.0, 1.0))
+    }
+
+    /// Whether `surface` is glazing that mirrors the sky (glass roofs, car windows): structure from
+    /// motion finds few and bad points on it.
+    pub fn is_glass(&self, surface: Surface) -> bool {
         match surface {
-            Surface::Terrain | Surface::Water => materials::ground(self, p),
-            Surface::Roof(i) => materials::roof(&self.buildings[i as usize], p, n),
-            Surface::Wall(i) => materials::wall(&self.buildings[i as usize], p, n),
-            Surface::Canopy(i) => materials::canopy(&self.trees[i as usize], p),
-            Surface::Trunk(i) => materials::trunk(&self.trees[i as usize], p),
-            Surface::Car(i) => materials::car_paint(&self.cars[i as usize], p, n),
-            Surface::CarWindow(i) => materials::car_window(&self.cars[i as usize], p),
+            Surface::Roof(i) => self.buildings[i as usize].roof_material == RoofMaterial::Glass,
+            Surface::CarWindow(_) => true,
+            _ => false,
         }
     }
 
     /// Reflected light (linear RGB) of a Lambertian surface: sky light weighted by how much of the sky
-    /// the normal sees, plus sunlight times `sunlit` (1 = fully lit, 0 = in shadow).
-    pub fn shade(&self, albedo: [f64; 3], n: DVec3, sunlit: f64) -> [f64; 3] {
-        let sky = 0.55 + 0.45 * n.z.clamp(-1.0, 1.0);
+    /// the normal sees and by `sky_visibility` (ambient occlusion, see [`World::sky_visibility`]),
+    /// plus sunlight times `sunlit` (1 = fully lit, 0 = in shadow).
+    pub fn shade(&self, albedo: [f64; 3], n: DVec3, sunlit: f64, sky_visibility: f64) -> [f64; 3] {
+        let sky = (0.55 + 0.45 * n.z.clamp(-1.0, 1.0)) * sky_visibility.clamp(0.0, 1.0);
         let sun = n.dot(self.light.to_sun).max(0.0) * sunlit.clamp(0.0, 1.0);
         let l = &self.light;
         [
@@ -513,6 +544,39 @@ impl World {
             albedo[1] * (l.sky[1] * sky + l.sun[1] * sun),
             albedo[2] * (l.sky[2] * sky + l.sun[2] * sun),
         ]
+    }
+
+    /// The share of the sky that the point `p` sees past nearby walls, crowns and cars (1 = open
+    /// ground, less at the foot of a wall or under a crown), scaled by the appearance's occlusion
+    /// strength: horizon angles of the top surface in 8 directions out to 6 m, from a height grid
+    /// of the whole world built on first use.
+    pub fn sky_visibility(&self, p: DVec3) -> f64 {
+        let strength = self.appearance.ambient_occlusion;
+        let Some(grid) = self.occluders.get_or_init(|| {
+            let area = self.terrain.extent();
+            crate::dsm::Dsm::from_mesh(&self.mesh().mesh, area, OCCLUSION_CELL_M).ok()
+        }) else {
+            return 1.0;
+        };
+        const DIRS: [(f64, f64); 8] = [
+            (1.0, 0.0), (0.7071, 0.7071), (0.0, 1.0), (-0.7071, 0.7071),
+            (-1.0, 0.0), (-0.7071, -0.7071), (0.0, -1.0), (0.7071, -0.7071),
+        ];
+        let mut occlusion = 0.0;
+        for (dx, dy) in DIRS {
+            let mut best = 0.0f64;
+            for d in [0.75, 1.5, 3.0, 6.0] {
+                let q = p.truncate() + DVec2::new(dx, dy) * d;
+                if let Some(h) = grid.height_at(q) {
+                    let rise = h - p.z - 0.15;
+                    if rise > 0.0 {
+                        best = best.max(rise / (rise * rise + d * d).sqrt());
+                    }
+                }
+            }
+            occlusion += best;
+        }
+        1.0 - strength * occlusion / DIRS.len() as f64
     }
 }
 
@@ -527,6 +591,7 @@ mod tests {
             extent: Rect::new(DVec2::new(-120.0, -100.0), DVec2::new(120.0, 100.0)),
             terrain_spacing_m: 1.0,
             max_building_m: 40.0,
+            family: AppearanceFamily::Summer,
         }
     }
 

@@ -85,6 +85,13 @@ pub enum RoofMaterial {
     Metal,
     /// Asphalt shingles.
     Shingles,
+    /// A glazed roof (atria, shopping arcades): mullions over glass that mirrors the sky, nearly
+    /// textureless between them, so structure from motion finds few and bad points on it.
+    Glass,
+    /// A green roof: mottled sedum and moss in patches.
+    Green,
+    /// A flat roof carrying rows of dark solar panels with light frames.
+    Solar,
 }
 
 /// Width of a parapet wall (the raised rim round a flat roof), metres.

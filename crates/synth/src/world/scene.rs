@@ -386,19 +386,23 @@ const METALS: [(u8, u8, u8); 5] = [(172, 176, 180), (92, 122, 100), (102, 116, 1
 const SHINGLES: [(u8, u8, u8); 4] = [(72, 72, 76), (94, 78, 66), (62, 66, 82), (105, 60, 50)];
 const CONCRETE: [(u8, u8, u8); 4] = [(160, 160, 156), (186, 184, 178), (132, 134, 136), (200, 196, 188)];
 const GRAVEL: [(u8, u8, u8); 3] = [(162, 152, 138), (140, 140, 136), (178, 170, 160)];
+const GREEN_ROOFS: [(u8, u8, u8); 3] = [(96, 112, 64), (118, 110, 70), (84, 100, 58)];
+/// Sky reflected in glazing (the mirror image of a pale sky, sRGB).
+const GLASS: [(u8, u8, u8); 3] = [(170, 186, 204), (150, 168, 190), (196, 204, 212)];
 const LEAVES: [(u8, u8, u8); 7] = [(58, 88, 38), (70, 102, 44), (44, 74, 40), (86, 110, 50), (38, 62, 36), (96, 104, 46), (64, 96, 56)];
 const NEEDLES: [(u8, u8, u8); 3] = [(34, 58, 40), (42, 66, 44), (30, 50, 38)];
 
 impl Gen<'_, '_> {
     fn roof_material(&mut self, roof: RoofShape) -> (RoofMaterial, [f64; 3]) {
         let (m, c) = match roof {
-            RoofShape::Flat => {
-                if self.rng.random_bool(0.6) {
-                    (RoofMaterial::Concrete, pick(self.rng, &CONCRETE))
-                } else {
-                    (RoofMaterial::Gravel, pick(self.rng, &GRAVEL))
-                }
-            }
+            RoofShape::Flat => match self.rng.random_range(0..20) {
+                0..=7 => (RoofMaterial::Concrete, pick(self.rng, &CONCRETE)),
+                8..=12 => (RoofMaterial::Gravel, pick(self.rng, &GRAVEL)),
+                13..=14 => (RoofMaterial::Green, pick(self.rng, &GREEN_ROOFS)),
+                15..=16 => (RoofMaterial::Solar, pick(self.rng, &CONCRETE)),
+                17 => (RoofMaterial::Metal, pick(self.rng, &METALS)),
+                _ => (RoofMaterial::Glass, pick(self.rng, &GLASS)),
+            },
             _ => match self.rng.random_range(0..10) {
                 0..=4 => (RoofMaterial::Tiles, pick(self.rng, &TILES)),
                 5..=7 => (RoofMaterial::Shingles, pick(self.rng, &SHINGLES)),
@@ -506,9 +510,15 @@ impl Gen<'_, '_> {
 
     /// Rooftop plant (stair houses, air handlers) on a flat roof: small boxes standing on it.
     fn rooftop_boxes(&mut self, host: &Footprint, roof_z: f64) {
-        let n = self.rng.random_range(1..=3);
-        for _ in 0..n {
-            let half = DVec2::new(self.rng.random_range(1.0..3.2), self.rng.random_range(1.0..2.5));
+        // Stair houses and air handlers, and smaller vents and condensers beside them.
+        let n = self.rng.random_range(2..=6);
+        for k in 0..n {
+            let big = k < 2;
+            let half = if big {
+                DVec2::new(self.rng.random_range(1.0..3.2), self.rng.random_range(1.0..2.5))
+            } else {
+                DVec2::new(self.rng.random_range(0.4..1.2), self.rng.random_range(0.4..1.0))
+            };
             let room = host.half - half - 0.8;
             if room.x <= 0.0 || room.y <= 0.0 {
                 continue;
@@ -520,7 +530,7 @@ impl Gen<'_, '_> {
             self.buildings.push(Building {
                 parts: vec![Footprint { centre, axis: host.axis, half }],
                 base_z: roof_z - 0.05,
-                eave_z: roof_z + self.rng.random_range(1.2..3.5),
+                eave_z: roof_z + if big { self.rng.random_range(1.2..3.5) } else { self.rng.random_range(0.6..1.6) },
                 roof: RoofShape::Flat,
                 pitch: 0.0,
                 parapet_m: 0.0,
@@ -601,14 +611,14 @@ impl Gen<'_, '_> {
                     let (host, roof_z) = (b.parts[0], b.eave_z);
                     let flat = b.roof == RoofShape::Flat;
                     self.buildings.push(b);
-                    if flat && self.rng.random_bool(0.55) {
+                    if flat && self.rng.random_bool(0.85) {
                         self.rooftop_boxes(&host, roof_z);
                     }
                 }
             }
         }
-        self.street_trees(placer, roads, 0.45, (2.0, 3.8), (7.0, 13.0));
-        let n = (placer.extent.area() / 4000.0) as usize;
+        self.street_trees(placer, roads, 0.7, (2.0, 3.8), (7.0, 13.0));
+        let n = (placer.extent.area() / 2500.0) as usize;
         self.scatter_trees(placer, n, (2.0, 4.0), (6.0, 14.0));
     }
 

@@ -276,8 +276,8 @@ impl Gen<'_, '_> {
                 }
             }
         }
-        self.street_trees(placer, roads, 0.35, (3.0, 5.0), (8.0, 18.0));
-        let n = (placer.extent.area() / 1200.0) as usize;
+        self.street_trees(placer, roads, 0.55, (3.0, 5.0), (8.0, 18.0));
+        let n = (placer.extent.area() / 900.0) as usize;
         for _ in 0..n {
             let e = placer.extent;
             let p = DVec2::new(self.rng.random_range(e.min.x..e.max.x), self.rng.random_range(e.min.y..e.max.y));
@@ -337,7 +337,7 @@ impl Gen<'_, '_> {
         let b = self.building(placer, parts, height, roof);
         let (host, roof_z, flat) = (b.parts[0], b.eave_z, b.roof == RoofShape::Flat);
         self.buildings.push(b);
-        if flat && self.rng.random_bool(0.4) {
+        if flat && self.rng.random_bool(0.75) {
             self.rooftop_boxes(&host, roof_z);
         }
     }
