@@ -1,0 +1,240 @@
+//! COLMAP models written by pycolmap (`tests/python/colmap_fixtures.py`), read back in both forms and
+//! checked against pycolmap's own values: cameras, poses, points, projection and unprojection of every
+//! supported camera model; then the keyframes made from them, and the bad inputs. Skipped with a
+//! message when `TERRAMESH_PYTHON` names no interpreter with pycolmap.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use terramesh_ingest::colmap::{ModelFormat, read_model, read_model_as};
+use terramesh_ingest::keyframes::{depth_scale_for, working_camera};
+use terramesh_ingest::{IngestError, KeyframeOptions, Reconstruction, keyframes, write_sequence};
+use terramesh_mesh::glam::{DMat4, DVec2, DVec3};
+
+const MODELS: [&str; 5] = ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"];
+
+/// The fixtures folder, written once per test process; `None` (with a message) without pycolmap.
+fn fixtures() -> Option<&'static Path> {
+    static DIR: std::sync::OnceLock<Option<(tempfile::TempDir, PathBuf)>> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let Ok(python) = std::env::var("TERRAMESH_PYTHON") else {
+            println!("skipped: set TERRAMESH_PYTHON to a Python with pycolmap 4.2.1 to run the COLMAP tests");
+            return None;
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/colmap_fixtures.py");
+        let out = Command::new(&python).arg(&script).arg(dir.path()).output().unwrap();
+        assert!(out.status.success(), "{script:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+        let p = dir.path().to_path_buf();
+        Some((dir, p))
+    })
+    .as_ref()
+    .map(|(_, p)| p.as_path())
+}
+
+fn truth(dir: &Path, model: &str) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join(model).join("truth.json")).unwrap()).unwrap()
+}
+
+fn vec3(v: &serde_json::Value) -> DVec3 {
+    DVec3::new(v[0].as_f64().unwrap(), v[1].as_f64().unwrap(), v[2].as_f64().unwrap())
+}
+
+#[test]
+fn text_and_binary_models_read_back_as_pycolmap_wrote_them() {
+    let Some(dir) = fixtures() else { return };
+    for model in MODELS {
+        let txt = read_model_as(&dir.join(model).join("txt"), ModelFormat::Text).unwrap();
+        let bin = read_model(&dir.join(model).join("bin")).unwrap();
+        assert_eq!(txt, bin, "{model}: text and binary differ");
+        let t = truth(dir, model);
+        let cam = &txt.cameras[&1];
+        assert_eq!(cam.model.name(), model);
+        assert_eq!((cam.width, cam.height), (640, 480));
+        let params: Vec<f64> = t["params"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(cam.model.params(), params);
+        // Registered images: the four with a pose, each world_from_camera the inverse of pycolmap's.
+        assert_eq!(txt.registered().len(), 4);
+        for (id, im) in t["images"].as_object().unwrap() {
+            let Some(m) = im["cam_from_world"].as_array() else {
+                assert!(!txt.images.get(&id.parse().unwrap()).is_some_and(|i| i.world_from_camera.is_some()));
+                continue;
+            };
+            let ours = &txt.images[&id.parse().unwrap()];
+            assert_eq!(ours.name, im["name"].as_str().unwrap());
+            let cam_from_world = ours.world_from_camera.unwrap().inverse().to_matrix();
+            for r in 0..3 {
+                for c in 0..4 {
+                    let want = m[r][c].as_f64().unwrap();
+                    let got = cam_from_world.col(c)[r];
+                    assert!((got - want).abs() < 1e-12, "{model} image {id} [{r}][{c}]: {got} vs {want}");
+                }
+            }
+        }
+        let points = t["points"].as_object().unwrap();
+        assert_eq!(points.len(), txt.points.len());
+        for (id, p) in points {
+            let ours = &txt.points[&id.parse().unwrap()];
+            assert_eq!(ours.xyz, vec3(&p["xyz"]));
+            assert_eq!(ours.error_px, p["error"].as_f64().unwrap());
+            assert_eq!(ours.track.len() as u64, p["track"].as_u64().unwrap());
+        }
+    }
+}
+
+#[test]
+fn projection_and_undistortion_agree_with_pycolmap_for_every_model() {
+    let Some(dir) = fixtures() else { return };
+    for model in MODELS {
+        let rec = read_model(&dir.join(model).join("bin")).unwrap();
+        let cam = rec.cameras[&1].model;
+        let t = truth(dir, model);
+        let (fx, fy) = cam.focal();
+        let mut worst_proj = 0.0f64;
+        for (p, want) in t["cam_points"].as_array().unwrap().iter().zip(t["projected"].as_array().unwrap()) {
+            let got = cam.project(vec3(p)).unwrap();
+            let want = DVec2::new(want[0].as_f64().unwrap(), want[1].as_f64().unwrap());
+            worst_proj = worst_proj.max((got - want).length());
+        }
+        let mut worst_unproj = 0.0f64;
+        for (px, want) in t["pixels"].as_array().unwrap().iter().zip(t["unprojected"].as_array().unwrap()) {
+            let got = cam.undistort(DVec2::new(px[0].as_f64().unwrap(), px[1].as_f64().unwrap())).unwrap();
+            let want = DVec2::new(want[0].as_f64().unwrap(), want[1].as_f64().unwrap());
+            // In pixels of the undistorted image.
+            worst_unproj = worst_unproj.max(((got.x - want.x) * fx).hypot((got.y - want.y) * fy));
+        }
+        println!("{model}: projection within {worst_proj:.2e} px, undistortion within {worst_unproj:.2e} px of pycolmap");
+        assert!(worst_proj < 0.01 && worst_unproj < 0.01, "{model}: {worst_proj} / {worst_unproj} px");
+    }
+}
+
+#[test]
+fn keyframes_hold_the_filtered_points_at_their_pinhole_positions() {
+    let Some(dir) = fixtures() else { return };
+    for model in MODELS {
+        let path = dir.join(model).join("bin");
+        let rec = read_model(&path).unwrap();
+        let options = KeyframeOptions { width: Some(320), ..KeyframeOptions::default() };
+        let frames = keyframes(&rec, &path, None, &options).unwrap();
+        assert_eq!(frames.iter().map(|k| k.name.as_str()).collect::<Vec<_>>(), ["DJI_0000.JPG", "DJI_0001.JPG", "DJI_0002.JPG", "DJI_0003.JPG"]);
+        for k in &frames {
+            assert_eq!((k.camera.width, k.camera.height), (320, 240));
+            assert_eq!(k.camera.fx, k.camera.fy);
+            // Every depth is a point of track >= 3 and error <= 2 px: its pinhole projection in the
+            // working camera lands in the pixel, at the point's depth.
+            let camera_from_world = k.world_from_camera.inverse();
+            let expected: Vec<DVec3> = rec
+                .points
+                .values()
+                .filter(|p| p.track.len() >= 3 && p.error_px <= 2.0)
+                .map(|p| camera_from_world.transform_point(p.xyz))
+                .filter(|q| k.camera.project(*q).is_some_and(|uv| k.camera.contains(uv)))
+                .collect();
+            assert!(expected.len() > 20, "{model}: {} points", expected.len());
+            assert!(k.sparse.len() <= expected.len() && k.sparse.len() + 3 >= expected.len(), "{model} {}: {} of {}", k.name, k.sparse.len(), expected.len());
+            for s in &k.sparse.points {
+                let q = expected.iter().find(|q| (q.z - s.depth_m).abs() < 1e-9).unwrap_or_else(|| panic!("{model}: depth {} is no filtered point", s.depth_m));
+                let uv = k.camera.project(*q).unwrap();
+                assert_eq!((uv.y as u32, uv.x as u32), (s.row, s.col), "{model}: pixel of depth {}", s.depth_m);
+            }
+        }
+        // The filters do what they say: track length 2 and the perturbed point are out of every frame.
+        let short: Vec<f64> = rec.points.values().filter(|p| p.track.len() < 3 || p.error_px > 2.0).map(|p| p.xyz.z).collect();
+        assert!(short.len() >= 6);
+    }
+}
+
+#[test]
+fn a_sequence_is_written_in_the_terrainmesh_layout() {
+    let Some(dir) = fixtures() else { return };
+    let path = dir.join("OPENCV").join("txt");
+    let rec = read_model(&path).unwrap();
+    let frames = keyframes(&rec, &path, None, &KeyframeOptions::default()).unwrap();
+    let max_depth = frames.iter().flat_map(|k| k.sparse.points.iter().map(|p| p.depth_m)).fold(0.0, f64::max);
+    let scale = depth_scale_for(max_depth).unwrap();
+    assert_eq!(scale, 2000.0); // depths below 26 m: 65535 / (1.25 * 26) = 2016
+    let out = tempfile::tempdir().unwrap();
+    let seq_dir = write_sequence(&frames, out.path(), "flights", "opencv", 1000, scale).unwrap();
+    let seq = terramesh_data::Sequence::open(&seq_dir, scale).unwrap();
+    let cams = seq.read_cams("0002").unwrap();
+    assert_eq!(cams.camera, frames[2].camera);
+    let back = cams.world_from_camera.to_matrix();
+    let want: DMat4 = frames[2].world_from_camera.to_matrix();
+    assert!(back.abs_diff_eq(want, 1e-12));
+    let sparse = seq.read_sparse("0002", 1000, true).unwrap();
+    assert_eq!(sparse.len(), frames[2].sparse.len());
+    for (a, b) in sparse.points.iter().zip(&frames[2].sparse.points) {
+        assert_eq!((a.row, a.col), (b.row, b.col));
+        assert!((a.depth_m - b.depth_m).abs() <= 0.5 / scale + 1e-12);
+    }
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.path().join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["depth_scale"], 2000.0);
+    assert_eq!(manifest["frames"][3], "DJI_0003.JPG");
+}
+
+/// A copy of a fixture model that a test may break.
+fn copy_model(from: &Path) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dir.path().join(e.file_name())).unwrap();
+    }
+    dir
+}
+
+fn read_all(dir: &Path) -> Result<Vec<terramesh_ingest::Keyframe>, IngestError> {
+    let rec: Reconstruction = read_model(dir)?;
+    keyframes(&rec, dir, None, &KeyframeOptions::default())
+}
+
+#[test]
+fn bad_models_give_one_clear_error() {
+    let Some(dir) = fixtures() else { return };
+    // A model folder missing a file.
+    let m = copy_model(&dir.join("RADIAL/bin"));
+    std::fs::remove_file(m.path().join("points3D.bin")).unwrap();
+    let e = read_all(m.path()).unwrap_err().to_string();
+    assert_eq!(e, format!("{}: not a COLMAP model, it has no points3D (.bin or .txt)", m.path().display()));
+    // A truncated binary model.
+    let m = copy_model(&dir.join("RADIAL/bin"));
+    let images = m.path().join("images.bin");
+    let bytes = std::fs::read(&images).unwrap();
+    std::fs::write(&images, &bytes[..bytes.len() / 2]).unwrap();
+    let e = read_all(m.path()).unwrap_err().to_string();
+    assert!(e.starts_with(&format!("{}: truncated at byte {}, expected", images.display(), bytes.len() / 2)), "{e}");
+    // Points referring to missing images.
+    let m = copy_model(&dir.join("RADIAL/txt"));
+    let pts = m.path().join("points3D.txt");
+    let text = std::fs::read_to_string(&pts).unwrap();
+    let line = text.lines().find(|l| !l.starts_with('#')).unwrap().to_string();
+    let mut fields: Vec<&str> = line.split_whitespace().collect();
+    fields[8] = "77";
+    std::fs::write(&pts, text.replace(&line, &fields.join(" "))).unwrap();
+    let e = read_all(m.path()).unwrap_err().to_string();
+    assert_eq!(e, format!("{}: point {} refers to image 77, which the model does not have", m.path().display(), fields[0]));
+    // Images of mixed sizes.
+    let e = read_all(&dir.join("mixed/txt")).unwrap_err().to_string();
+    assert_eq!(e, "images of mixed sizes: DJI_0000.JPG is 640 x 480 but DJI_0001.JPG is 480 x 640; ingest one size at a time");
+    // No registered images.
+    let m = copy_model(&dir.join("RADIAL/txt"));
+    std::fs::write(m.path().join("images.txt"), "# no images\n").unwrap();
+    std::fs::write(m.path().join("points3D.txt"), "").unwrap();
+    let e = read_all(m.path()).unwrap_err().to_string();
+    assert_eq!(e, format!("{}: no registered images", m.path().display()));
+    // An image folder whose files are not the camera's size.
+    let m = copy_model(&dir.join("RADIAL/txt"));
+    let imgs = tempfile::tempdir().unwrap();
+    for i in 0..4 {
+        image::RgbImage::new(320, 240).save_with_format(imgs.path().join(format!("DJI_{i:04}.JPG")), image::ImageFormat::Jpeg).unwrap();
+    }
+    let rec = read_model(m.path()).unwrap();
+    let e = keyframes(&rec, m.path(), Some(imgs.path()), &KeyframeOptions::default()).unwrap_err().to_string();
+    assert_eq!(e, format!("{}: image is 320 x 240, its camera says 640 x 480", imgs.path().join("DJI_0000.JPG").display()));
+    // A sequence written from keyframes is all or nothing: nothing is left when a write fails.
+    let frames = read_all(&dir.join("RADIAL/txt")).unwrap();
+    let out = tempfile::tempdir().unwrap();
+    std::fs::write(out.path().join("flights"), "a file where the split folder goes").unwrap();
+    assert!(write_sequence(&frames, out.path(), "flights", "s", 1000, 100.0).is_err());
+    assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 1);
+    let _ = working_camera;
+}
