@@ -57,15 +57,23 @@ fn ascii(tag: u16, s: &str) -> Entry {
     Entry { tag, kind: ASCII, count: bytes.len() as u32, bytes }
 }
 
-/// The GeoKeyDirectory: version 1.1.0, projected model, pixel-is-area, metres.
+/// The GeoKeyDirectory: version 1.1.0, projected model, pixel-is-area. With an EPSG code the
+/// projected CRS is that code alone (units and datum come with it); without one it is the
+/// user-defined projected CRS 32767 in metres, which GIS tools read as a local frame. No vertical key is
+/// written: a VerticalUnitsGeoKey without a vertical datum made GDAL read a compound CRS whose
+/// `to_epsg()` is None.
 pub fn geo_keys(epsg: Option<u16>) -> Vec<u16> {
-    let keys: [[u16; 4]; 5] = [
-        [1024, 0, 1, 1],                        // GTModelTypeGeoKey = ModelTypeProjected
-        [1025, 0, 1, 1],                        // GTRasterTypeGeoKey = RasterPixelIsArea
-        [3072, 0, 1, epsg.unwrap_or(32767)],    // ProjectedCRSGeoKey (32767 = user-defined)
-        [3076, 0, 1, 9001],                     // ProjLinearUnitsGeoKey = metre
-        [4099, 0, 1, 9001],                     // VerticalUnitsGeoKey = metre
+    let mut keys: Vec<[u16; 4]> = vec![
+        [1024, 0, 1, 1], // GTModelTypeGeoKey = ModelTypeProjected
+        [1025, 0, 1, 1], // GTRasterTypeGeoKey = RasterPixelIsArea
     ];
+    match epsg {
+        Some(code) => keys.push([3072, 0, 1, code]), // ProjectedCRSGeoKey
+        None => {
+            keys.push([3072, 0, 1, 32767]); // ProjectedCRSGeoKey = user-defined
+            keys.push([3076, 0, 1, 9001]); // ProjLinearUnitsGeoKey = metre
+        }
+    }
     let mut out = vec![1, 1, 1, keys.len() as u16];
     out.extend(keys.iter().flatten());
     out
@@ -203,6 +211,7 @@ mod tests {
         let tp = get(33922).3 as usize;
         let d = |i: usize| f64::from_le_bytes(b[tp + 8 * i..tp + 8 * i + 8].try_into().unwrap());
         assert_eq!([d(3), d(4)], [100.0, 200.0]);
-        assert_eq!(geo_keys(Some(32633))[4 + 2 * 4 + 3], 32633);
+        assert_eq!(geo_keys(Some(32633)), [1, 1, 1, 3, 1024, 0, 1, 1, 1025, 0, 1, 1, 3072, 0, 1, 32633]);
+        assert_eq!(geo_keys(None)[4 + 2 * 4 + 3], 32767);
     }
 }
