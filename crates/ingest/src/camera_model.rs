@@ -1,4 +1,4 @@
-//! The COLMAP camera models that drone pipelines produce, with COLMAP's own parameter order and
+//! The COLMAP camera models that drone pipelines produce (and OpenSfM's, which map onto them), with COLMAP's own parameter order and
 //! distortion formulas (`src/colmap/sensor/models.h`): projection of camera-frame points to distorted
 //! pixels and the iterative inverse, undistortion of a distorted pixel to its normalised ray.
 //!
@@ -75,6 +75,21 @@ pub enum CameraModel {
         /// Tangential coefficient.
         p2: f64,
     },
+    /// Model id 6, `fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6`: rational radial
+    /// (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6) and two tangential terms; with
+    /// k4 = k5 = k6 = 0 it is OpenSfM's `brown` model.
+    FullOpenCv {
+        /// Focal length along x, pixels.
+        fx: f64,
+        /// Focal length along y, pixels.
+        fy: f64,
+        /// Principal point, pixels.
+        cx: f64,
+        /// Principal point, pixels.
+        cy: f64,
+        /// k1, k2, p1, p2, k3, k4, k5, k6 in COLMAP's order.
+        dist: [f64; 8],
+    },
 }
 
 impl CameraModel {
@@ -93,6 +108,7 @@ impl CameraModel {
             "SIMPLE_RADIAL" => 4,
             "RADIAL" => 5,
             "OPENCV" => 8,
+            "FULL_OPENCV" => 12,
             other => return Err(IngestError::UnsupportedCameraModel { model: other.to_string() }),
         };
         if p.len() != want {
@@ -106,6 +122,7 @@ impl CameraModel {
             "PINHOLE" => Self::Pinhole { fx: p[0], fy: p[1], cx: p[2], cy: p[3] },
             "SIMPLE_RADIAL" => Self::SimpleRadial { f: p[0], cx: p[1], cy: p[2], k: p[3] },
             "RADIAL" => Self::Radial { f: p[0], cx: p[1], cy: p[2], k1: p[3], k2: p[4] },
+            "FULL_OPENCV" => Self::FullOpenCv { fx: p[0], fy: p[1], cx: p[2], cy: p[3], dist: p[4..12].try_into().expect("12 params") },
             _ => Self::OpenCv { fx: p[0], fy: p[1], cx: p[2], cy: p[3], k1: p[4], k2: p[5], p1: p[6], p2: p[7] },
         };
         let (fx, fy) = m.focal();
@@ -115,7 +132,7 @@ impl CameraModel {
         Ok(m)
     }
 
-    /// COLMAP's name for a model id, for the five supported models.
+    /// COLMAP's name for a model id, for the six supported models.
     pub fn colmap_name(model_id: i32) -> Option<&'static str> {
         Some(match model_id {
             0 => "SIMPLE_PINHOLE",
@@ -123,6 +140,7 @@ impl CameraModel {
             2 => "SIMPLE_RADIAL",
             3 => "RADIAL",
             4 => "OPENCV",
+            6 => "FULL_OPENCV",
             _ => return None,
         })
     }
@@ -135,6 +153,7 @@ impl CameraModel {
             Self::SimpleRadial { .. } => "SIMPLE_RADIAL",
             Self::Radial { .. } => "RADIAL",
             Self::OpenCv { .. } => "OPENCV",
+            Self::FullOpenCv { .. } => "FULL_OPENCV",
         }
     }
 
@@ -146,6 +165,7 @@ impl CameraModel {
             Self::SimpleRadial { f, cx, cy, k } => vec![f, cx, cy, k],
             Self::Radial { f, cx, cy, k1, k2 } => vec![f, cx, cy, k1, k2],
             Self::OpenCv { fx, fy, cx, cy, k1, k2, p1, p2 } => vec![fx, fy, cx, cy, k1, k2, p1, p2],
+            Self::FullOpenCv { fx, fy, cx, cy, dist } => [fx, fy, cx, cy].into_iter().chain(dist).collect(),
         }
     }
 
@@ -153,7 +173,7 @@ impl CameraModel {
     pub fn focal(&self) -> (f64, f64) {
         match *self {
             Self::SimplePinhole { f, .. } | Self::SimpleRadial { f, .. } | Self::Radial { f, .. } => (f, f),
-            Self::Pinhole { fx, fy, .. } | Self::OpenCv { fx, fy, .. } => (fx, fy),
+            Self::Pinhole { fx, fy, .. } | Self::OpenCv { fx, fy, .. } | Self::FullOpenCv { fx, fy, .. } => (fx, fy),
         }
     }
 
@@ -164,7 +184,8 @@ impl CameraModel {
             | Self::Pinhole { cx, cy, .. }
             | Self::SimpleRadial { cx, cy, .. }
             | Self::Radial { cx, cy, .. }
-            | Self::OpenCv { cx, cy, .. } => (cx, cy),
+            | Self::OpenCv { cx, cy, .. }
+            | Self::FullOpenCv { cx, cy, .. } => (cx, cy),
         }
     }
 
@@ -175,6 +196,7 @@ impl CameraModel {
             Self::SimpleRadial { k, .. } => k == 0.0,
             Self::Radial { k1, k2, .. } => k1 == 0.0 && k2 == 0.0,
             Self::OpenCv { k1, k2, p1, p2, .. } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
+            Self::FullOpenCv { dist, .. } => dist.iter().all(|&d| d == 0.0),
         }
     }
 
@@ -196,34 +218,42 @@ impl CameraModel {
             Self::OpenCv { fx, fy, cx, cy, k1, k2, p1, p2 } => {
                 Self::OpenCv { fx: fx * sx, fy: fy * sy, cx: cx * sx, cy: cy * sy, k1, k2, p1, p2 }
             }
+            Self::FullOpenCv { fx, fy, cx, cy, dist } => Self::FullOpenCv { fx: fx * sx, fy: fy * sy, cx: cx * sx, cy: cy * sy, dist },
         }
     }
 
-    /// (k1, k2, p1, p2) of the model (zeros where it has no such term).
-    fn coefficients(&self) -> [f64; 4] {
+    /// (k1, k2, p1, p2, k3, k4, k5, k6) of the model (zeros where it has no such term).
+    fn coefficients(&self) -> [f64; 8] {
         match *self {
-            Self::SimplePinhole { .. } | Self::Pinhole { .. } => [0.0; 4],
-            Self::SimpleRadial { k, .. } => [k, 0.0, 0.0, 0.0],
-            Self::Radial { k1, k2, .. } => [k1, k2, 0.0, 0.0],
-            Self::OpenCv { k1, k2, p1, p2, .. } => [k1, k2, p1, p2],
+            Self::SimplePinhole { .. } | Self::Pinhole { .. } => [0.0; 8],
+            Self::SimpleRadial { k, .. } => [k, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            Self::Radial { k1, k2, .. } => [k1, k2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            Self::OpenCv { k1, k2, p1, p2, .. } => [k1, k2, p1, p2, 0.0, 0.0, 0.0, 0.0],
+            Self::FullOpenCv { dist, .. } => dist,
         }
     }
 
-    /// The distortion of a normalised point (x/z, y/z): the displacement (du, dv) that COLMAP adds
-    /// (`radial = k1 r^2 + k2 r^4`, `du = u radial + 2 p1 u v + p2 (r^2 + 2 u^2)`,
-    /// `dv = v radial + 2 p2 u v + p1 (r^2 + 2 v^2)`) and its 2 x 2 Jacobian d(u + du, v + dv)/d(u, v).
+    /// The distortion of a normalised point (u, v) = (x/z, y/z): the displacement (du, dv) that COLMAP
+    /// adds (`radial = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6) - 1`,
+    /// `du = u radial + 2 p1 u v + p2 (r^2 + 2 u^2)`, `dv = v radial + 2 p2 u v + p1 (r^2 + 2 v^2)`) and
+    /// the 2 x 2 Jacobian d(u + du, v + dv)/d(u, v).
     fn distortion(&self, n: DVec2) -> (DVec2, [[f64; 2]; 2]) {
-        let [k1, k2, p1, p2] = self.coefficients();
+        let [k1, k2, p1, p2, k3, k4, k5, k6] = self.coefficients();
         let (u, v) = (n.x, n.y);
         let (u2, v2, uv) = (u * u, v * v, u * v);
         let r2 = u2 + v2;
-        let radial = k1 * r2 + k2 * r2 * r2;
+        let num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        let den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6));
+        let factor = num / den;
+        let radial = factor - 1.0;
         let d = DVec2::new(u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2), v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2));
-        // d(radial)/du = (2 k1 + 4 k2 r2) u, likewise for v.
-        let dr = 2.0 * k1 + 4.0 * k2 * r2;
+        // d(factor)/d(r2), then d(r2)/du = 2u, d(r2)/dv = 2v.
+        let dnum = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3);
+        let dden = k4 + r2 * (2.0 * k5 + 3.0 * r2 * k6);
+        let dr = 2.0 * (dnum * den - num * dden) / (den * den);
         let j = [
-            [1.0 + radial + u * dr * u + 2.0 * p1 * v + 6.0 * p2 * u, u * dr * v + 2.0 * p1 * u + 2.0 * p2 * v],
-            [v * dr * u + 2.0 * p2 * v + 2.0 * p1 * u, 1.0 + radial + v * dr * v + 2.0 * p2 * u + 6.0 * p1 * v],
+            [factor + u * dr * u + 2.0 * p1 * v + 6.0 * p2 * u, u * dr * v + 2.0 * p1 * u + 2.0 * p2 * v],
+            [v * dr * u + 2.0 * p2 * v + 2.0 * p1 * u, factor + v * dr * v + 2.0 * p2 * u + 6.0 * p1 * v],
         ];
         (d, j)
     }
@@ -286,6 +316,7 @@ mod tests {
             CameraModel::SimpleRadial { f: 500.0, cx: 320.0, cy: 240.0, k: -0.08 },
             CameraModel::Radial { f: 500.0, cx: 320.0, cy: 240.0, k1: -0.1, k2: 0.03 },
             CameraModel::OpenCv { fx: 500.0, fy: 505.0, cx: 321.0, cy: 239.0, k1: -0.1, k2: 0.02, p1: 0.001, p2: -0.002 },
+            CameraModel::FullOpenCv { fx: 500.0, fy: 505.0, cx: 321.0, cy: 239.0, dist: [-0.1, 0.02, 0.001, -0.002, 0.004, 0.01, -0.003, 0.001] },
         ];
         for m in models {
             for i in 0..=10 {
@@ -302,7 +333,7 @@ mod tests {
 
     #[test]
     fn jacobian_matches_finite_differences() {
-        let m = CameraModel::OpenCv { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, k1: -0.2, k2: 0.05, p1: 0.003, p2: -0.004 };
+        let m = CameraModel::FullOpenCv { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, dist: [-0.2, 0.05, 0.003, -0.004, 0.01, 0.02, -0.01, 0.005] };
         let n = DVec2::new(0.3, -0.2);
         let (_, j) = m.distortion(n);
         let h = 1e-6;
@@ -315,7 +346,7 @@ mod tests {
 
     #[test]
     fn unsupported_models_and_bad_params_are_named() {
-        assert_eq!(CameraModel::from_colmap(5, &[0.0; 12]).unwrap_err().to_string(), "camera model id 5 is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV)");
+        assert_eq!(CameraModel::from_colmap(5, &[0.0; 12]).unwrap_err().to_string(), "camera model id 5 is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV or FULL_OPENCV)");
         assert!(CameraModel::from_name("OPENCV", &[1.0; 4]).unwrap_err().to_string().contains("8 parameters"));
     }
 }

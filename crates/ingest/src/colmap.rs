@@ -143,6 +143,7 @@ fn param_count(model_id: i32) -> Option<usize> {
         1 | 2 => 4,
         3 => 5,
         4 => 8,
+        6 => 12,
         _ => return None,
     })
 }

@@ -45,8 +45,8 @@ pub enum IngestError {
         /// What was wrong.
         message: String,
     },
-    /// A camera model outside the supported five.
-    #[error("camera model {model} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV)")]
+    /// A camera model outside the supported six.
+    #[error("camera model {model} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV or FULL_OPENCV)")]
     UnsupportedCameraModel {
         /// The model's name or id.
         model: String,

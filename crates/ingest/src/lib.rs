@@ -1,5 +1,5 @@
 //! Real flights into TerraMesh: sparse reconstructions that users already have (COLMAP binary or text
-//! models) read into one checked [`Reconstruction`], the COLMAP camera models drone pipelines produce
+//! models, OpenSfM / OpenDroneMap projects) read into one checked [`Reconstruction`], the COLMAP camera models drone pipelines produce
 //! (projection, iterative undistortion, resampling to a pinhole camera at a working size), and the
 //! conversion into the keyframes the mapping path consumes (image, camera, `world_from_camera`, sparse
 //! depth), written in the TerrainMesh layout so that nothing of the mapping is done twice; and the
@@ -15,6 +15,7 @@ mod camera_model;
 pub mod colmap;
 mod error;
 pub mod keyframes;
+pub mod opensfm;
 mod reconstruction;
 pub mod utm;
 

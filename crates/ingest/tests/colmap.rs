@@ -11,7 +11,7 @@ use terramesh_ingest::keyframes::{depth_scale_for, working_camera};
 use terramesh_ingest::{IngestError, KeyframeOptions, Reconstruction, keyframes, write_sequence};
 use terramesh_mesh::glam::{DMat4, DVec2, DVec3};
 
-const MODELS: [&str; 5] = ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"];
+const MODELS: [&str; 6] = ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"];
 
 /// The fixtures folder, written once per test process; `None` (with a message) without pycolmap.
 fn fixtures() -> Option<&'static Path> {
@@ -237,4 +237,50 @@ fn bad_models_give_one_clear_error() {
     assert!(write_sequence(&frames, out.path(), "flights", "s", 1000, 100.0).is_err());
     assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 1);
     let _ = working_camera;
+}
+
+#[test]
+fn an_opendronemap_project_reads_as_the_same_reconstruction() {
+    let Some(dir) = fixtures() else { return };
+    for model in ["OPENCV", "RADIAL"] {
+        let colmap = read_model(&dir.join(model).join("bin")).unwrap();
+        let odm_dir = dir.join(model).join("odm");
+        let odm = terramesh_ingest::opensfm::read_opensfm(&odm_dir).unwrap();
+        let (a, b) = (colmap.cameras[&1], odm.cameras[&1]);
+        assert_eq!((a.width, a.height), (b.width, b.height));
+        for (x, y) in a.model.params().iter().zip(b.model.params()) {
+            assert!((x - y).abs() < 1e-9, "{model}: {:?} vs {:?}", a.model, b.model);
+        }
+        assert_eq!(b.model.name(), model, "brown with k3 = 0 is OPENCV, perspective is RADIAL");
+        // Same images (by name), same poses, same points with the same tracks and errors.
+        let by_name = |r: &Reconstruction| -> Vec<(String, DMat4)> {
+            r.registered().iter().map(|id| (r.images[id].name.clone(), r.images[id].world_from_camera.unwrap().to_matrix())).collect()
+        };
+        for ((na, ma), (nb, mb)) in by_name(&colmap).iter().zip(by_name(&odm)) {
+            assert_eq!(*na, nb);
+            assert!(ma.abs_diff_eq(mb, 1e-12), "{model} {na}");
+        }
+        assert_eq!(colmap.points.len(), odm.points.len());
+        for (id, p) in &colmap.points {
+            let q = &odm.points[id];
+            assert_eq!(p.xyz, q.xyz);
+            assert_eq!(p.track.len(), q.track.len());
+            assert!((p.error_px - q.error_px).abs() < 1e-6, "{model} point {id}: error {} vs {}", p.error_px, q.error_px);
+        }
+        // And the same keyframes.
+        let ka = keyframes(&colmap, &dir.join(model), None, &KeyframeOptions::default()).unwrap();
+        let kb = keyframes(&odm, &odm_dir, None, &KeyframeOptions::default()).unwrap();
+        assert_eq!(ka.len(), kb.len());
+        for (x, y) in ka.iter().zip(&kb) {
+            assert_eq!(x.name, y.name);
+            assert_eq!(x.sparse.points.iter().map(|p| (p.row, p.col)).collect::<Vec<_>>(), y.sparse.points.iter().map(|p| (p.row, p.col)).collect::<Vec<_>>());
+        }
+    }
+    // A folder that is not a project, and a project without its observations.
+    let e = terramesh_ingest::opensfm::read_opensfm(&dir.join("OPENCV/bin")).unwrap_err().to_string();
+    assert!(e.contains("not an OpenSfM / OpenDroneMap project: no reconstruction.json"), "{e}");
+    let m = copy_model(&dir.join("OPENCV/odm/opensfm"));
+    std::fs::remove_file(m.path().join("tracks.csv")).unwrap();
+    let e = terramesh_ingest::opensfm::read_opensfm(m.path()).unwrap_err().to_string();
+    assert_eq!(e, format!("{}: the observations (tracks.csv) are missing", m.path().join("tracks.csv").display()));
 }

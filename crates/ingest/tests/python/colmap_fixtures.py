@@ -6,7 +6,8 @@ For each supported camera model, OUT_DIR/<MODEL>/{txt,bin}/ holds one reconstruc
 images seeing 60 points, of which some have track length 2 and one a large reprojection error, and
 one image without a pose), and OUT_DIR/<MODEL>/truth.json pycolmap's values: camera parameters, each
 image's cam_from_world, every point, and projections (img_from_cam) and unprojections (cam_from_img)
-of test points. OUT_DIR/mixed/txt is a model whose two registered images have different sizes.
+of test points. OUT_DIR/{OPENCV,RADIAL}/odm is the same reconstruction as an OpenDroneMap project
+(opensfm/reconstruction.json with a `brown` or `perspective` camera, opensfm/tracks.csv). OUT_DIR/mixed/txt is a model whose two registered images have different sizes.
 """
 import json
 import os
@@ -21,6 +22,7 @@ MODELS = {
     "SIMPLE_RADIAL": [420.0, 320.0, 240.0, -0.07],
     "RADIAL": [420.0, 320.0, 240.0, -0.09, 0.02],
     "OPENCV": [418.0, 425.0, 322.0, 237.0, -0.08, 0.015, 0.0012, -0.0009],
+    "FULL_OPENCV": [418.0, 425.0, 322.0, 237.0, -0.08, 0.015, 0.0012, -0.0009, 0.004, 0.01, -0.002, 0.001],
 }
 W, H = 640, 480
 
@@ -58,6 +60,45 @@ def build(model, params, rng, sizes=None):
     return rec
 
 
+def rotation_vector(r):
+    """The angle-axis vector of a rotation matrix (the log map; angles here are far from 0 and pi)."""
+    angle = np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / (2 * np.sin(angle))
+    return (axis * angle).tolist()
+
+
+def write_opensfm(rec, d):
+    """The reconstruction in OpenSfM's documented layout: reconstruction.json and tracks.csv, with
+    camera parameters and feature positions normalised by max(width, height)."""
+    os.makedirs(d, exist_ok=True)
+    cam = rec.cameras[1]
+    w, h = cam.width, cam.height
+    size = max(w, h)
+    p = list(cam.params)
+    if cam.model_name == "RADIAL":
+        c = {"projection_type": "perspective", "width": w, "height": h, "focal": p[0] / size, "k1": p[3], "k2": p[4]}
+    else:
+        c = {"projection_type": "brown", "width": w, "height": h, "focal_x": p[0] / size, "focal_y": p[1] / size,
+             "c_x": (p[2] - w / 2) / size, "c_y": (p[3] - h / 2) / size, "k1": p[4], "k2": p[5], "p1": p[6], "p2": p[7], "k3": 0.0}
+    shots = {}
+    lines = ["OPENSFM_TRACKS_VERSION_v2"]
+    for i, im in rec.images.items():
+        if not im.has_pose:
+            continue
+        cfw = im.cam_from_world()
+        shots[im.name] = {"camera": "v2 test camera", "rotation": rotation_vector(cfw.rotation.matrix()), "translation": list(cfw.translation)}
+        for k, p2 in enumerate(im.points2D):
+            x = (p2.xy[0] - w / 2) / size
+            y = (p2.xy[1] - h / 2) / size
+            track = p2.point3D_id if p2.has_point3D() else 100000 + k
+            lines.append(f"{im.name}\t{track}\t{k}\t{float(x)!r}\t{float(y)!r}\t0.01\t10\t20\t30\t-1\t-1")
+    points = {str(k): {"coordinates": list(pt.xyz), "color": [float(c) for c in pt.color]} for k, pt in rec.points3D.items()}
+    with open(os.path.join(d, "reconstruction.json"), "w") as f:
+        json.dump([{"cameras": {"v2 test camera": c}, "shots": shots, "points": points}], f)
+    with open(os.path.join(d, "tracks.csv"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
 def main():
     out = sys.argv[1]
     rng = np.random.default_rng(7)
@@ -67,6 +108,8 @@ def main():
             d = os.path.join(out, model, form)
             os.makedirs(d, exist_ok=True)
             (rec.write_text if form == "txt" else rec.write_binary)(d)
+        if model in ("OPENCV", "RADIAL"):
+            write_opensfm(rec, os.path.join(out, model, "odm", "opensfm"))
         cam = rec.cameras[1]
         cam_pts = np.concatenate([rng.uniform([-0.7, -0.5, 1], [0.7, 0.5, 1], (200, 3)) * rng.uniform(1, 50, (200, 1))])
         pixels = rng.uniform([0, 0], [W, H], (200, 2))
