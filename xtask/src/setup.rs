@@ -17,6 +17,8 @@ pub const TIFFFILE_VERSION: &str = "2026.3.3";
 /// rasterio (GDAL): the GIS reader the georeferencing tests check EPSG codes, bounds and overviews with,
 /// and the independent reference of the UTM projection (cp311 manylinux wheels bundle GDAL and PROJ).
 pub const RASTERIO_VERSION: &str = "1.4.4";
+/// Pillow: writes the JPEG EXIF GPS fixtures of the ingest tests (cp311 manylinux wheels).
+pub const PILLOW_VERSION: &str = "13.0.0";
 
 pub const HELP: &str = "\
 cargo xtask setup [--force]
@@ -24,7 +26,7 @@ cargo xtask setup [--force]
 Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against),
 pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths) and tifffile==2026.3.3 (the
 independent GeoTIFF reader of the map tests) and rasterio==1.4.4 (GDAL: EPSG codes, bounds, overviews
-and the UTM reference of the georeferencing tests) in
+and the UTM reference of the georeferencing tests) and pillow==13.0.0 (the EXIF GPS fixtures) in
   $TERRAMESH_CACHE/venv-torch2.13.0-pycolmap4.2.1   (TERRAMESH_CACHE default: $XDG_CACHE_HOME/terramesh
                                                      or ~/.cache/terramesh)
 or uses $TERRAMESH_VENV when set, then links the workspace to it:
@@ -57,7 +59,7 @@ const MARKER: &str = ".terramesh-setup-ok";
 /// The marker names every pinned package, so an environment made before a package was added is topped
 /// up (pip skips what is already there) instead of being trusted.
 fn marker_text() -> String {
-    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} rasterio=={RASTERIO_VERSION}\n")
+    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} rasterio=={RASTERIO_VERSION} pillow=={PILLOW_VERSION}\n")
 }
 
 fn venv_dir() -> Result<PathBuf> {
@@ -110,7 +112,7 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
         )?;
     }
     eprintln!(
-        "xtask setup: installing torch=={TORCH_VERSION}, pycolmap=={PYCOLMAP_VERSION}, tifffile=={TIFFFILE_VERSION} and rasterio=={RASTERIO_VERSION} (~4.8 GB, once per machine)"
+        "xtask setup: installing torch=={TORCH_VERSION}, pycolmap=={PYCOLMAP_VERSION}, tifffile=={TIFFFILE_VERSION}, rasterio=={RASTERIO_VERSION} and pillow=={PILLOW_VERSION} (~4.8 GB, once per machine)"
     );
     run_checked(
         Command::new(python).args([
@@ -123,6 +125,7 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
             &format!("pycolmap=={PYCOLMAP_VERSION}"),
             &format!("tifffile=={TIFFFILE_VERSION}"),
             &format!("rasterio=={RASTERIO_VERSION}"),
+            &format!("pillow=={PILLOW_VERSION}"),
             "numpy",
         ]),
         "pip install",
@@ -132,14 +135,14 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
          a partial environment is repaired by running `cargo xtask setup` again",
     )?;
     let check = Command::new(python)
-        .args(["-c", "import torch, pycolmap, tifffile, rasterio; print(torch.__version__.split('+')[0], pycolmap.__version__, tifffile.__version__, rasterio.__version__)"])
+        .args(["-c", "import torch, pycolmap, tifffile, rasterio, PIL; print(torch.__version__.split('+')[0], pycolmap.__version__, tifffile.__version__, rasterio.__version__, PIL.__version__)"])
         .output()
         .context("cannot run the environment's python")?;
     let got = String::from_utf8_lossy(&check.stdout).trim().to_string();
-    let want = format!("{TORCH_VERSION} {PYCOLMAP_VERSION} {TIFFFILE_VERSION} {RASTERIO_VERSION}");
+    let want = format!("{TORCH_VERSION} {PYCOLMAP_VERSION} {TIFFFILE_VERSION} {RASTERIO_VERSION} {PILLOW_VERSION}");
     if !check.status.success() || got != want {
         bail!(
-            "the environment {} does not import torch, pycolmap, tifffile and rasterio at the pinned versions (got `{got}`, want `{want}`): {}",
+            "the environment {} does not import torch, pycolmap, tifffile, rasterio and Pillow at the pinned versions (got `{got}`, want `{want}`): {}",
             venv.display(),
             String::from_utf8_lossy(&check.stderr).trim()
         );

@@ -3,8 +3,8 @@
 //! (projection, iterative undistortion, resampling to a pinhole camera at a working size), and the
 //! conversion into the keyframes the mapping path consumes (image, camera, `world_from_camera`, sparse
 //! depth), written in the TerrainMesh layout so that nothing of the mapping is done twice; and the
-//! georeferencing of a flight: WGS 84 to UTM, the zone's EPSG code, and the robust similarity that puts
-//! a reconstruction's camera centres onto their GPS positions.
+//! georeferencing of a flight: EXIF GPS, WGS 84 to UTM, the zone's EPSG code, and the robust
+//! similarity that puts a reconstruction's camera centres onto their GPS positions.
 //!
 //! This crate reads and converts; it reconstructs nothing itself (structure from motion is COLMAP's,
 //! driven elsewhere), knows nothing of libtorch, and never panics on a malformed file: every bad input
@@ -14,6 +14,8 @@ pub mod align;
 mod camera_model;
 pub mod colmap;
 mod error;
+pub mod georef;
+pub mod gps;
 pub mod keyframes;
 pub mod opensfm;
 mod reconstruction;
@@ -24,3 +26,5 @@ pub use error::{IngestError, Result};
 pub use keyframes::{Keyframe, KeyframeOptions, keyframes, write_sequence};
 pub use reconstruction::{ModelCamera, ModelImage, Point2D, Point3D, Reconstruction};
 pub use utm::UtmZone;
+pub use georef::{Georeference, georeference};
+pub use gps::{GpsFix, read_gps};
