@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use terramesh_mesh::io::{GlbFrame, GlbOptions, glb_to_bytes, write_atomic};
 
-use crate::geotiff::{GeoReference, NODATA, geotiff_bytes};
+use crate::geotiff::{GeoReference, NODATA, cog_bytes, geotiff_bytes};
 use crate::{DsmRaster, Map, MapError, Result};
 
 /// The sidecar's description of how to read the rasters.
@@ -20,11 +20,13 @@ pub struct ExportOptions {
     pub preview: bool,
     /// Write `merged.glb` (needs `keep_merged_mesh`; skipped when the merged mesh is empty).
     pub merged_mesh: bool,
+    /// Write the DSM and variance as cloud-optimised GeoTIFFs with internal overviews.
+    pub cog: bool,
 }
 
 impl Default for ExportOptions {
     fn default() -> Self {
-        Self { preview: false, merged_mesh: true }
+        Self { preview: false, merged_mesh: true, cog: false }
     }
 }
 
@@ -57,6 +59,16 @@ pub struct DsmSidecar {
     pub frame: String,
     /// `EPSG:<code>` when the world frame is a known CRS, else `None` (a local metric frame).
     pub crs: Option<String>,
+    /// CRS coordinates of the world frame's origin, metres (the rasters' GeoTIFF tiepoint is
+    /// `origin_x + crs_origin_m[0]`, `origin_y + crs_origin_m[1]`).
+    #[serde(default)]
+    pub crs_origin_m: [f64; 2],
+    /// RMS residual of the alignment into the CRS (camera centres to GPS), metres, when there was one.
+    #[serde(default)]
+    pub alignment_rms_m: Option<f64>,
+    /// Whether the GeoTIFFs are cloud-optimised (internal overviews).
+    #[serde(default)]
+    pub cog: bool,
     /// Nodata value.
     pub nodata: f32,
     /// The per-cell fusion rule.
@@ -101,9 +113,11 @@ pub fn write_outputs(map: &Map, dir: &Path, options: &ExportOptions, progress: &
         progress.file_written(name, files.len(), total);
         Ok(())
     };
-    let geo = GeoReference { min_x: raster.min_x, max_y: raster.max_y, resolution_m: raster.resolution_m, epsg: map.config().epsg };
-    put("dsm.tif", &geotiff_bytes(raster.width, raster.height, &raster.heights, &geo))?;
-    put("variance.tif", &geotiff_bytes(raster.width, raster.height, &raster.variance, &geo))?;
+    let [ox, oy] = map.config().crs_origin_m;
+    let geo = GeoReference { min_x: raster.min_x + ox, max_y: raster.max_y + oy, resolution_m: raster.resolution_m, epsg: map.config().epsg };
+    let tiff = if options.cog { cog_bytes } else { geotiff_bytes };
+    put("dsm.tif", &tiff(raster.width, raster.height, &raster.heights, &geo))?;
+    put("variance.tif", &tiff(raster.width, raster.height, &raster.variance, &geo))?;
     let zup = GlbOptions { texture: None, normals: true, frame: GlbFrame::ZUp };
     put("dsm.glb", &glb_to_bytes(&raster.terrain_mesh()?, &zup)?)?;
     put("orthophoto.png", &raster.orthophoto()?.to_png()?)?;
@@ -113,14 +127,14 @@ pub fn write_outputs(map: &Map, dir: &Path, options: &ExportOptions, progress: &
     if options.preview {
         put("hillshade.png", &raster.hillshade()?.to_png()?)?;
     }
-    let sidecar = sidecar(map, &raster, names.iter().filter(|n| **n != "dsm.json").map(|n| n.to_string()).collect());
+    let sidecar = sidecar(map, &raster, options.cog, names.iter().filter(|n| **n != "dsm.json").map(|n| n.to_string()).collect());
     let json_path = dir.join("dsm.json");
     let text = serde_json::to_string_pretty(&sidecar).map_err(|error| MapError::Json { path: json_path.clone(), error })?;
     put("dsm.json", text.as_bytes())?;
     Ok(ExportReport { files, sidecar })
 }
 
-fn sidecar(map: &Map, raster: &DsmRaster, files: Vec<String>) -> DsmSidecar {
+fn sidecar(map: &Map, raster: &DsmRaster, cog: bool, files: Vec<String>) -> DsmSidecar {
     DsmSidecar {
         convention: CONVENTION.to_string(),
         origin_x: raster.min_x,
@@ -130,6 +144,9 @@ fn sidecar(map: &Map, raster: &DsmRaster, files: Vec<String>) -> DsmSidecar {
         height: raster.height,
         frame: "world frame of the keyframe poses (x east, y north, z up), metres".to_string(),
         crs: map.config().epsg.map(|e| format!("EPSG:{e}")),
+        crs_origin_m: map.config().crs_origin_m,
+        alignment_rms_m: map.config().alignment_rms_m,
+        cog,
         nodata: NODATA,
         fusion: map.config().fusion.to_string(),
         frames: map.frames(),

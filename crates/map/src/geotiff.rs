@@ -1,5 +1,6 @@
 //! A single-band float32 GeoTIFF writer: tiled (256 x 256), Deflate-compressed, with ModelPixelScale,
-//! ModelTiepoint, GeoKeyDirectory and GDAL_NODATA (as ASCII text, as GDAL reads it).
+//! ModelTiepoint, GeoKeyDirectory and GDAL_NODATA (as ASCII text, as GDAL reads it), optionally with
+//! internal overviews in the cloud-optimised layout (every IFD first, tiles smallest level first).
 //!
 //! Written here rather than through the `tiff` crate because its encoder (0.11) writes strips only, and
 //! photogrammetry tools expect tiled DSMs; the tile data are compressed by `flate2`. The file is classic
@@ -79,15 +80,49 @@ pub fn geo_keys(epsg: Option<u16>) -> Vec<u16> {
     out
 }
 
-/// The bytes of a GeoTIFF of `values` (row-major, row 0 north, `NaN` written as [`NODATA`]).
+/// The bytes of a GeoTIFF of `values` (row-major, row 0 north, `NaN` written as [`NODATA`]), laid out
+/// as a cloud-optimised GeoTIFF without overviews (IFD first, then the tiles).
 pub fn geotiff_bytes(width: u32, height: u32, values: &[f32], geo: &GeoReference) -> Vec<u8> {
-    assert_eq!(values.len(), width as usize * height as usize, "raster buffer does not match its size");
+    tiff_bytes(width, height, values, geo, false)
+}
+
+/// The bytes of a cloud-optimised GeoTIFF: the full-resolution image and internal overviews (each
+/// half the size of the one before, the mean of the valid cells of each 2 x 2 block, down to one
+/// tile), every IFD at the start of the file, then the tiles from the smallest overview to the full
+/// resolution, as GDAL's COG layout rules ask, so a reader fetches the header and one level with a
+/// few range requests.
+pub fn cog_bytes(width: u32, height: u32, values: &[f32], geo: &GeoReference) -> Vec<u8> {
+    tiff_bytes(width, height, values, geo, true)
+}
+
+/// The 2 x 2 reduction of a raster: the mean of each block's valid cells (NaN where none is valid).
+pub fn reduce_by_two(width: u32, height: u32, values: &[f32]) -> (u32, u32, Vec<f32>) {
+    let (w2, h2) = (width.div_ceil(2), height.div_ceil(2));
+    let mut out = Vec::with_capacity(w2 as usize * h2 as usize);
+    for r in 0..h2 {
+        for c in 0..w2 {
+            let (mut sum, mut n) = (0.0f64, 0u32);
+            for (rr, cc) in [(2 * r, 2 * c), (2 * r, 2 * c + 1), (2 * r + 1, 2 * c), (2 * r + 1, 2 * c + 1)] {
+                if rr < height && cc < width {
+                    let v = values[(rr * width + cc) as usize];
+                    if !v.is_nan() {
+                        sum += v as f64;
+                        n += 1;
+                    }
+                }
+            }
+            out.push(if n == 0 { f32::NAN } else { (sum / n as f64) as f32 });
+        }
+    }
+    (w2, h2, out)
+}
+
+/// The Deflate-compressed tiles of one level, row by row of tiles.
+fn compressed_tiles(width: u32, height: u32, values: &[f32]) -> Vec<Vec<u8>> {
     let tiles_x = width.div_ceil(TILE_PX);
     let tiles_y = height.div_ceil(TILE_PX);
-    let mut out = b"II*\0\0\0\0\0".to_vec();
-    let mut offsets = Vec::new();
-    let mut counts = Vec::new();
     let mut raw = Vec::with_capacity((TILE_PX * TILE_PX * 4) as usize);
+    let mut tiles = Vec::with_capacity((tiles_x * tiles_y) as usize);
     for ty in 0..tiles_y {
         for tx in 0..tiles_x {
             raw.clear();
@@ -101,40 +136,53 @@ pub fn geotiff_bytes(width: u32, height: u32, values: &[f32], geo: &GeoReference
             }
             let mut enc = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::new(6));
             enc.write_all(&raw).expect("writing to a Vec cannot fail");
-            let compressed = enc.finish().expect("writing to a Vec cannot fail");
-            offsets.push(out.len() as u32);
-            counts.push(compressed.len() as u32);
-            out.extend_from_slice(&compressed);
+            tiles.push(enc.finish().expect("writing to a Vec cannot fail"));
         }
     }
-    if out.len() % 2 == 1 {
-        out.push(0);
+    tiles
+}
+
+/// The IFD entries of one level (tags ascending, as TIFF requires).
+fn level_entries(width: u32, height: u32, overview: bool, geo: &GeoReference, offsets: &[u32], counts: &[u32]) -> Vec<Entry> {
+    let mut e = Vec::new();
+    if overview {
+        e.push(longs(254, &[1])); // NewSubfileType = reduced-resolution image
     }
-    let entries = vec![
+    e.extend([
         longs(256, &[width]),
         longs(257, &[height]),
-        shorts(258, &[32]),      // BitsPerSample
-        shorts(259, &[8]),       // Compression = Deflate (zlib)
-        shorts(262, &[1]),       // PhotometricInterpretation = BlackIsZero
-        shorts(277, &[1]),       // SamplesPerPixel
-        shorts(284, &[1]),       // PlanarConfiguration = contiguous
-        longs(322, &[TILE_PX]),  // TileWidth
-        longs(323, &[TILE_PX]),  // TileLength
-        longs(324, &offsets),    // TileOffsets
-        longs(325, &counts),     // TileByteCounts
-        shorts(339, &[3]),       // SampleFormat = IEEE float
-        doubles(33550, &[geo.resolution_m, geo.resolution_m, 0.0]),
-        doubles(33922, &[0.0, 0.0, 0.0, geo.min_x, geo.max_y, 0.0]),
-        shorts(34735, &geo_keys(geo.epsg)),
-        ascii(42113, &format!("{NODATA}")),
-    ];
-    let ifd_offset = out.len() as u32;
-    out[4..8].copy_from_slice(&ifd_offset.to_le_bytes());
-    let ifd_len = 2 + 12 * entries.len() + 4;
-    let mut extra_offset = ifd_offset as usize + ifd_len;
+        shorts(258, &[32]),     // BitsPerSample
+        shorts(259, &[8]),      // Compression = Deflate (zlib)
+        shorts(262, &[1]),      // PhotometricInterpretation = BlackIsZero
+        shorts(277, &[1]),      // SamplesPerPixel
+        shorts(284, &[1]),      // PlanarConfiguration = contiguous
+        longs(322, &[TILE_PX]), // TileWidth
+        longs(323, &[TILE_PX]), // TileLength
+        longs(324, offsets),    // TileOffsets
+        longs(325, counts),     // TileByteCounts
+        shorts(339, &[3]),      // SampleFormat = IEEE float
+    ]);
+    if !overview {
+        e.push(doubles(33550, &[geo.resolution_m, geo.resolution_m, 0.0]));
+        e.push(doubles(33922, &[0.0, 0.0, 0.0, geo.min_x, geo.max_y, 0.0]));
+        e.push(shorts(34735, &geo_keys(geo.epsg)));
+    }
+    e.push(ascii(42113, &format!("{NODATA}")));
+    e
+}
+
+/// Bytes an IFD takes with the values that do not fit in its entries (each padded to even length).
+fn ifd_len(entries: &[Entry]) -> usize {
+    2 + 12 * entries.len() + 4 + entries.iter().filter(|e| e.bytes.len() > 4).map(|e| e.bytes.len() + e.bytes.len() % 2).sum::<usize>()
+}
+
+/// Appends one IFD at `out.len()` (which must be even), its out-of-line values right after it.
+fn write_ifd(out: &mut Vec<u8>, entries: &[Entry], next_ifd: u32) {
+    let ifd_offset = out.len();
+    let mut extra_offset = ifd_offset + 2 + 12 * entries.len() + 4;
     let mut extra = Vec::new();
     out.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    for e in &entries {
+    for e in entries {
         out.extend_from_slice(&e.tag.to_le_bytes());
         out.extend_from_slice(&e.kind.to_le_bytes());
         out.extend_from_slice(&e.count.to_le_bytes());
@@ -148,11 +196,59 @@ pub fn geotiff_bytes(width: u32, height: u32, values: &[f32], geo: &GeoReference
             if extra.len() % 2 == 1 {
                 extra.push(0);
             }
-            extra_offset = ifd_offset as usize + ifd_len + extra.len();
+            extra_offset = ifd_offset + 2 + 12 * entries.len() + 4 + extra.len();
         }
     }
-    out.extend_from_slice(&0u32.to_le_bytes());
+    out.extend_from_slice(&next_ifd.to_le_bytes());
     out.extend_from_slice(&extra);
+}
+
+fn tiff_bytes(width: u32, height: u32, values: &[f32], geo: &GeoReference, overviews: bool) -> Vec<u8> {
+    assert_eq!(values.len(), width as usize * height as usize, "raster buffer does not match its size");
+    // Levels: the full resolution, then halvings while a level spans more than one tile.
+    let mut levels = vec![(width, height, compressed_tiles(width, height, values))];
+    if overviews {
+        let (mut w, mut h, mut v) = (width, height, values.to_vec());
+        while w > TILE_PX || h > TILE_PX {
+            (w, h, v) = reduce_by_two(w, h, &v);
+            levels.push((w, h, compressed_tiles(w, h, &v)));
+        }
+    }
+    // IFD sizes do not depend on the offsets' values, so lay out with zeros first.
+    let entries_with = |k: usize, offsets: &[u32], counts: &[u32]| {
+        let (w, h, _) = &levels[k];
+        level_entries(*w, *h, k > 0, geo, offsets, counts)
+    };
+    let mut ifd_offsets = Vec::new();
+    let mut at = 8usize;
+    for (k, (_, _, tiles)) in levels.iter().enumerate() {
+        ifd_offsets.push(at);
+        let zeros = vec![0u32; tiles.len()];
+        at += ifd_len(&entries_with(k, &zeros, &zeros));
+    }
+    // Tile data: smallest overview first, the full resolution last.
+    let mut tile_offsets: Vec<Vec<u32>> = vec![Vec::new(); levels.len()];
+    for k in (0..levels.len()).rev() {
+        for t in &levels[k].2 {
+            tile_offsets[k].push(at as u32);
+            at += t.len();
+        }
+    }
+    let mut out = Vec::with_capacity(at);
+    out.extend_from_slice(b"II*\0");
+    out.extend_from_slice(&(ifd_offsets[0] as u32).to_le_bytes());
+    for k in 0..levels.len() {
+        debug_assert_eq!(out.len(), ifd_offsets[k]);
+        let counts: Vec<u32> = levels[k].2.iter().map(|t| t.len() as u32).collect();
+        let next = ifd_offsets.get(k + 1).copied().unwrap_or(0) as u32;
+        write_ifd(&mut out, &entries_with(k, &tile_offsets[k], &counts), next);
+    }
+    for k in (0..levels.len()).rev() {
+        for t in &levels[k].2 {
+            out.extend_from_slice(t);
+        }
+    }
+    debug_assert_eq!(out.len(), at);
     out
 }
 

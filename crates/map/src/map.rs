@@ -31,6 +31,16 @@ pub struct MapConfig {
     pub max_cells_per_frame: u64,
     /// EPSG code of the world frame when it is a known projected CRS (`None`: a local metric frame).
     pub epsg: Option<u16>,
+    /// CRS coordinates (x, y) of the world frame's origin, metres: world (x, y) lies at
+    /// (x + crs_origin_m[0], y + crs_origin_m[1]) in the CRS. A georeferenced flight keeps its world
+    /// near the origin (a round UTM position), so `f32` meshes keep their precision, and the rasters
+    /// carry the full CRS coordinates.
+    #[serde(default)]
+    pub crs_origin_m: [f64; 2],
+    /// RMS residual, metres, of the alignment that put the poses into the CRS (camera centres to GPS),
+    /// when there was one; recorded in `dsm.json`.
+    #[serde(default)]
+    pub alignment_rms_m: Option<f64>,
 }
 
 impl Default for MapConfig {
@@ -42,6 +52,8 @@ impl Default for MapConfig {
             keep_merged_mesh: true,
             max_cells_per_frame: 4_000_000,
             epsg: None,
+            crs_origin_m: [0.0, 0.0],
+            alignment_rms_m: None,
         }
     }
 }
@@ -50,6 +62,9 @@ impl MapConfig {
     /// Checks every field.
     pub fn validate(&self) -> Result<()> {
         let p = &self.params;
+        if !self.crs_origin_m.iter().all(|v| v.is_finite()) {
+            return Err(MapError::bad_config("crs_origin_m", format!("{:?}", self.crs_origin_m), "must be finite"));
+        }
         if !(self.resolution_m.is_finite() && self.resolution_m >= 1e-3 && self.resolution_m <= 1e3) {
             return Err(MapError::bad_config("resolution_m", self.resolution_m, "must be in [0.001, 1000] m"));
         }

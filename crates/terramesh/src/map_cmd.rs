@@ -274,7 +274,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         bail!("{}: no keyframe had sparse depths to reconstruct", sparse_dir.display());
     };
     let fused_s = started.elapsed().as_secs_f64();
-    let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh }, &terramesh_map::NoProgress)?;
+    let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh, ..ExportOptions::default() }, &terramesh_map::NoProgress)?;
     let dsm_error = if seq.dir().join("dsm.json").is_file() {
         let truth = Dsm::read(seq.dir(), "dsm")?;
         Some(dsm_error(&map.dsm()?, &truth))
