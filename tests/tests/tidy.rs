@@ -40,7 +40,7 @@ fn dependencies() -> BTreeMap<String, Vec<String>> {
 #[test]
 fn heavy_libraries_enter_through_one_crate_each() {
     let deps = dependencies();
-    for k in ["mesh", "render", "loss", "init", "data", "map", "synth", "refine", "terramesh"] {
+    for k in ["mesh", "render", "loss", "init", "data", "map", "synth", "refine", "ingest", "terramesh"] {
         assert!(deps.contains_key(k), "crate `{k}` of DESIGN.md is missing, found {:?}", deps.keys());
     }
     for (krate, list) in &deps {
@@ -69,8 +69,9 @@ fn dependencies_point_down() {
         ("data", &["mesh", "render"][..]),
         ("synth", &["mesh", "render", "data"][..]),
         ("map", &["mesh", "render"][..]),
+        ("ingest", &["mesh", "data"][..]),
         ("refine", &["mesh", "render", "loss", "init", "data"][..]),
-        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth"][..]),
+        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth", "ingest"][..]),
     ]);
     for (krate, list) in dependencies() {
         let ok = allowed.get(krate.as_str()).unwrap_or_else(|| panic!("crate `{krate}` is not in DESIGN.md's map"));
