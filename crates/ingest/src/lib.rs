@@ -14,6 +14,7 @@ pub mod align;
 mod camera_model;
 pub mod colmap;
 mod error;
+pub mod flight;
 pub mod georef;
 pub mod gps;
 pub mod keyframes;
@@ -28,3 +29,4 @@ pub use reconstruction::{ModelCamera, ModelImage, Point2D, Point3D, Reconstructi
 pub use utm::UtmZone;
 pub use georef::{Georeference, georeference};
 pub use gps::{GpsFix, read_gps};
+pub use flight::{CrsChoice, FlightOptions, FlightReport, GeorefSidecar, Source, ingest_flight};

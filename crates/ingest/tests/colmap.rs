@@ -284,3 +284,40 @@ fn an_opendronemap_project_reads_as_the_same_reconstruction() {
     let e = terramesh_ingest::opensfm::read_opensfm(m.path()).unwrap_err().to_string();
     assert_eq!(e, format!("{}: the observations (tracks.csv) are missing", m.path().join("tracks.csv").display()));
 }
+
+#[test]
+fn a_flight_without_gps_becomes_a_levelled_local_sequence_that_the_map_reads() {
+    use terramesh_ingest::{CrsChoice, FlightOptions, GeorefSidecar, Source, ingest_flight};
+    let Some(dir) = fixtures() else { return };
+    let model = dir.join("OPENCV/bin");
+    let imgs = tempfile::tempdir().unwrap();
+    for i in 0..4 {
+        let img = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, (i * 40) as u8]));
+        img.save_with_format(imgs.path().join(format!("DJI_{i:04}.JPG")), image::ImageFormat::Jpeg).unwrap();
+    }
+    let out = tempfile::tempdir().unwrap();
+    let options = FlightOptions { keyframes: KeyframeOptions { width: Some(256), ..KeyframeOptions::default() }, crs: CrsChoice::Auto, ..FlightOptions::default() };
+    let report = ingest_flight(&Source::Colmap(model.clone()), Some(imgs.path()), out.path(), "f1", &options).unwrap();
+    assert_eq!(report.frames, 4);
+    let g = GeorefSidecar::read(&report.sequence_dir).unwrap().unwrap();
+    assert_eq!(g.frame, "local");
+    assert_eq!(g.note.as_deref(), Some(format!("0 of 4 registered images in {} have EXIF GPS (3 needed): mapped in the reconstruction's local frame", imgs.path().display()).as_str()));
+    // What `terramesh map` reads of it: every frame with image, camera, pose, sparse depth; the
+    // levelled frame looks down.
+    let seq = terramesh_data::Sequence::open(&report.sequence_dir, report.depth_scale).unwrap();
+    assert_eq!(seq.frame_ids().unwrap(), ["0000", "0001", "0002", "0003"]);
+    for id in seq.frame_ids().unwrap() {
+        let s = seq.sample(&id, 1000, true).unwrap();
+        assert_eq!((s.rgb.width, s.rgb.height), (256, 192));
+        assert!(s.sparse.len() > 20);
+        assert_eq!(s.depth.valid_count(), 0);
+        assert!((s.world_from_camera.rotation * DVec3::Z).z < -0.99);
+    }
+    // `--crs local` says so; a model folder that does not exist is named.
+    let local = FlightOptions { crs: CrsChoice::Local, ..options };
+    let r = ingest_flight(&Source::Colmap(model), Some(imgs.path()), out.path(), "f2", &local).unwrap();
+    assert_eq!(r.georef.note.as_deref(), Some("local frame asked for (--crs local)"));
+    let e = ingest_flight(&Source::Colmap(dir.join("nope")), None, out.path(), "f3", &local).unwrap_err().to_string();
+    assert_eq!(e, format!("{}: no such model folder", dir.join("nope").display()));
+    assert!(!out.path().join("flights/f3").exists());
+}
