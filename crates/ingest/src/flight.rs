@@ -160,8 +160,18 @@ pub fn ingest_flight(source: &Source, images_dir: Option<&Path>, root: &Path, na
         (CrsChoice::Auto, Some(dir)) => read_fixes(&rec, dir)?,
         _ => BTreeMap::new(),
     };
-    let (world, georef) = if options.crs == CrsChoice::Auto && fixes.len() >= 3 {
-        let (moved, g): (Reconstruction, Georeference) = georeference(&rec, &fixes, &options.robust)?;
+    // A flight along one line leaves the roll about it free: no alignment, said in the note.
+    let aligned = match (options.crs, fixes.len() >= 3) {
+        (CrsChoice::Auto, true) => match georeference(&rec, &fixes, &options.robust) {
+            Ok(a) => Ok(a),
+            Err(IngestError::Alignment { reason }) => Err(Some(reason)),
+            Err(e) => return Err(e),
+        },
+        _ => Err(None),
+    };
+    let (world, georef) = if let Ok((moved, g)) = aligned {
+        let g: Georeference = g;
+        let moved: Reconstruction = moved;
         let rejected = rec
             .registered()
             .iter()
@@ -185,8 +195,10 @@ pub fn ingest_flight(source: &Source, images_dir: Option<&Path>, root: &Path, na
         };
         (moved, sidecar)
     } else {
+        let failed = aligned.err().flatten();
         let note = match (options.crs, images_dir) {
             (CrsChoice::Local, _) => "local frame asked for (--crs local)".to_string(),
+            _ if failed.is_some() => format!("GPS alignment failed ({}): mapped in the reconstruction's local frame", failed.unwrap_or_default()),
             (_, None) => "no images folder given, so no EXIF GPS: mapped in the reconstruction's local frame".to_string(),
             (_, Some(d)) => format!("{} of {registered} registered images in {} have EXIF GPS (3 needed): mapped in the reconstruction's local frame", fixes.len(), d.display()),
         };

@@ -6,6 +6,7 @@ mod bench;
 mod cli_camera;
 mod evaluate;
 mod figure;
+mod ingest_cmd;
 mod map_cmd;
 mod metrics;
 mod methods;

@@ -16,9 +16,10 @@ use crate::methods::{InitArgs, Method, ModelArgs, Reconstructor, load_refiner, m
 /// Options of `terramesh map`.
 #[derive(clap::Args)]
 pub struct MapArgs {
-    /// Sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Pcds_N/` ...).
-    #[arg(value_name = "SEQ_DIR")]
-    pub seq: PathBuf,
+    /// Sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Pcds_N/` ...); or give
+    /// --colmap / --opensfm.
+    #[arg(value_name = "SEQ_DIR", required_unless_present_any = ["colmap", "opensfm"])]
+    pub seq: Option<PathBuf>,
     /// Output folder, replaced as a whole once every product is written: a failure leaves no partial
     /// DIR (a killed run may leave a hidden `.DIR.partial-PID` folder beside it, never DIR itself; the
     /// next run for DIR removes it).
@@ -55,6 +56,8 @@ pub struct MapArgs {
     /// Do not keep or write the merged keyframe meshes (merged.glb grows with the number of keyframes).
     #[arg(long)]
     pub no_merged_mesh: bool,
+    #[command(flatten)]
+    pub ingest: crate::ingest_cmd::IngestArgs,
     #[command(flatten)]
     pub init: InitArgs,
     #[command(flatten)]
@@ -138,6 +141,8 @@ struct Report {
     frames_per_second: f64,
     map_update_ms_mean: f64,
     dsm_error: Option<DsmError>,
+    /// How the world frame was put on the Earth (a real flight's GPS alignment), when it was.
+    georeference: Option<terramesh_ingest::GeorefSidecar>,
     files: Vec<String>,
 }
 
@@ -186,15 +191,16 @@ fn recover_from_killed_runs(parent: &Path, name: &str, out: &Path) {
 
 /// Runs `terramesh map`.
 pub fn run(a: MapArgs) -> Result<()> {
-    let scale = match a.depth_scale {
+    let input = crate::ingest_cmd::prepare(a.seq.as_deref(), &a.ingest, &a.out, a.points)?;
+    let scale = match a.depth_scale.or(input.depth_scale) {
         Some(s) => s,
         None => {
-            let root = a.seq.parent().and_then(Path::parent).unwrap_or(Path::new("."));
+            let root = input.seq_dir.parent().and_then(Path::parent).unwrap_or(Path::new("."));
             crate::evaluate::manifest_depth_scale(root)?
         }
     };
     crate::check_scale(scale)?;
-    let seq = Sequence::open(&a.seq, scale)?;
+    let seq = Sequence::open(&input.seq_dir, scale)?;
     let ids = seq.frame_ids()?;
     if ids.is_empty() {
         bail!("{}: no keyframes (empty sequence)", seq.dir().join("Images").display());
@@ -258,7 +264,7 @@ pub fn run(a: MapArgs) -> Result<()> {
                     FusionArg::Robust => Fusion::Robust,
                     FusionArg::Kalman => Fusion::Kalman,
                 };
-                let config = MapConfig { resolution_m, fusion, keep_merged_mesh: !a.no_merged_mesh, epsg: a.epsg, ..MapConfig::default() };
+                let config = MapConfig { resolution_m, fusion, keep_merged_mesh: !a.no_merged_mesh, epsg: a.epsg.or(input.epsg()), crs_origin_m: input.crs_origin_m(), alignment_rms_m: input.alignment_rms_m(), ..MapConfig::default() };
                 map.insert(Map::new(config)?)
             }
         };
@@ -274,7 +280,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         bail!("{}: no keyframe had sparse depths to reconstruct", sparse_dir.display());
     };
     let fused_s = started.elapsed().as_secs_f64();
-    let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh, ..ExportOptions::default() }, &terramesh_map::NoProgress)?;
+    let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh, cog: a.ingest.cog }, &terramesh_map::NoProgress)?;
     let dsm_error = if seq.dir().join("dsm.json").is_file() {
         let truth = Dsm::read(seq.dir(), "dsm")?;
         Some(dsm_error(&map.dsm()?, &truth))
@@ -296,6 +302,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         frames_per_second: ids.len() as f64 / fused_s,
         map_update_ms_mean: 1e3 * update_s / fused.max(1) as f64,
         dsm_error,
+        georeference: input.georef.clone(),
         files: export.files.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect(),
     };
     terramesh_mesh::io::write_atomic(&tmp.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;

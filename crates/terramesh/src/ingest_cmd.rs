@@ -1,0 +1,141 @@
+//! The real-flight half of `terramesh map`: `--colmap` / `--opensfm` reconstructions converted by
+//! `terramesh-ingest` into a sequence (beside `--out`, removed afterwards), the georeferencing it found
+//! (or a sequence's own `georef.json`), `--crs local` and `--cog`. The mapping itself is `map_cmd`'s.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Result, bail};
+use terramesh_ingest::{CrsChoice, FlightOptions, GeorefSidecar, KeyframeOptions, Source, ingest_flight};
+
+/// Options of `terramesh map` for real flights.
+#[derive(clap::Args, Clone, Debug)]
+pub struct IngestArgs {
+    /// A COLMAP sparse model folder (`cameras`, `images`, `points3D` as .bin or .txt) to map instead of
+    /// a sequence; needs --images.
+    #[arg(long, value_name = "MODEL_DIR", conflicts_with = "opensfm")]
+    pub colmap: Option<PathBuf>,
+    /// An OpenSfM / OpenDroneMap project (`opensfm/reconstruction.json` + `tracks.csv`, images in
+    /// `images/` unless --images says otherwise) to map instead of a sequence.
+    #[arg(long, value_name = "DIR")]
+    pub opensfm: Option<PathBuf>,
+    /// The folder of the reconstruction's images (names as the model gives them).
+    #[arg(long, value_name = "IMAGES_DIR")]
+    pub images: Option<PathBuf>,
+    /// World frame: `auto` (UTM of the images' EXIF GPS when three or more have it, the rasters then
+    /// carry the zone's EPSG code; else a levelled local frame) or `local` (never use GPS).
+    #[arg(long, default_value = "auto")]
+    pub crs: CrsArg,
+    /// Width of the working images (undistorted, pinhole, square pixels; height from the aspect ratio).
+    #[arg(long, default_value_t = 512, value_name = "PX")]
+    pub width: u32,
+    /// Fewest images a 3-D point must be seen in to give a sparse depth.
+    #[arg(long, default_value_t = 3, value_name = "N")]
+    pub min_track_length: usize,
+    /// Largest mean reprojection error of a point that gives a sparse depth, pixels.
+    #[arg(long, default_value_t = 2.0, value_name = "PX")]
+    pub max_error_px: f64,
+    /// Write the DSM and variance as cloud-optimised GeoTIFFs (internal overviews).
+    #[arg(long)]
+    pub cog: bool,
+}
+
+/// `--crs` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CrsArg {
+    /// UTM from EXIF GPS when there is enough of it.
+    Auto,
+    /// The reconstruction's (or sequence's) own frame.
+    Local,
+}
+
+/// Removes the converted sequence when mapping is over.
+struct Cleanup(PathBuf);
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The sequence `terramesh map` is to read and how its world lies.
+pub struct Prepared {
+    /// The sequence folder.
+    pub seq_dir: PathBuf,
+    /// Its depth scale, when known without a manifest lookup.
+    pub depth_scale: Option<f64>,
+    /// How its world frame relates to the Earth (none for a plain sequence).
+    pub georef: Option<GeorefSidecar>,
+    _cleanup: Option<Cleanup>,
+}
+
+impl Prepared {
+    /// The EPSG code to write, unless --crs local.
+    pub fn epsg(&self) -> Option<u16> {
+        self.georef.as_ref().and_then(|g| g.epsg)
+    }
+    /// CRS coordinates of the world origin.
+    pub fn crs_origin_m(&self) -> [f64; 2] {
+        self.georef.as_ref().map_or([0.0, 0.0], |g| g.crs_origin_m)
+    }
+    /// RMS residual of the GPS alignment.
+    pub fn alignment_rms_m(&self) -> Option<f64> {
+        self.georef.as_ref().and_then(|g| g.alignment_rms_m)
+    }
+}
+
+/// Checks the sequence folder, or converts the reconstruction named by `args` into one beside `out`.
+pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize) -> Result<Prepared> {
+    let source = match (&args.colmap, &args.opensfm) {
+        (Some(d), _) => Some(Source::Colmap(d.clone())),
+        (None, Some(d)) => Some(Source::OpenSfm(d.clone())),
+        (None, None) => None,
+    };
+    let Some(source) = source else {
+        let Some(seq) = seq else { bail!("give a sequence folder, --colmap MODEL_DIR or --opensfm DIR") };
+        if !seq.is_dir() {
+            bail!("{}: no such sequence folder", seq.display());
+        }
+        if !seq.join("Images").is_dir() {
+            bail!("{}: not a sequence folder (it has no Images/)", seq.display());
+        }
+        let georef = if args.crs == CrsArg::Local { None } else { GeorefSidecar::read(seq)?.filter(|g| g.epsg.is_some()) };
+        return Ok(Prepared { seq_dir: seq.to_path_buf(), depth_scale: None, georef, _cleanup: None });
+    };
+    if seq.is_some() {
+        bail!("give either a sequence folder or --colmap / --opensfm, not both");
+    }
+    let images = match (&args.images, &source) {
+        (Some(d), _) => d.clone(),
+        (None, Source::OpenSfm(d)) => d.join("images"),
+        (None, Source::Colmap(_)) => bail!("--colmap needs --images IMAGES_DIR (the folder the model's image names are relative to)"),
+    };
+    if !images.is_dir() {
+        bail!("{}: no such images folder", images.display());
+    }
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent)?;
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "map".into());
+    let root = parent.join(format!(".{name}.ingest-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let cleanup = Cleanup(root.clone());
+    let options = FlightOptions {
+        keyframes: KeyframeOptions { width: Some(args.width), min_track_length: args.min_track_length, max_error_px: args.max_error_px },
+        crs: if args.crs == CrsArg::Local { CrsChoice::Local } else { CrsChoice::Auto },
+        points,
+        ..FlightOptions::default()
+    };
+    let report = ingest_flight(&source, Some(&images), &root, "flight", &options)?;
+    let g = &report.georef;
+    match (g.epsg, &g.note) {
+        (Some(epsg), _) => eprintln!(
+            "georeferenced to EPSG:{epsg}: {} of {} images with GPS, alignment RMS {:.2} m (max {:.2} m), {} fixes rejected",
+            g.images_with_gps,
+            g.images,
+            g.alignment_rms_m.unwrap_or(f64::NAN),
+            g.alignment_max_m.unwrap_or(f64::NAN),
+            g.rejected_fixes.len()
+        ),
+        (None, Some(note)) => eprintln!("{note}"),
+        (None, None) => {}
+    }
+    Ok(Prepared { seq_dir: report.sequence_dir, depth_scale: Some(report.depth_scale), georef: Some(report.georef), _cleanup: Some(cleanup) })
+}
