@@ -321,3 +321,71 @@ fn a_flight_without_gps_becomes_a_levelled_local_sequence_that_the_map_reads() {
     assert_eq!(e, format!("{}: no such model folder", dir.join("nope").display()));
     assert!(!out.path().join("flights/f3").exists());
 }
+
+const WRITE_GPS: &str = r#"
+import json, sys
+from fractions import Fraction
+from PIL import Image
+def dms(v):
+    v = abs(v); d = int(v); m = int((v - d) * 60); s = (v - d - m / 60) * 3600
+    return (Fraction(d), Fraction(m), Fraction(s).limit_denominator(100000000))
+for path, lat, lon, alt in json.loads(sys.argv[1]):
+    img = Image.new("RGB", (640, 480), (90, 120, 60))
+    exif = Image.Exif()
+    exif[0x8825] = {1: "N" if lat >= 0 else "S", 2: dms(lat), 3: "E" if lon >= 0 else "W", 4: dms(lon),
+                    5: b"\x00", 6: Fraction(alt).limit_denominator(100000)}
+    img.save(path, exif=exif.tobytes(), quality=90)
+"#;
+
+#[test]
+fn a_flight_with_exif_gps_is_put_into_its_utm_zone() {
+    use terramesh_ingest::utm::{UtmZone, from_utm};
+    use terramesh_ingest::{CrsChoice, FlightOptions, Source, ingest_flight};
+    let Some(dir) = fixtures() else { return };
+    let python = std::env::var("TERRAMESH_PYTHON").unwrap();
+    let model = dir.join("SIMPLE_RADIAL/bin");
+    let rec = read_model(&model).unwrap();
+    // Each camera centre moved by a known similarity (5 m per model unit, turned 30 degrees about
+    // the vertical, into zone 32N near Munich) gives the image's GPS fix.
+    let zone = UtmZone { number: 32, north: true };
+    let rot = terramesh_mesh::glam::DMat3::from_rotation_z(0.5236) * terramesh_mesh::glam::DMat3::from_rotation_x(std::f64::consts::PI);
+    let to_utm = |p: DVec3| rot * p * 5.0 + DVec3::new(691_420.0, 5_334_870.0, 650.0);
+    let imgs = tempfile::tempdir().unwrap();
+    let mut list = Vec::new();
+    for id in rec.registered() {
+        let im = &rec.images[&id];
+        let u = to_utm(im.centre().unwrap());
+        let (lat, lon) = from_utm(u.x, u.y, zone);
+        list.push((imgs.path().join(&im.name).to_str().unwrap().to_string(), lat, lon, u.z));
+    }
+    let out = Command::new(&python).args(["-c", WRITE_GPS, &serde_json::to_string(&list).unwrap()]).output().unwrap();
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("No module named 'PIL'"), "{err}");
+        println!("skipped: no Pillow in {python}; run `cargo xtask setup`");
+        return;
+    }
+    let root = tempfile::tempdir().unwrap();
+    let options = FlightOptions { keyframes: KeyframeOptions { width: Some(160), ..KeyframeOptions::default() }, crs: CrsChoice::Auto, ..FlightOptions::default() };
+    let report = ingest_flight(&Source::Colmap(model), Some(imgs.path()), root.path(), "munich", &options).unwrap();
+    let g = &report.georef;
+    assert_eq!((g.frame.as_str(), g.epsg), ("utm", Some(32632)));
+    assert_eq!(g.crs_origin_m, [691_000.0, 5_334_000.0]);
+    assert_eq!((g.images_with_gps, g.images), (4, 4));
+    assert!(g.alignment_rms_m.unwrap() < 0.01, "{g:?}");
+    assert!((g.alignment_scale.unwrap() - 5.0).abs() < 1e-3, "{g:?}");
+    // The written poses are the UTM positions less the origin, and depths are in metres (5 x).
+    let seq = terramesh_data::Sequence::open(&report.sequence_dir, report.depth_scale).unwrap();
+    let frames = keyframes(&rec, Path::new("m"), None, &KeyframeOptions { width: Some(160), ..KeyframeOptions::default() }).unwrap();
+    for (i, (id, k)) in rec.registered().iter().zip(&frames).enumerate() {
+        let cams = seq.read_cams(&format!("{i:04}")).unwrap();
+        let want = to_utm(rec.images[id].centre().unwrap()) - DVec3::new(691_000.0, 5_334_000.0, 0.0);
+        assert!((cams.world_from_camera.translation - want).length() < 0.01, "{i}: {} vs {want}", cams.world_from_camera.translation);
+        assert!((cams.world_from_camera.rotation * DVec3::Z).z < -0.9, "looks down");
+        let sparse = seq.read_sparse(&format!("{i:04}"), 1000, true).unwrap();
+        assert_eq!(sparse.len(), k.sparse.len());
+        for (a, b) in sparse.points.iter().zip(&k.sparse.points) {
+            assert!((a.depth_m - 5.0 * b.depth_m).abs() < 0.01, "{} vs 5 x {}", a.depth_m, b.depth_m);
+        }
+    }
+}

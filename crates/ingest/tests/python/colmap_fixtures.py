@@ -37,7 +37,8 @@ def build(model, params, rng, sizes=None):
     poses = []
     for i in range(4):
         rot = pycolmap.Rotation3d(np.array([0.02 * i, -0.01 * i, 0.005]))
-        poses.append(pycolmap.Rigid3d(rot, np.array([-0.8 * i, 0.1 * i, 0.3])))
+        # A 2 x 2 block of views, so the camera centres span a plane (a GPS alignment is unique).
+        poses.append(pycolmap.Rigid3d(rot, np.array([-0.8 * (i % 2), -0.6 * (i // 2), 0.3 + 0.05 * i])))
     n_img = 4 if len(sizes) == 1 else 2
     for i in range(n_img):
         cid = 1 if len(sizes) == 1 else i + 1
