@@ -64,20 +64,33 @@ pub fn read_model_as(dir: &Path, format: ModelFormat) -> Result<Reconstruction> 
         paths.push(p);
     }
     let read = |p: &PathBuf| std::fs::read(p).map_err(|e| IngestError::io(p, e));
-    let rec = match format {
-        ModelFormat::Binary => Reconstruction {
-            cameras: cameras_bin(&read(&paths[0])?, &paths[0])?,
-            images: images_bin(&read(&paths[1])?, &paths[1])?,
-            points: points_bin(&read(&paths[2])?, &paths[2])?,
-        },
+    match format {
+        ModelFormat::Binary => parse_binary(&read(&paths[0])?, &read(&paths[1])?, &read(&paths[2])?, dir),
         ModelFormat::Text => {
             let text = |p: &PathBuf| String::from_utf8(read(p)?).map_err(|_| IngestError::parse(p, 0, "not UTF-8 text"));
-            Reconstruction {
-                cameras: cameras_txt(&text(&paths[0])?, &paths[0])?,
-                images: images_txt(&text(&paths[1])?, &paths[1])?,
-                points: points_txt(&text(&paths[2])?, &paths[2])?,
-            }
+            parse_text(&text(&paths[0])?, &text(&paths[1])?, &text(&paths[2])?, dir)
         }
+    }
+}
+
+/// A binary model from the bytes of its three files (the fuzzable entry point of [`read_model`]);
+/// `dir` names the model in errors.
+pub fn parse_binary(cameras: &[u8], images: &[u8], points: &[u8], dir: &Path) -> Result<Reconstruction> {
+    let rec = Reconstruction {
+        cameras: cameras_bin(cameras, &dir.join("cameras.bin"))?,
+        images: images_bin(images, &dir.join("images.bin"))?,
+        points: points_bin(points, &dir.join("points3D.bin"))?,
+    };
+    rec.validate(dir)?;
+    Ok(rec)
+}
+
+/// A text model from the text of its three files; `dir` names the model in errors.
+pub fn parse_text(cameras: &str, images: &str, points: &str, dir: &Path) -> Result<Reconstruction> {
+    let rec = Reconstruction {
+        cameras: cameras_txt(cameras, &dir.join("cameras.txt"))?,
+        images: images_txt(images, &dir.join("images.txt"))?,
+        points: points_txt(points, &dir.join("points3D.txt"))?,
     };
     rec.validate(dir)?;
     Ok(rec)
@@ -300,7 +313,7 @@ fn images_txt(text: &str, path: &Path) -> Result<BTreeMap<u32, ModelImage>> {
         // POINTS2D[] as (X, Y, POINT3D_ID): the very next line, possibly empty.
         let (n2, pts) = lines.next().ok_or_else(|| IngestError::parse(path, n + 1, format!("image {id}: missing its POINTS2D line")))?;
         let toks: Vec<&str> = pts.split_whitespace().collect();
-        if toks.len() % 3 != 0 {
+        if !toks.len().is_multiple_of(3) {
             return Err(IngestError::parse(path, n2, format!("POINTS2D has {} values, not a multiple of 3", toks.len())));
         }
         let mut points2d = Vec::with_capacity(toks.len() / 3);
@@ -324,7 +337,7 @@ fn points_txt(text: &str, path: &Path) -> Result<BTreeMap<u64, Point3D>> {
         let rgb = [f.next("R")?, f.next("G")?, f.next("B")?];
         let error_px: f64 = f.next("ERROR")?;
         let rest = f.rest();
-        if rest.len() % 2 != 0 {
+        if !rest.len().is_multiple_of(2) {
             return Err(IngestError::parse(path, n, format!("TRACK has {} values, not pairs", rest.len())));
         }
         let track = rest

@@ -48,6 +48,9 @@ pub struct Keyframe {
     pub rgb: Option<RgbImage>,
 }
 
+/// Largest side of a working image, pixels.
+pub const MAX_WORKING_SIDE: u32 = 16_384;
+
 /// The pinhole camera of the working image for an original camera: width `width` (or the original),
 /// height `round(width * H / W)`, square pixels with the geometric mean of the scaled focal lengths,
 /// and the scaled principal point.
@@ -57,6 +60,9 @@ pub fn working_camera(camera: &ModelCamera, width: Option<u32>) -> Result<Camera
         return Err(IngestError::bad_parameter("working width", w, "must be at least 1 pixel"));
     }
     let h = ((w as f64 * camera.height as f64 / camera.width as f64).round() as u32).max(1);
+    if w > MAX_WORKING_SIDE || h > MAX_WORKING_SIDE {
+        return Err(IngestError::bad_parameter("working image size", format!("{w} x {h}"), "each side must be at most 16384 pixels (an aspect ratio that extreme is a corrupt camera)"));
+    }
     let (sx, sy) = (w as f64 / camera.width as f64, h as f64 / camera.height as f64);
     let (fx, fy) = camera.model.focal();
     let (cx, cy) = camera.model.principal_point();
@@ -83,7 +89,7 @@ pub fn sparse_depths(rec: &Reconstruction, image_id: u32, camera: &Camera, optio
         let depth = camera_from_world.transform_point(point.xyz).z;
         let Some(n) = model.undistort(p.xy) else { continue };
         let uv = DVec2::new(camera.cx + camera.fx * n.x, camera.cy + camera.fy * n.y);
-        if !(depth > 0.0 && depth.is_finite()) || !camera.contains(uv) {
+        if !(depth > 0.0 && depth.is_finite() && camera.contains(uv)) {
             continue;
         }
         let key = (uv.y as u32, uv.x as u32);

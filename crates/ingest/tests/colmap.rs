@@ -348,7 +348,7 @@ fn a_flight_with_exif_gps_is_put_into_its_utm_zone() {
     // Each camera centre moved by a known similarity (5 m per model unit, turned 30 degrees about
     // the vertical, into zone 32N near Munich) gives the image's GPS fix.
     let zone = UtmZone { number: 32, north: true };
-    let rot = terramesh_mesh::glam::DMat3::from_rotation_z(0.5236) * terramesh_mesh::glam::DMat3::from_rotation_x(std::f64::consts::PI);
+    let rot = terramesh_mesh::glam::DMat3::from_rotation_z(std::f64::consts::FRAC_PI_6) * terramesh_mesh::glam::DMat3::from_rotation_x(std::f64::consts::PI);
     let to_utm = |p: DVec3| rot * p * 5.0 + DVec3::new(691_420.0, 5_334_870.0, 650.0);
     let imgs = tempfile::tempdir().unwrap();
     let mut list = Vec::new();
@@ -388,4 +388,54 @@ fn a_flight_with_exif_gps_is_put_into_its_utm_zone() {
             assert!((a.depth_m - 5.0 * b.depth_m).abs() < 0.01, "{} vs 5 x {}", a.depth_m, b.depth_m);
         }
     }
+}
+
+#[test]
+fn corrupted_models_give_errors_never_panics() {
+    use rand::{Rng, SeedableRng};
+    use terramesh_ingest::colmap::{parse_binary, parse_text};
+    let Some(dir) = fixtures() else { return };
+    let m = dir.join("OPENCV/bin");
+    let files: Vec<Vec<u8>> = ["cameras.bin", "images.bin", "points3D.bin"].iter().map(|f| std::fs::read(m.join(f)).unwrap()).collect();
+    let t = dir.join("OPENCV/txt");
+    let texts: Vec<String> = ["cameras.txt", "images.txt", "points3D.txt"].iter().map(|f| std::fs::read_to_string(t.join(f)).unwrap()).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut ok, mut err) = (0, 0);
+    for _ in 0..3000 {
+        let mut f = files.clone();
+        let k = rng.random_range(0..3);
+        match rng.random_range(0..3) {
+            0 => {
+                let n = rng.random_range(0..=f[k].len());
+                f[k].truncate(n);
+            }
+            1 => {
+                for _ in 0..rng.random_range(1..8) {
+                    let i = rng.random_range(0..f[k].len());
+                    f[k][i] = rng.random();
+                }
+            }
+            _ => {
+                let i = rng.random_range(0..f[k].len());
+                f[k].insert(i, rng.random());
+            }
+        }
+        match parse_binary(&f[0], &f[1], &f[2], &m) {
+            Ok(rec) => {
+                ok += 1;
+                // Whatever is read resolves, and keyframes either come or say why.
+                rec.validate(&m).unwrap();
+                let _ = keyframes(&rec, &m, None, &KeyframeOptions::default());
+            }
+            Err(_) => err += 1,
+        }
+        let mut t2 = texts.clone();
+        let k = rng.random_range(0..3);
+        let mut b = t2[k].clone().into_bytes();
+        let i = rng.random_range(0..b.len());
+        b[i] = b" -0123456789.\nxe#"[rng.random_range(0..17)];
+        t2[k] = String::from_utf8_lossy(&b).into_owned();
+        let _ = parse_text(&t2[0], &t2[1], &t2[2], &t).map(|rec| keyframes(&rec, &t, None, &KeyframeOptions::default()));
+    }
+    assert!(err > 1000, "{ok} read, {err} rejected");
 }
