@@ -114,6 +114,17 @@ pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize)
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)?;
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "map".into());
+    // Converted sequences that killed runs left beside `out` (their process has ended) go first.
+    let prefix = format!(".{name}.ingest-");
+    if let Ok(entries) = std::fs::read_dir(parent) {
+        for e in entries.flatten() {
+            let file = e.file_name().to_string_lossy().into_owned();
+            let ended = file.strip_prefix(&prefix).and_then(|pid| pid.parse::<u32>().ok()).is_some_and(|pid| Path::new("/proc/self").exists() && !Path::new("/proc").join(pid.to_string()).exists());
+            if ended {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
     let root = parent.join(format!(".{name}.ingest-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let cleanup = Cleanup(root.clone());

@@ -43,6 +43,8 @@ fn a_colmap_model_and_its_images_map_in_one_command() {
         let img = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([((x * 7 + y * 3) % 256) as u8, (y % 256) as u8, (i * 50) as u8]));
         img.save_with_format(images.join(format!("DJI_{i:04}.JPG")), image::ImageFormat::Jpeg).unwrap();
     }
+    // What a killed run left (a process id that has ended) is tidied by the next.
+    std::fs::create_dir_all(dir.path().join(".m.ingest-4000000000")).unwrap();
     let model = fx.join("OPENCV/txt");
     let run = terramesh(&["map", "--colmap", s(&model), "--images", s(&images), "--width", "128", "--method", "init", "--cog", "--out", s(&out)]);
     let err = String::from_utf8_lossy(&run.stderr);
