@@ -61,6 +61,21 @@ pub fn read_opensfm(dir: &Path) -> Result<Reconstruction> {
     Ok(rec)
 }
 
+/// A project from the text of its `reconstruction.json` and `tracks.csv` (the fuzzable entry point of
+/// [`read_opensfm`]); `dir` names the files in errors.
+pub fn parse_opensfm(reconstruction_json: &str, tracks_csv: &str, dir: &Path) -> Result<Reconstruction> {
+    let rec_path = dir.join("reconstruction.json");
+    let json: Value = serde_json::from_str(reconstruction_json).map_err(|e| IngestError::parse(&rec_path, e.line(), e.to_string()))?;
+    let list = json.as_array().ok_or_else(|| IngestError::parse(&rec_path, 1, "expected a list of reconstructions"))?;
+    let shots_of = |r: &Value| r.get("shots").and_then(Value::as_object).map_or(0, |s| s.len());
+    let Some(r) = list.iter().max_by_key(|r| shots_of(r)).filter(|r| shots_of(r) > 0) else {
+        return Err(IngestError::NoRegisteredImages { path: rec_path });
+    };
+    let rec = convert(r, tracks_csv, &rec_path, &dir.join("tracks.csv"))?;
+    rec.validate(dir)?;
+    Ok(rec)
+}
+
 fn num(v: &Value, key: &str, path: &Path, what: &str) -> Result<f64> {
     v.get(key).and_then(Value::as_f64).filter(|x| x.is_finite()).ok_or_else(|| IngestError::parse(path, 0, format!("{what}: `{key}` is missing or not a finite number")))
 }

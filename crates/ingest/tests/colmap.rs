@@ -439,3 +439,36 @@ fn corrupted_models_give_errors_never_panics() {
     }
     assert!(err > 1000, "{ok} read, {err} rejected");
 }
+
+#[test]
+fn corrupted_opensfm_projects_give_errors_never_panics() {
+    use rand::{Rng, SeedableRng};
+    use terramesh_ingest::opensfm::parse_opensfm;
+    let Some(dir) = fixtures() else { return };
+    let d = dir.join("OPENCV/odm/opensfm");
+    let json = std::fs::read_to_string(d.join("reconstruction.json")).unwrap();
+    let tracks = std::fs::read_to_string(d.join("tracks.csv")).unwrap();
+    assert!(parse_opensfm(&json, &tracks, &d).is_ok());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut rejected = 0;
+    for _ in 0..2000 {
+        let (mut j, mut t) = (json.clone().into_bytes(), tracks.clone().into_bytes());
+        let target = if rng.random_bool(0.5) { &mut j } else { &mut t };
+        for _ in 0..rng.random_range(1..4) {
+            let i = rng.random_range(0..target.len());
+            let alphabet = b"0123456789.-e,:[]{}\"\t\n x";
+            target[i] = alphabet[rng.random_range(0..alphabet.len())];
+        }
+        if rng.random_bool(0.2) {
+            let n = rng.random_range(0..target.len());
+            target.truncate(n);
+        }
+        match parse_opensfm(&String::from_utf8_lossy(&j), &String::from_utf8_lossy(&t), &d) {
+            Ok(rec) => {
+                let _ = keyframes(&rec, &d, None, &KeyframeOptions::default());
+            }
+            Err(_) => rejected += 1,
+        }
+    }
+    assert!(rejected > 200, "{rejected}");
+}
