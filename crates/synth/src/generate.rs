@@ -43,14 +43,15 @@ pub enum Preset {
     Paper,
     /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100), gimbal
     /// jitter and the drone capture model (sensor degradations, JPEG, photogrammetric holes), over
-    /// campus, urban and suburban scenes as SensatUrban's Cambridge and Birmingham scans.
+    /// urban, suburban and rural scenes, with campus worlds (as SensatUrban's Cambridge and Birmingham
+    /// scans) held out for the cross-domain splits.
     Sensat,
     /// `sensat` with two sequences (train: campus, test: urban) of 3 x 3 keyframes: tests and quick
     /// looks.
     SensatTiny,
     /// CPU training data mixing both camera models at 256 x 256 (SensatUrban-like f = 256 at 50-80 m,
-    /// WHU-like f = 1280 at ~500 m), one depth scale (100), the drone capture model: 16 sequences
-    /// (10 / 2 / 4) of 6 x 5 keyframes, every split holding both cameras, all four scene kinds.
+    /// WHU-like f = 1280 at ~500 m), one depth scale (100), the drone capture model: 22 sequences
+    /// (10 / 2 / 4 in-domain, 2 / 4 cross-domain) of 6 x 5 keyframes, every split holding both cameras.
     TrainCpu,
 }
 

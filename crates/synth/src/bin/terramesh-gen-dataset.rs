@@ -21,12 +21,12 @@ enum PresetArg {
     Paper,
     /// The paper's sweep with a SensatUrban-like camera (512 x 512, f = 512, 50-90 m, scale 100) and
     /// the drone capture model (noise, blur, vignetting, exposure, JPEG 90, photogrammetric holes),
-    /// over campus, urban and suburban scenes.
+    /// over urban, suburban and rural scenes, with campus held out for val-xd / test-xd.
     Sensat,
     /// `sensat` with 2 sequences (train: campus, test: urban) of 3 x 3 keyframes.
     SensatTiny,
-    /// CPU training: 16 sequences (10 / 2 / 4) of 6 x 5 keyframes at 256 x 256, SensatUrban-like and
-    /// WHU-like cameras mixed in every split, depth scale 100, the drone capture model.
+    /// CPU training: 22 sequences (10 / 2 / 4 and 2 / 4 cross-domain) of 6 x 5 keyframes at 256 x 256,
+    /// SensatUrban-like and WHU-like cameras mixed in every split, depth scale 100, the drone capture model.
     TrainCpu,
 }
 
@@ -74,7 +74,12 @@ enum KindArg {
 /// (pycolmap 4.2.1) run on each keyframe and its four grid neighbours, aligned to the reference poses
 /// (Umeyama on the camera centres, then by default a rigid refinement against the ground-truth depth,
 /// as the paper's pipeline refined its OpenSfM alignment); Pcds_N_gt holds the ground-truth depth at
-/// the same pixels. SfM needs a Python with pycolmap 4.2.1 (--python or $TERRAMESH_PYTHON). The same
+/// the same pixels. In sensat, sensat-tiny and train-cpu two named top-ups give the SfM depths real SfM's
+/// statistics: densification to the full N with structures in proportion to their area, and errors
+/// shaped like real ones (by distance to depth edges, behind the surface, clustered, bad on glass).
+/// Every sequence draws its sun, skylight, season, haze and camera response from an appearance family;
+/// the training presets' cross-domain splits (val-xd, test-xd) hold a world kind (campus) and families
+/// (dry, winter) that no other split has. SfM needs a Python with pycolmap 4.2.1 (--python or $TERRAMESH_PYTHON). The same
 /// options and seed reproduce the same files byte for byte (all but timing.json); an interrupted run
 /// resumes where it stopped.
 #[derive(Debug, Parser)]
