@@ -40,7 +40,7 @@ fn dependencies() -> BTreeMap<String, Vec<String>> {
 #[test]
 fn heavy_libraries_enter_through_one_crate_each() {
     let deps = dependencies();
-    for k in ["mesh", "render", "loss", "init", "data", "map", "synth", "refine", "terramesh"] {
+    for k in ["mesh", "render", "loss", "init", "data", "map", "synth", "refine", "pipeline", "terramesh"] {
         assert!(deps.contains_key(k), "crate `{k}` of DESIGN.md is missing, found {:?}", deps.keys());
     }
     for (krate, list) in &deps {
@@ -48,10 +48,15 @@ fn heavy_libraries_enter_through_one_crate_each() {
             if d == "faer" {
                 assert_eq!(krate, "init", "only `init` may name faer, but `{krate}` does");
             }
-            if d == "tch" || d == "torch-sys" {
+            if d == "tch" {
+                assert!(krate == "refine" || krate == "terramesh", "only `refine` and the binary may name tch, but `{krate}` does");
+            }
+            // torch-sys only for the build scripts' rpath (DESIGN.md "External parts"), in the crates
+            // whose binaries (tests, the Python extension) load libtorch.
+            if d == "torch-sys" {
                 assert!(
-                    krate == "refine" || krate == "terramesh",
-                    "only `refine` and the binary may name {d}, but `{krate}` does"
+                    ["refine", "pipeline", "python", "terramesh"].contains(&krate.as_str()),
+                    "only `refine`, `pipeline`, `python` and the binary may name torch-sys, but `{krate}` does"
                 );
             }
         }
@@ -70,7 +75,8 @@ fn dependencies_point_down() {
         ("synth", &["mesh", "render", "data"][..]),
         ("map", &["mesh", "render"][..]),
         ("refine", &["mesh", "render", "loss", "init", "data"][..]),
-        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth"][..]),
+        ("pipeline", &["mesh", "data", "init", "refine", "map"][..]),
+        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth", "pipeline"][..]),
     ]);
     for (krate, list) in dependencies() {
         let ok = allowed.get(krate.as_str()).unwrap_or_else(|| panic!("crate `{krate}` is not in DESIGN.md's map"));

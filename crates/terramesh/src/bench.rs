@@ -7,7 +7,6 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::rc::Rc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -21,6 +20,7 @@ use terramesh_map::{Fusion, Map, MapConfig};
 use terramesh_mesh::io::write_atomic;
 use terramesh_mesh::{Camera, GridMesh, Pose};
 use terramesh_refine::tch::Device;
+use terramesh_pipeline::SharedRefiner;
 use terramesh_refine::{ModelConfig, RefineInput, Refiner};
 use terramesh_synth::dsm::Dsm;
 
@@ -97,7 +97,7 @@ pub const VARIANTS: [(&str, usize, &str); 6] = [
 enum Kind {
     Sdtri,
     Init { method: Method, grid: usize },
-    Refine(Rc<Refiner>),
+    Refine(SharedRefiner),
 }
 
 /// One column of Table I.
@@ -247,7 +247,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
 
 /// The paper's nine columns and our two: SD-tri; per grid, the original initialiser and the refiners
 /// trained on it; the robust initialiser and the shipped refiner on top of it.
-fn columns(a: &BenchArgs, ours: &Rc<Refiner>, device: Device, notes: &mut Vec<String>) -> Result<Vec<Column>> {
+fn columns(a: &BenchArgs, ours: &SharedRefiner, device: Device, notes: &mut Vec<String>) -> Result<Vec<Column>> {
     let mut out = vec![Column { key: "sdtri".into(), group: "", label: "SD-tri".into(), kind: Kind::Sdtri }];
     for (grid, group) in [(24usize, "576 v:"), (32, "1024 v:")] {
         out.push(Column {
@@ -269,7 +269,7 @@ fn columns(a: &BenchArgs, ours: &Rc<Refiner>, device: Device, notes: &mut Vec<St
                     if r.config().grid != *g {
                         bail!("variant {name} has {} vertices, the table wants {}", r.config().vertices(), g * g);
                     }
-                    out.push(Column { key: (*name).into(), group, label: (*label).into(), kind: Kind::Refine(Rc::new(r)) });
+                    out.push(Column { key: (*name).into(), group, label: (*label).into(), kind: Kind::Refine(SharedRefiner::new(r)) });
                 }
                 None => notes.push(format!("variant `{name}` ({label}) has no trained model; its column is left out")),
             }
@@ -296,11 +296,11 @@ fn reconstructor(column: &Column, camera: Camera) -> Result<Reconstructor> {
         huber_k: None,
         units: None,
     };
-    match &column.kind {
-        Kind::Sdtri => Reconstructor::new(Method::Sdtri, &args(32), camera, None),
-        Kind::Init { method, grid } => Reconstructor::new(*method, &args(*grid), camera, None),
-        Kind::Refine(r) => Reconstructor::new(Method::Refine, &args(r.config().grid), camera, Some(r.clone())),
-    }
+    Ok(match &column.kind {
+        Kind::Sdtri => Reconstructor::new(Method::Sdtri.into(), &args(32).options(), camera, None),
+        Kind::Init { method, grid } => Reconstructor::new((*method).into(), &args(*grid).options(), camera, None),
+        Kind::Refine(r) => Reconstructor::new(Method::Refine.into(), &args(r.config().grid).options(), camera, Some(r.clone())),
+    }?)
 }
 
 /// The camera model of a keyframe, as the tables name it.
@@ -367,7 +367,7 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<Stri
                     let t = Instant::now();
                     let out = rec.reconstruct_keyframe(&meas, Some(&rgb.pixels));
                     let ms = t.elapsed().as_secs_f64() * 1e3;
-                    let m = match out.and_then(|o| target.score(&o.mesh)) {
+                    let m = match out.map_err(anyhow::Error::from).and_then(|o| target.score(&o.mesh)) {
                         Ok(m) => m,
                         Err(e) => {
                             *skipped.entry(format!("{}: {e:#}", column.key)).or_default() += 1;
@@ -537,7 +537,7 @@ fn synthetic_rgb(scene: &SyntheticScene, camera: &Camera) -> Vec<[u8; 3]> {
 
 /// Per-stage timings of one 512 x 512 keyframe (f = 512, a synthetic city at 65 m, 1000 SfM-like
 /// points, 1024 vertices) and the references, all in this process on this machine.
-fn timings(ours: &Rc<Refiner>, secs: f64, notes: &mut Vec<String>) -> Result<Vec<Stage>> {
+fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<Vec<Stage>> {
     let camera = Camera::new(512.0, 512.0, 256.0, 256.0, 512, 512)?;
     let scene = SyntheticScene::city(camera, 65.0, 10, 4);
     let sparse: Vec<DepthMeasurement> = scene.sample(1000, &NoiseModel::sfm_like(), 5);

@@ -144,7 +144,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
             .with_context(|| format!("{}/{id}: building the l3 target", seq.name()))?;
         if reconstructors.first().is_none_or(|r| r.camera() != &camera) {
             reconstructors =
-                a.methods.iter().map(|&m| Reconstructor::new(m, &a.init, camera, refiner.clone())).collect::<Result<_>>()?;
+                a.methods.iter().map(|&m| Reconstructor::new(m.into(), &a.init.options(), camera, refiner.clone()).map_err(anyhow::Error::from)).collect::<Result<_>>()?;
         }
         let rgb = if a.methods.iter().any(|m| m.needs_image()) { Some(seq.read_image(id)?) } else { None };
         for &(n, noisy) in &variants {

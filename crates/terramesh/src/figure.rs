@@ -211,7 +211,7 @@ pub fn run(a: FigureArgs) -> Result<()> {
         }
         let mut rendered = Vec::new();
         for &m in &methods {
-            let mut r = Reconstructor::new(m, &a.init, cam, refiner.clone())?;
+            let mut r = Reconstructor::new(m.into(), &a.init.options(), cam, refiner.clone())?;
             let rec = r.reconstruct_keyframe(&meas, Some(&sample.rgb.pixels)).with_context(|| format!("reconstructing {}", seq.sparse_path(&id, a.points, noisy).display()))?;
             rendered.push(terramesh_render::render_depth(&rec.mesh, &cam)?);
         }

@@ -160,7 +160,7 @@ fn reconstruct(a: ReconstructArgs) -> Result<()> {
     };
     let measurements = methods::measurements(&sparse);
     let refiner = methods::load_refiner(&[method], &a.model)?;
-    let mut reconstructor = Reconstructor::new(method, &a.init, camera, refiner)?;
+    let mut reconstructor = Reconstructor::new(method.into(), &a.init.options(), camera, refiner)?;
     let started = Instant::now();
     let out = reconstructor
         .reconstruct_keyframe(&measurements, rgb.as_ref().map(|r| r.pixels.as_slice()))

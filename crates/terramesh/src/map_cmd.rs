@@ -6,12 +6,13 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use terramesh_data::Sequence;
 use terramesh_synth::dsm::Dsm;
-use terramesh_map::{DsmRaster, ExportOptions, Fusion, Map, MapConfig, write_outputs};
-use terramesh_mesh::io::RgbTexture;
+use terramesh_map::{DsmRaster, ExportOptions, Fusion, write_outputs};
+use terramesh_pipeline::{MapOptions, MapProgress, Mapped, OpenedSequence, map_sequence};
 
-use crate::methods::{InitArgs, Method, ModelArgs, Reconstructor, load_refiner, measurements};
+use crate::methods::{InitArgs, Method, ModelArgs, load_refiner};
+
+pub use terramesh_pipeline::default_resolution;
 
 /// Options of `terramesh map`.
 #[derive(clap::Args)]
@@ -115,11 +116,17 @@ pub fn dsm_error(map: &DsmRaster, truth: &Dsm) -> DsmError {
     DsmError { mae_m: mae, rmse_m: rmse, coverage: pairs.len() as f64 / valid.max(1) as f64, flat_mae_m: flat_mae, flat_rmse_m: flat_rmse, cells: pairs.len() }
 }
 
-/// 2 x the ground sampling distance, rounded down to 1, 2 or 5 x 10^k metres.
-pub fn default_resolution(gsd_m: f64) -> f64 {
-    let target = 2.0 * gsd_m;
-    let decade = 10f64.powf(target.log10().floor());
-    [5.0, 2.0, 1.0].iter().map(|m| m * decade).find(|&r| r <= target * (1.0 + 1e-9)).unwrap_or(decade)
+/// The progress bar, told by the pipeline.
+struct Bar(ProgressBar);
+
+impl MapProgress for Bar {
+    fn skipped(&self, _id: &str, message: &str) {
+        self.0.println(message);
+    }
+
+    fn keyframe_done(&self) {
+        self.0.inc(1);
+    }
 }
 
 /// `report.json`.
@@ -194,16 +201,9 @@ pub fn run(a: MapArgs) -> Result<()> {
         }
     };
     crate::check_scale(scale)?;
-    let seq = Sequence::open(&a.seq, scale)?;
-    let ids = seq.frame_ids()?;
-    if ids.is_empty() {
-        bail!("{}: no keyframes (empty sequence)", seq.dir().join("Images").display());
-    }
     let noisy = !a.clean;
-    let sparse_dir = seq.dir().join(terramesh_data::layout::sparse_dir_name(a.points, noisy));
-    if !sparse_dir.is_dir() {
-        bail!("{}: no such folder (sparse depths with --points {})", sparse_dir.display(), a.points);
-    }
+    let seq = OpenedSequence::open(&a.seq, scale, a.points, noisy)?;
+    let ids = seq.ids();
     let method = a.method.unwrap_or_else(|| crate::methods::default_method(true, &a.model));
     let refiner = load_refiner(&[method], &a.model)?;
 
@@ -225,54 +225,23 @@ pub fn run(a: MapArgs) -> Result<()> {
     );
     bar.set_message("map");
     let started = Instant::now();
-    let mut map: Option<Map> = None;
-    let mut reconstructor: Option<Reconstructor> = None;
-    let mut skipped = Vec::new();
-    let mut update_s = 0.0;
-    for id in &ids {
-        let sample = seq.sample(id, a.points, noisy)?;
-        let camera = sample.camera;
-        if reconstructor.as_ref().is_none_or(|r| *r.camera() != camera) {
-            reconstructor = Some(Reconstructor::new(method, &a.init, camera, refiner.clone())?);
-        }
-        let meas = measurements(&sample.sparse);
-        if meas.len() < 3 {
-            bar.println(format!("{}: {} sparse depths, keyframe skipped", seq.sparse_path(id, a.points, noisy).display(), meas.len()));
-            skipped.push(id.clone());
-            bar.inc(1);
-            continue;
-        }
-        let map = match &mut map {
-            Some(m) => m,
-            None => {
-                let resolution_m = match a.resolution {
-                    Some(r) => r,
-                    None => {
-                        let mut depths: Vec<f64> = meas.iter().map(|m| m.depth_m).collect();
-                        let mid = depths.len() / 2;
-                        let median = *depths.select_nth_unstable_by(mid, f64::total_cmp).1;
-                        default_resolution(median / camera.fx)
-                    }
-                };
-                let fusion = match a.fusion {
-                    FusionArg::Robust => Fusion::Robust,
-                    FusionArg::Kalman => Fusion::Kalman,
-                };
-                let config = MapConfig { resolution_m, fusion, keep_merged_mesh: !a.no_merged_mesh, epsg: a.epsg, ..MapConfig::default() };
-                map.insert(Map::new(config)?)
-            }
-        };
-        let rec = reconstructor.as_mut().expect("set above").reconstruct_keyframe(&meas, Some(&sample.rgb.pixels)).with_context(|| format!("reconstructing {}", seq.sparse_path(id, a.points, noisy).display()))?;
-        let image = RgbTexture::new(sample.rgb.width, sample.rgb.height, sample.rgb.pixels.iter().flatten().copied().collect())?;
-        let t = Instant::now();
-        map.insert_with_image(&rec.mesh, &sample.world_from_camera, &camera, &image).with_context(|| format!("fusing keyframe {}", seq.cams_path(id).display()))?;
-        update_s += t.elapsed().as_secs_f64();
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    let Some(map) = map else {
-        bail!("{}: no keyframe had sparse depths to reconstruct", sparse_dir.display());
+    let fusion = match a.fusion {
+        FusionArg::Robust => Fusion::Robust,
+        FusionArg::Kalman => Fusion::Kalman,
     };
+    let options = MapOptions {
+        method: method.into(),
+        init: a.init.options(),
+        resolution_m: a.resolution,
+        fusion,
+        epsg: a.epsg,
+        keep_merged_mesh: !a.no_merged_mesh,
+    };
+    let bar = Bar(bar);
+    let mapped = map_sequence(&seq, &options, refiner, &bar);
+    bar.0.finish_and_clear();
+    let Mapped { map, skipped, update_s } = mapped?;
+    let seq = seq.sequence();
     let fused_s = started.elapsed().as_secs_f64();
     let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh }, &terramesh_map::NoProgress)?;
     let dsm_error = if seq.dir().join("dsm.json").is_file() {
@@ -334,10 +303,20 @@ mod tests {
     use super::*;
 
     #[test]
-    fn default_resolution_rounds_down_to_a_round_number() {
-        assert_eq!(default_resolution(500.0 / 1280.0), 0.5);
-        assert_eq!(default_resolution(0.2), 0.2);
-        assert_eq!(default_resolution(65.0 / 512.0), 0.2);
-        assert_eq!(default_resolution(3.0), 5.0);
+    fn dsm_error_is_zero_on_the_truth_itself() {
+        let truth = Dsm { min_x: 0.0, max_y: 2.0, resolution_m: 1.0, width: 2, height: 2, heights: vec![1.0, 2.0, f64::NAN, 4.0] };
+        let map = DsmRaster {
+            min_x: 0.0,
+            max_y: 2.0,
+            resolution_m: 1.0,
+            width: 2,
+            height: 2,
+            heights: vec![1.0, 2.0, 3.0, 4.0],
+            variance: vec![0.0; 4],
+            colors: vec![[0; 3]; 4],
+            has_color: vec![false; 4],
+        };
+        let e = dsm_error(&map, &truth);
+        assert_eq!((e.mae_m, e.cells, e.coverage), (0.0, 3, 1.0));
     }
 }

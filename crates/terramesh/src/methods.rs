@@ -1,14 +1,14 @@
-//! The reconstruction methods the tool offers, behind one interface.
+//! The command line's names for the reconstruction methods and their options (clap), turned into the
+//! pipeline's plain types; the methods themselves live in `terramesh-pipeline`.
 
-use std::path::{Path, PathBuf};
-use std::rc::Rc;
+use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
-use terramesh_data::SparseDepthImage;
-use terramesh_init::{DataLoss, DataUnits, DepthMeasurement, InitConfig, Initializer, SmoothnessNorm, sd_tri};
-use terramesh_mesh::{Camera, GridMesh, TriMesh};
+use anyhow::Result;
+use terramesh_init::{DataUnits, SmoothnessNorm};
+use terramesh_pipeline::{DataLossKind, DeviceChoice, InitOptions, ModelSource, SharedRefiner};
 use terramesh_refine::tch::Device;
-use terramesh_refine::{RefineInput, Refiner};
+
+pub use terramesh_pipeline::{Reconstructor, check_model_file, measurement_mask, measurements};
 
 /// A reconstruction method.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -31,21 +31,39 @@ pub enum Method {
 impl Method {
     /// Whether the method needs the keyframe's RGB image.
     pub fn needs_image(self) -> bool {
-        self == Method::Refine
+        terramesh_pipeline::Method::from(self).needs_image()
+    }
+}
+
+impl From<Method> for terramesh_pipeline::Method {
+    fn from(m: Method) -> Self {
+        match m {
+            Method::Sdtri => Self::Sdtri,
+            Method::Init => Self::Init,
+            Method::InitLs => Self::InitLs,
+            Method::InitOriginal => Self::InitOriginal,
+            Method::InitHuber => Self::InitHuber,
+            Method::Refine => Self::Refine,
+        }
+    }
+}
+
+impl From<terramesh_pipeline::Method> for Method {
+    fn from(m: terramesh_pipeline::Method) -> Self {
+        match m {
+            terramesh_pipeline::Method::Sdtri => Self::Sdtri,
+            terramesh_pipeline::Method::Init => Self::Init,
+            terramesh_pipeline::Method::InitLs => Self::InitLs,
+            terramesh_pipeline::Method::InitOriginal => Self::InitOriginal,
+            terramesh_pipeline::Method::InitHuber => Self::InitHuber,
+            terramesh_pipeline::Method::Refine => Self::Refine,
+        }
     }
 }
 
 impl std::fmt::Display for Method {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let name = match self {
-            Method::Sdtri => "sdtri",
-            Method::Init => "init",
-            Method::InitLs => "init-ls",
-            Method::InitOriginal => "init-original",
-            Method::InitHuber => "init-huber",
-            Method::Refine => "refine",
-        };
-        f.write_str(name)
+        terramesh_pipeline::Method::from(*self).fmt(f)
     }
 }
 
@@ -108,38 +126,27 @@ pub enum SmoothnessArg {
 }
 
 impl InitArgs {
-    /// [`InitConfig::default`] with the options that were given.
-    fn config(&self) -> InitConfig {
-        let mut c = InitConfig::default();
-        if let Some(d) = self.data_loss {
-            c.data_loss = match d {
-                DataLossArg::L1 => DataLoss::L1,
-                DataLossArg::Huber => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
-                DataLossArg::Squared => DataLoss::Squared,
-            };
-        }
-        if let (None, Some(k), DataLoss::Huber { .. }) = (self.data_loss, self.huber_k, c.data_loss) {
-            c.data_loss = DataLoss::Huber { k };
-        }
-        if let Some(n) = self.smoothness {
-            c.smoothness = match n {
+    /// The pipeline's initialiser options.
+    pub fn options(&self) -> InitOptions {
+        InitOptions {
+            grid: self.grid,
+            data_loss: self.data_loss.map(|d| match d {
+                DataLossArg::L1 => DataLossKind::L1,
+                DataLossArg::Huber => DataLossKind::Huber,
+                DataLossArg::Squared => DataLossKind::Squared,
+            }),
+            smoothness: self.smoothness.map(|n| match n {
                 SmoothnessArg::Squared => SmoothnessNorm::Squared,
                 SmoothnessArg::L21 => SmoothnessNorm::L21,
-            };
-        }
-        if let Some(u) = self.units {
-            c.units = match u {
+            }),
+            w_laplacian: self.w_laplacian,
+            irls_iterations: self.irls_iterations,
+            huber_k: self.huber_k,
+            units: self.units.map(|u| match u {
                 UnitsArg::InverseDepth => DataUnits::InverseDepth,
                 UnitsArg::Depth => DataUnits::Depth,
-            };
+            }),
         }
-        if let Some(w) = self.w_laplacian {
-            c.w_v = w;
-        }
-        if let Some(i) = self.irls_iterations {
-            c.max_iterations = i;
-        }
-        c
     }
 }
 
@@ -167,43 +174,40 @@ pub enum DeviceArg {
 }
 
 impl DeviceArg {
+    /// The pipeline's device choice.
+    pub fn choice(self) -> DeviceChoice {
+        match self {
+            DeviceArg::Auto => DeviceChoice::Auto,
+            DeviceArg::Cpu => DeviceChoice::Cpu,
+            DeviceArg::Cuda => DeviceChoice::Cuda,
+        }
+    }
+
     /// The libtorch device.
     pub fn device(self) -> Result<Device> {
-        Ok(match self {
-            DeviceArg::Cpu => Device::Cpu,
-            DeviceArg::Auto => Device::cuda_if_available(),
-            DeviceArg::Cuda => {
-                if !terramesh_refine::tch::Cuda::is_available() {
-                    bail!("--device cuda: libtorch sees no CUDA device");
-                }
-                Device::Cuda(0)
-            }
-        })
+        Ok(self.choice().device()?)
     }
 }
 
 impl ModelArgs {
+    /// The pipeline's model source.
+    pub fn source(&self) -> ModelSource {
+        ModelSource { path: self.model.clone(), device: self.device.choice() }
+    }
+
     /// The checkpoint path this resolves to.
     pub fn path(&self) -> PathBuf {
-        self.model
-            .clone()
-            .or_else(|| std::env::var_os("TERRAMESH_MODEL").map(PathBuf::from))
-            .unwrap_or_else(terramesh_refine::bundled_model)
+        self.source().path()
     }
 
     /// Whether a checkpoint exists there.
     pub fn available(&self) -> bool {
-        let (weights, json) = terramesh_refine::checkpoint::checkpoint_paths(&self.path());
-        weights.exists() && json.exists()
+        self.source().available()
     }
 
     /// Loads the model.
-    pub fn load(&self) -> Result<Rc<Refiner>> {
-        terramesh_refine::set_threads_from_cores();
-        let path = self.path();
-        let refiner = Refiner::load(&path, self.device()?)
-            .with_context(|| format!("loading the refiner model {}", path.display()))?;
-        Ok(Rc::new(refiner))
+    pub fn load(&self) -> Result<SharedRefiner> {
+        Ok(self.source().load()?)
     }
 
     /// The device.
@@ -213,149 +217,13 @@ impl ModelArgs {
 }
 
 /// Loads the refiner once when any of `methods` needs it.
-pub fn load_refiner(methods: &[Method], model: &ModelArgs) -> Result<Option<Rc<Refiner>>> {
-    if methods.contains(&Method::Refine) { model.load().map(Some) } else { Ok(None) }
+pub fn load_refiner(methods: &[Method], model: &ModelArgs) -> Result<Option<SharedRefiner>> {
+    let methods: Vec<terramesh_pipeline::Method> = methods.iter().map(|&m| m.into()).collect();
+    Ok(model.source().load_for(&methods)?)
 }
 
 /// The method a command uses when none is named: the refiner when the keyframe's image and a model
 /// are there, else the fast initialiser.
 pub fn default_method(have_image: bool, model: &ModelArgs) -> Method {
-    if have_image && model.available() { Method::Refine } else { Method::Init }
-}
-
-/// The pixel mask of the measurements (for the refiner's distance transform).
-pub fn measurement_mask(measurements: &[DepthMeasurement], camera: &Camera) -> Vec<bool> {
-    let mut mask = vec![false; camera.width as usize * camera.height as usize];
-    for m in measurements {
-        let (col, row) = (m.uv().x.floor(), m.uv().y.floor());
-        if col >= 0.0 && row >= 0.0 && (col as u32) < camera.width && (row as u32) < camera.height {
-            mask[row as usize * camera.width as usize + col as usize] = true;
-        }
-    }
-    mask
-}
-
-/// Checks that a model file given on the command line exists before any work is done.
-pub fn check_model_file(path: &Path) -> Result<()> {
-    let (weights, json) = terramesh_refine::checkpoint::checkpoint_paths(path);
-    for p in [&weights, &json] {
-        if !p.exists() {
-            bail!("{}: no such refiner checkpoint file", p.display());
-        }
-    }
-    Ok(())
-}
-
-/// The measurements of a sparse depth image, at their pixel centres.
-pub fn measurements(sparse: &SparseDepthImage) -> Vec<DepthMeasurement> {
-    sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect()
-}
-
-/// A reconstructed mesh and what to say about it.
-pub struct Reconstruction {
-    /// The mesh, camera frame.
-    pub mesh: TriMesh,
-    /// Measurements that entered the reconstruction.
-    pub used: usize,
-    /// One line of diagnostics.
-    pub note: String,
-}
-
-/// One method bound to one camera; the initialiser's symbolic factorisation is reused across calls.
-pub struct Reconstructor {
-    method: Method,
-    camera: Camera,
-    config: InitConfig,
-    initializer: Option<Initializer>,
-    refiner: Option<Rc<Refiner>>,
-}
-
-impl Reconstructor {
-    /// Prepares `method` for images of `camera`; `refiner` is required by [`Method::Refine`].
-    pub fn new(method: Method, args: &InitArgs, camera: Camera, refiner: Option<Rc<Refiner>>) -> Result<Self> {
-        let config = match (method, &refiner) {
-            // A model refines the meshes of the initialiser it was trained on.
-            (Method::Refine, Some(r)) if r.config().initialiser != terramesh_refine::Initialiser::Robust => {
-                r.config().initialiser.config()
-            }
-            (Method::Sdtri | Method::Init | Method::Refine, _) => args.config(),
-            (Method::InitLs, _) => InitConfig::least_squares(),
-            (Method::InitOriginal, _) => InitConfig::original(),
-            (Method::InitHuber, _) => InitConfig::huber(),
-        };
-        config.validate()?;
-        let initializer = match method {
-            Method::Sdtri => None,
-            _ => {
-                let grid = match (&refiner, method) {
-                    (Some(r), Method::Refine) => r.config().grid,
-                    (None, Method::Refine) => bail!("the refine method needs a loaded model"),
-                    _ => args.grid,
-                };
-                if grid < 2 {
-                    bail!("--grid must be at least 2, got {grid}");
-                }
-                // Before the grid is built: a too large one would take gigabytes first.
-                terramesh_init::check_grid_side(grid)?;
-                Some(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?)
-            }
-        };
-        let refiner = if method == Method::Refine { refiner } else { None };
-        Ok(Self { method, camera, config, initializer, refiner })
-    }
-
-    /// The camera this reconstructor was built for.
-    pub fn camera(&self) -> &Camera {
-        &self.camera
-    }
-
-    /// Builds the mesh from one keyframe's measurements and, for the refiner, its RGB pixels
-    /// (row-major, the camera's size).
-    pub fn reconstruct_keyframe(&mut self, measurements: &[DepthMeasurement], rgb: Option<&[[u8; 3]]>) -> Result<Reconstruction> {
-        if let Some(refiner) = &self.refiner {
-            let rgb = rgb.context("the refine method needs the keyframe's RGB image (--image)")?;
-            let init = self.initializer.as_mut().expect("refine has an initialiser");
-            let initial = init.initialize(measurements, &self.config)?;
-            let mask = measurement_mask(measurements, &self.camera);
-            let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask };
-            let refined = refiner.refine(&input)?;
-            let moved = refined
-                .mesh()
-                .vertices
-                .iter()
-                .zip(&initial.mesh.vertices)
-                .map(|(a, b)| (*a - *b).length())
-                .sum::<f64>()
-                / initial.mesh.vertices.len().max(1) as f64;
-            let note = format!(
-                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh",
-                refined.stages.len(),
-                refiner.device()
-            );
-            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: refined.mesh().clone(), note });
-        }
-        match &mut self.initializer {
-            None => {
-                let r = sd_tri(measurements, &self.camera)?;
-                let d = &r.diagnostics;
-                Ok(Reconstruction { used: r.mesh.vertices.len(), mesh: r.mesh, note: format!("{d:?}") })
-            }
-            Some(init) => {
-                let r = init.initialize(measurements, &self.config)?;
-                let d = &r.diagnostics;
-                let note = format!(
-                    "{} rejected, {} IRLS iterations, median |residual| {:.3} m",
-                    d.rejected.total(),
-                    d.iterations,
-                    d.median_abs_residual_m
-                );
-                Ok(Reconstruction { used: d.measurements_used, mesh: r.mesh, note })
-            }
-        }
-    }
-
-    /// The method.
-    pub fn method(&self) -> Method {
-        self.method
-    }
+    terramesh_pipeline::default_method(have_image, &model.source()).into()
 }

@@ -1,0 +1,173 @@
+//! Where the refiner's model comes from, where it runs, and the shared handle every front end passes on.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use terramesh_refine::tch::Device;
+use terramesh_refine::{ModelConfig, PreparedInput, RefineInput, Refined, Refiner};
+
+use crate::{Method, PipelineError, Result};
+
+/// The device a refiner runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum DeviceChoice {
+    /// CUDA when libtorch sees a GPU, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU.
+    Cpu,
+    /// The first CUDA GPU.
+    Cuda,
+}
+
+impl DeviceChoice {
+    /// The libtorch device; [`PipelineError::NoCuda`] when CUDA is asked for and absent.
+    pub fn device(self) -> Result<Device> {
+        Ok(match self {
+            DeviceChoice::Cpu => Device::Cpu,
+            DeviceChoice::Auto => Device::cuda_if_available(),
+            DeviceChoice::Cuda => {
+                if !terramesh_refine::tch::Cuda::is_available() {
+                    return Err(PipelineError::NoCuda);
+                }
+                Device::Cuda(0)
+            }
+        })
+    }
+}
+
+/// A refiner checkpoint to load: a path (`NAME.safetensors` beside `NAME.json`, or their stem), else
+/// `$TERRAMESH_MODEL`, else the model bundled with TerraMesh.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct ModelSource {
+    /// The checkpoint given by the caller.
+    pub path: Option<PathBuf>,
+    /// Where it runs.
+    pub device: DeviceChoice,
+}
+
+impl ModelSource {
+    /// The checkpoint path this resolves to.
+    pub fn path(&self) -> PathBuf {
+        self.path
+            .clone()
+            .or_else(|| std::env::var_os("TERRAMESH_MODEL").map(PathBuf::from))
+            .unwrap_or_else(terramesh_refine::bundled_model)
+    }
+
+    /// Whether a checkpoint exists there.
+    pub fn available(&self) -> bool {
+        let (weights, json) = terramesh_refine::checkpoint::checkpoint_paths(&self.path());
+        weights.exists() && json.exists()
+    }
+
+    /// Loads the model, with libtorch's threads set to the machine's cores.
+    pub fn load(&self) -> Result<SharedRefiner> {
+        terramesh_refine::set_threads_from_cores();
+        let path = self.path();
+        let device = self.device.device()?;
+        let refiner = Refiner::load(&path, device).map_err(|error| PipelineError::LoadModel { path, error })?;
+        Ok(SharedRefiner::new(refiner))
+    }
+
+    /// Loads the model once when any of `methods` needs it.
+    pub fn load_for(&self, methods: &[Method]) -> Result<Option<SharedRefiner>> {
+        if methods.contains(&Method::Refine) { self.load().map(Some) } else { Ok(None) }
+    }
+}
+
+/// The method a front end uses when none is named: the refiner when the keyframe's image and a model
+/// are there, else the fast initialiser.
+pub fn default_method(have_image: bool, model: &ModelSource) -> Method {
+    if have_image && model.available() { Method::Refine } else { Method::Init }
+}
+
+/// Checks that a checkpoint named by the caller exists before any work is done.
+pub fn check_model_file(path: &Path) -> Result<()> {
+    let (weights, json) = terramesh_refine::checkpoint::checkpoint_paths(path);
+    for p in [weights, json] {
+        if !p.exists() {
+            return Err(PipelineError::NoCheckpoint { path: p });
+        }
+    }
+    Ok(())
+}
+
+/// One loaded refiner shared by many reconstructors and threads. libtorch tensors may move between
+/// threads but not be shared (`Send`, not `Sync`), so the model sits behind a mutex: one forward pass at a
+/// time per model, each already parallel inside libtorch. Cloning shares the model.
+#[derive(Clone, Debug)]
+pub struct SharedRefiner {
+    inner: Arc<Mutex<Refiner>>,
+    config: ModelConfig,
+    device: Device,
+}
+
+impl SharedRefiner {
+    /// Shares `refiner`.
+    pub fn new(refiner: Refiner) -> Self {
+        let config = *refiner.config();
+        let device = refiner.device();
+        Self { inner: Arc::new(Mutex::new(refiner)), config, device }
+    }
+
+    /// The model's configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The device it runs on.
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// The model itself, for as long as the guard lives (a panic elsewhere does not poison it: a forward
+    /// pass changes no state).
+    pub fn lock(&self) -> MutexGuard<'_, Refiner> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// [`Refiner::refine`].
+    pub fn refine(&self, input: &RefineInput<'_>) -> Result<Refined> {
+        Ok(self.lock().refine(input)?)
+    }
+
+    /// [`Refiner::prepare`].
+    pub fn prepare(&self, input: &RefineInput<'_>) -> Result<PreparedInput> {
+        Ok(self.lock().prepare(input)?)
+    }
+
+    /// [`Refiner::forward_prepared`]: per input, per stage, the vertices.
+    pub fn forward_prepared(&self, prepared: &[&PreparedInput]) -> Result<Vec<Vec<Vec<terramesh_mesh::glam::DVec3>>>> {
+        Ok(self.lock().forward_prepared(prepared)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_checkpoint_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let stem = dir.path().join("m");
+        let e = check_model_file(&stem).unwrap_err().to_string();
+        assert_eq!(e, format!("{}: no such refiner checkpoint file", dir.path().join("m.safetensors").display()));
+        let source = ModelSource { path: Some(stem), device: DeviceChoice::Cpu };
+        assert!(!source.available());
+        assert_eq!(default_method(true, &source), Method::Init);
+        assert!(source.load_for(&[Method::Init, Method::Sdtri]).unwrap().is_none());
+        assert!(source.load().unwrap_err().to_string().starts_with("loading the refiner model "));
+    }
+
+    #[test]
+    fn the_bundled_model_loads_on_the_cpu() {
+        let source = ModelSource { path: Some(terramesh_refine::bundled_model()), device: DeviceChoice::Cpu };
+        assert!(source.available());
+        assert_eq!(default_method(true, &source), Method::Refine);
+        assert_eq!(default_method(false, &source), Method::Init);
+        let r = source.load_for(&[Method::Refine]).unwrap().unwrap();
+        assert_eq!(r.device(), Device::Cpu);
+        assert_eq!(r.config(), r.lock().config());
+    }
+}
