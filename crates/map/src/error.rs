@@ -36,6 +36,34 @@ pub enum MapError {
         /// Camera height.
         want_h: u32,
     },
+    /// More keyframes than a map's keys can number.
+    #[error("{frames} keyframes: a map numbers at most 2^32 keyframes")]
+    TooManyKeyframes {
+        /// Keyframes fused.
+        frames: usize,
+    },
+    /// Merging (or serialising) a map whose rule is sequential.
+    #[error("a {fusion} map does not merge: only the robust rule is order-free")]
+    NotMergeable {
+        /// The rule.
+        fusion: String,
+    },
+    /// Merging maps of different configurations.
+    #[error("cannot merge maps of different configurations: {ours} vs {theirs}")]
+    ConfigMismatch {
+        /// This map's.
+        ours: String,
+        /// The other's.
+        theirs: String,
+    },
+    /// Bytes that are not a map state written by [`crate::Map::to_bytes`].
+    #[error("not a map state: at byte {at}: {rule}")]
+    BadState {
+        /// Where reading stopped.
+        at: usize,
+        /// What was wrong.
+        rule: String,
+    },
     /// Nothing has been fused yet, so there is no raster to export.
     #[error("the map is empty: no keyframe has covered any cell yet")]
     Empty,
@@ -63,6 +91,10 @@ pub enum MapError {
 impl MapError {
     pub(crate) fn bad_config(name: &'static str, value: impl std::fmt::Display, rule: &'static str) -> Self {
         Self::BadConfig { name, value: value.to_string(), rule }
+    }
+
+    pub(crate) fn bad_state(at: usize, rule: impl Into<String>) -> Self {
+        Self::BadState { at, rule: rule.into() }
     }
 }
 

@@ -14,10 +14,12 @@ pub enum Fusion {
     /// from the range alone, measurements further than `gate_sigmas` standard deviations of the
     /// innovation from the current estimate rejected.
     Kalman,
-    /// Ours: the weighted median of the best [`MAX_SAMPLES`] measurements per cell (weights = inverse
-    /// variance including the image-position term), with a whole keyframe down-weighted when it disagrees
-    /// with the map where they overlap. A wrong keyframe cannot drag a cell that others saw, and unlike
-    /// the gated Kalman filter a wrong *first* measurement is outvoted instead of locking the cell.
+    /// Ours: the weighted median of the best [`MAX_SAMPLES`] views per cell (weights = inverse variance
+    /// including the image-position term), with a whole keyframe down-weighted when it disagrees with the
+    /// consensus where it overlaps two or more others. A wrong keyframe cannot drag a cell that others
+    /// saw, and unlike the gated Kalman filter a wrong *first* measurement is outvoted instead of locking
+    /// the cell. The rule is a function of the set of views, not of their order, so maps built from any
+    /// partition of the keyframes merge into the same map ([`crate::Map::merge`]).
     Robust,
 }
 
@@ -46,8 +48,8 @@ pub struct FusionParams {
     /// `1 + image_weight * r^2`, r = distance from the principal point / half diagonal (0 at the centre,
     /// 1 at a corner).
     pub image_weight: f64,
-    /// A keyframe whose median |height - map| over cells the map already knows (from two or more
-    /// keyframes) exceeds this many median measurement standard deviations has its weights multiplied by
+    /// A keyframe whose median |height - consensus| over the cells where two or more other keyframes' views
+    /// are kept exceeds this many median measurement standard deviations has its weights multiplied by
     /// `frame_outlier_factor` ([`Fusion::Robust`] only).
     pub frame_gate_sigmas: f64,
     /// Weight multiplier of a keyframe that fails the frame gate.
@@ -110,72 +112,121 @@ pub fn kalman_update(height: &mut f32, variance: &mut f32, z: f64, r: f64, gate_
     Update::Accepted
 }
 
-/// The measurements one cell keeps for [`Fusion::Robust`]: height and weight (inverse variance).
+/// One keyframe's view of one cell, as [`Fusion::Robust`] keeps it: the keyframe's top-surface height
+/// there, its weight (inverse measurement variance, image-position term included, before the frame gate),
+/// the keyframe's key (its place in delivery order, unique per map) and the colour it saw.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Samples {
-    /// Number in use.
-    pub n: u8,
-    /// Heights, metres.
-    pub height: [f32; MAX_SAMPLES],
-    /// Weights, 1 / m^2.
-    pub weight: [f32; MAX_SAMPLES],
+pub struct View {
+    /// Key of the keyframe (unique per map; ties between views are broken by it).
+    pub key: u32,
+    /// Height, metres.
+    pub height: f32,
+    /// Weight, 1 / m^2 (> 0).
+    pub weight: f32,
+    /// Colour seen, when the keyframe came with its image.
+    pub rgb: Option<[u8; 3]>,
 }
 
-impl Samples {
-    /// Adds a measurement. When all [`MAX_SAMPLES`] slots are used it replaces the lightest one if it is
-    /// heavier (the cell keeps its best views, so memory per cell is fixed); returns whether it was kept.
-    pub fn push(&mut self, z: f64, weight: f64) -> bool {
-        let n = self.n as usize;
-        if n < MAX_SAMPLES {
-            self.height[n] = z as f32;
-            self.weight[n] = weight as f32;
-            self.n += 1;
-            return true;
-        }
-        let (lightest, w) = self.weight.iter().enumerate().fold((0, f32::INFINITY), |best, (i, &w)| if w < best.1 { (i, w) } else { best });
-        if (weight as f32) > w {
-            self.height[lightest] = z as f32;
-            self.weight[lightest] = weight as f32;
-            return true;
-        }
-        false
+impl View {
+    /// The total order "better view first": heavier first, then the smaller key, then the lower height
+    /// (then colour), so every multiset of views has one best-[`MAX_SAMPLES`] subset whatever the order in
+    /// which they arrived.
+    pub fn better(&self, other: &View) -> std::cmp::Ordering {
+        other
+            .weight
+            .total_cmp(&self.weight)
+            .then(self.key.cmp(&other.key))
+            .then(self.height.total_cmp(&other.height))
+            .then(self.rgb.cmp(&other.rgb))
+    }
+}
+
+/// The views one cell keeps for [`Fusion::Robust`]: the best [`MAX_SAMPLES`] under [`View::better`],
+/// stored best first. Adding views in any order, or merging two cells' views, gives the same (and
+/// byte-identical) state: the state is a function of the set of views seen.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CellViews {
+    /// Number in use.
+    pub n: u8,
+    /// The views, best first; `views[n..]` are unused.
+    pub views: [View; MAX_SAMPLES],
+}
+
+impl CellViews {
+    /// The views in use, best first.
+    pub fn as_slice(&self) -> &[View] {
+        &self.views[..self.n as usize]
     }
 
-    /// The robust estimate: the weighted median of the heights (the smallest height at which the
-    /// cumulative weight, in height order, reaches half the total) and its variance, `1 / sum of the
-    /// weights of the inliers` (samples within `gate_sigmas` of their own standard deviation of the
-    /// median). `None` when empty.
-    pub fn estimate(&self, gate_sigmas: f64) -> Option<(f64, f64)> {
+    /// Adds a view; when all [`MAX_SAMPLES`] slots are used it replaces the worst one if it is better.
+    /// Returns whether it was kept.
+    pub fn push(&mut self, view: View) -> bool {
+        let n = self.n as usize;
+        let at = self.views[..n].partition_point(|v| v.better(&view).is_lt());
+        if at >= MAX_SAMPLES {
+            return false;
+        }
+        let end = n.min(MAX_SAMPLES - 1);
+        self.views.copy_within(at..end, at + 1);
+        self.views[at] = view;
+        self.n = (n + 1).min(MAX_SAMPLES) as u8;
+        true
+    }
+
+    /// The views of both, best [`MAX_SAMPLES`] kept (associative and commutative).
+    pub fn merge(&mut self, other: &CellViews) {
+        for v in other.as_slice() {
+            self.push(*v);
+        }
+    }
+
+    /// The robust estimate with the weights multiplied by `factor(key)` (the frame gate's; `|_| 1.0` for
+    /// none): the weighted median of the heights (the smallest height at which the cumulative weight, in
+    /// height order, reaches half the total) and its variance, `1 / sum of the weights of the inliers`
+    /// (views within `gate_sigmas` of their own standard deviation of the median), and the inliers' best
+    /// colour (the heaviest unfactored view with one). Views are taken in (height, key) order, so sums
+    /// do not depend on arrival order. `None` when empty.
+    pub fn estimate(&self, gate_sigmas: f64, factor: impl Fn(u32) -> f64) -> Option<Estimate> {
         let n = self.n as usize;
         if n == 0 {
             return None;
         }
-        let mut order = [0usize; MAX_SAMPLES];
-        for (i, o) in order.iter_mut().enumerate().take(n) {
-            *o = i;
+        let mut order = [(0.0f32, 0u32, 0.0f64); MAX_SAMPLES];
+        for (o, v) in order.iter_mut().zip(self.as_slice()) {
+            *o = (v.height, v.key, f64::from(v.weight) * factor(v.key));
         }
         let order = &mut order[..n];
-        order.sort_unstable_by(|&a, &b| self.height[a].total_cmp(&self.height[b]).then(a.cmp(&b)));
-        let total: f64 = self.weight[..n].iter().map(|&w| f64::from(w)).sum();
+        order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let total: f64 = order.iter().map(|o| o.2).sum();
         let mut acc = 0.0;
-        let mut median = f64::from(self.height[order[n - 1]]);
-        for &i in order.iter() {
-            acc += f64::from(self.weight[i]);
+        let mut median = f64::from(order[n - 1].0);
+        for o in order.iter() {
+            acc += o.2;
             if acc >= 0.5 * total {
-                median = f64::from(self.height[i]);
+                median = f64::from(o.0);
                 break;
             }
         }
-        let inlier_weight: f64 = (0..n)
-            .filter(|&i| {
-                let w = f64::from(self.weight[i]);
-                let e = f64::from(self.height[i]) - median;
-                e * e * w <= gate_sigmas * gate_sigmas
-            })
-            .map(|i| f64::from(self.weight[i]))
-            .sum();
-        Some((median, 1.0 / inlier_weight))
+        let inlier = |h: f32, w: f64| {
+            let e = f64::from(h) - median;
+            e * e * w <= gate_sigmas * gate_sigmas
+        };
+        let inlier_weight: f64 = order.iter().filter(|o| inlier(o.0, o.2)).map(|o| o.2).sum();
+        // Views are stored best first, so the first inlier with a colour is the heaviest one.
+        let rgb = self.as_slice().iter().find(|v| v.rgb.is_some() && inlier(v.height, f64::from(v.weight) * factor(v.key))).and_then(|v| v.rgb);
+        Some(Estimate { height: median, variance: 1.0 / inlier_weight, rgb })
     }
+}
+
+/// What [`CellViews::estimate`] gives a cell.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Estimate {
+    /// Height, metres.
+    pub height: f64,
+    /// Its variance, m^2.
+    pub variance: f64,
+    /// The colour of the heaviest inlier view that had one.
+    pub rgb: Option<[u8; 3]>,
 }
 
 /// The frame gate of [`Fusion::Robust`]: the factor by which a keyframe's weights are multiplied, given
@@ -219,44 +270,81 @@ mod tests {
             assert_eq!(kalman_update(&mut h, &mut p, 100.0, 1.0, 3.0), Update::Rejected);
         }
         assert_eq!(h, 130.0);
-        let mut s = Samples::default();
-        s.push(130.0, 1.0);
-        for _ in 0..4 {
-            s.push(100.0, 1.0);
+        let mut s = CellViews::default();
+        s.push(view(0, 130.0, 1.0));
+        for k in 1..5 {
+            s.push(view(k, 100.0, 1.0));
         }
         // Weights 1 each, total 5: cumulative 1, 2, 3 >= 2.5 at the third sorted height, 100.
         // Inliers: the four at 100 (e = 0); the 130 one has e^2 w = 900 > 9. Variance 1 / 4.
-        assert_eq!(s.estimate(3.0), Some((100.0, 0.25)));
+        assert_eq!(s.estimate(3.0, |_| 1.0), Some(Estimate { height: 100.0, variance: 0.25, rgb: None }));
+    }
+
+    fn view(key: u32, height: f32, weight: f32) -> View {
+        View { key, height, weight, rgb: None }
     }
 
     #[test]
     fn weighted_median_and_inlier_variance() {
-        let mut s = Samples::default();
-        for (z, w) in [(3.0, 1.0), (1.0, 1.0), (2.0, 4.0)] {
-            assert!(s.push(z, w));
+        let mut s = CellViews::default();
+        for (k, (z, w)) in [(3.0, 1.0), (1.0, 1.0), (2.0, 4.0)].into_iter().enumerate() {
+            assert!(s.push(View { rgb: Some([k as u8; 3]), ..view(k as u32, z, w) }));
         }
         // Sorted: 1 (w 1), 2 (w 4), 3 (w 1); total 6, half 3: reached at 2.
-        // Inliers within 3 sigma: 1 -> 1 * 1 = 1 <= 9, 2 -> 0, 3 -> 1: all, variance 1 / 6.
-        let (m, v) = s.estimate(3.0).unwrap();
-        assert_eq!(m, 2.0);
-        assert!((v - 1.0 / 6.0).abs() < 1e-12);
+        // Inliers within 3 sigma: 1 -> 1 * 1 = 1 <= 9, 2 -> 0, 3 -> 1: all, variance 1 / 6; the heaviest
+        // inlier's colour (key 2's).
+        let e = s.estimate(3.0, |_| 1.0).unwrap();
+        assert_eq!((e.height, e.rgb), (2.0, Some([2; 3])));
+        assert!((e.variance - 1.0 / 6.0).abs() < 1e-12);
         // A tight gate drops the two outer samples: variance 1 / 4.
-        assert_eq!(s.estimate(0.5), Some((2.0, 0.25)));
-        assert_eq!(Samples::default().estimate(3.0), None);
+        assert_eq!(s.estimate(0.5, |_| 1.0), Some(Estimate { height: 2.0, variance: 0.25, rgb: Some([2; 3]) }));
+        // Key 2 down-weighted 100 times: total 2.04, cumulative 1, 1.04 >= 1.02 at the second sorted
+        // height, still 2. All but key 1 (height 1) down-weighted: total 1.05, 1 >= 0.525 at the first.
+        assert_eq!(s.estimate(3.0, |k| if k == 2 { 0.01 } else { 1.0 }).unwrap().height, 2.0);
+        assert_eq!(s.estimate(3.0, |k| if k == 1 { 1.0 } else { 0.01 }).unwrap().height, 1.0);
+        assert_eq!(CellViews::default().estimate(3.0, |_| 1.0), None);
     }
 
     #[test]
-    fn full_cells_keep_their_heaviest_samples() {
-        let mut s = Samples::default();
+    fn full_cells_keep_their_best_views() {
+        let mut s = CellViews::default();
         for i in 0..MAX_SAMPLES {
-            assert!(s.push(i as f64, 1.0 + i as f64));
+            assert!(s.push(view(i as u32, i as f32, 1.0 + i as f32)));
         }
         // Lighter than every kept one: dropped.
-        assert!(!s.push(50.0, 0.5));
+        assert!(!s.push(view(20, 50.0, 0.5)));
         // Heavier than the lightest (weight 1 at height 0): replaces it.
-        assert!(s.push(7.5, 2.5));
-        assert_eq!(s.height[0], 7.5);
+        assert!(s.push(view(21, 7.5, 2.5)));
         assert_eq!(s.n as usize, MAX_SAMPLES);
+        assert!(s.as_slice().iter().all(|v| v.key != 0));
+        assert!(s.as_slice().windows(2).all(|w| w[0].better(&w[1]).is_lt()));
+        // A tie in weight goes to the smaller key.
+        assert!(!s.push(view(30, 9.0, 2.0)));
+        assert!(s.push(view(0, 9.0, 2.0)));
+        assert!(s.as_slice().iter().all(|v| v.key != 1));
+    }
+
+    #[test]
+    fn any_order_and_any_merge_give_the_same_cell() {
+        // Ties in weight on purpose: the order must be total.
+        let views: Vec<View> = (0..20u32).map(|k| view(k, (k * 7 % 5) as f32, 1.0 + (k % 4) as f32)).collect();
+        let (mut forward, mut backward) = (CellViews::default(), CellViews::default());
+        for v in &views {
+            forward.push(*v);
+        }
+        for v in views.iter().rev() {
+            backward.push(*v);
+        }
+        assert_eq!(forward, backward);
+        let (mut a, mut b) = (CellViews::default(), CellViews::default());
+        for (i, v) in views.iter().enumerate() {
+            if i % 3 == 0 { a.push(*v) } else { b.push(*v) };
+        }
+        let mut ab = a;
+        ab.merge(&b);
+        b.merge(&a);
+        assert_eq!(ab, forward);
+        assert_eq!(b, forward);
     }
 
     #[test]

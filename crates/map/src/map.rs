@@ -1,13 +1,14 @@
 //! The streaming map: keyframe meshes moved to the world frame, rasterised into a tiled height grid and
 //! fused cell by cell; the merged mesh kept beside it.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::OnceLock;
 
 use terramesh_mesh::glam::{DVec2, DVec3};
 use terramesh_mesh::io::RgbTexture;
 use terramesh_mesh::{Camera, Pose, TriMesh};
 
-use crate::fusion::{Fusion, FusionParams, Samples, Update, frame_factor, kalman_update};
+use crate::fusion::{CellViews, Fusion, FusionParams, Update, View, frame_factor, kalman_update};
 use crate::{MapError, Result};
 
 /// Cells per tile side.
@@ -70,33 +71,47 @@ impl MapConfig {
 }
 
 /// One tile of [`TILE_CELLS`]^2 cells, allocated when a keyframe first touches it.
-#[derive(Clone, Debug)]
-pub(crate) struct Tile {
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) enum Tile {
+    /// [`Fusion::Kalman`]: the running estimate.
+    Kalman(Estimates),
+    /// [`Fusion::Robust`]: the kept views; estimates are made when the map is read.
+    Robust(Vec<CellViews>),
+}
+
+/// Per cell of a tile: height, variance and colour.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Estimates {
     /// Height estimate, metres (NaN = no data).
     pub height: Vec<f32>,
     /// Its variance, m^2.
     pub variance: Vec<f32>,
-    /// Keyframes whose measurement was accepted.
-    pub count: Vec<u16>,
     /// Colour of the best view so far.
     pub color: Vec<[u8; 3]>,
     /// Weight of that view (0 = no colour).
     pub color_weight: Vec<f32>,
-    /// [`Fusion::Robust`] only: the kept measurements.
-    pub samples: Vec<Samples>,
+}
+
+impl Estimates {
+    fn new() -> Self {
+        Self { height: vec![f32::NAN; TILE_LEN], variance: vec![f32::NAN; TILE_LEN], color: vec![[0; 3]; TILE_LEN], color_weight: vec![0.0; TILE_LEN] }
+    }
 }
 
 impl Tile {
     fn new(fusion: Fusion) -> Self {
-        Self {
-            height: vec![f32::NAN; TILE_LEN],
-            variance: vec![f32::NAN; TILE_LEN],
-            count: vec![0; TILE_LEN],
-            color: vec![[0; 3]; TILE_LEN],
-            color_weight: vec![0.0; TILE_LEN],
-            samples: if fusion == Fusion::Robust { vec![Samples::default(); TILE_LEN] } else { Vec::new() },
+        match fusion {
+            Fusion::Kalman => Tile::Kalman(Estimates::new()),
+            Fusion::Robust => Tile::Robust(vec![CellViews::default(); TILE_LEN]),
         }
     }
+}
+
+/// The robust map as read: every keyframe's frame-gate factor and every tile's estimates.
+#[derive(Debug)]
+struct Finalised {
+    factors: BTreeMap<u32, f64>,
+    tiles: HashMap<(i64, i64), Estimates>,
 }
 
 /// What one [`Map::insert`] did.
@@ -104,14 +119,13 @@ impl Tile {
 pub struct InsertStats {
     /// Cells the keyframe's top surface covered.
     pub cells_measured: usize,
-    /// Cells whose estimate took the measurement.
+    /// Cells whose estimate took the measurement ([`Fusion::Robust`]: cells that kept the view among
+    /// their best).
     pub cells_accepted: usize,
-    /// Cells that rejected it as an outlier.
+    /// Cells that rejected it as an outlier ([`Fusion::Robust`]: cells whose best views were all better).
     pub cells_rejected: usize,
     /// Tiles allocated by this keyframe.
     pub new_tiles: usize,
-    /// The keyframe's weight factor from the frame gate (1 unless [`Fusion::Robust`] judged it wrong).
-    pub frame_factor: f64,
 }
 
 /// One keyframe's top surface on the grid: per cell the highest point of its mesh and what goes with it.
@@ -139,20 +153,25 @@ struct Corner {
 /// The global map. Feed it keyframes in delivery order with [`Map::insert`] or
 /// [`Map::insert_with_image`]; read it with [`Map::dsm`] / [`Map::height_at`]; export with
 /// [`crate::export`].
+///
+/// A [`Fusion::Robust`] map is a function of the *set* of keyframes it saw (each with its key), not of
+/// their order: maps of any partition of the keyframes, [`Map::merge`]d in any order, equal the map of
+/// all of them inserted one by one, down to the bytes of [`Map::to_bytes`] and of every export. A
+/// [`Fusion::Kalman`] map is sequential by definition and does not merge.
 pub struct Map {
     config: MapConfig,
     tiles: HashMap<(i64, i64), Tile>,
     merged: TriMesh,
     frames: usize,
     scratch: FrameRaster,
-    residuals: Vec<f64>,
+    finalised: OnceLock<Finalised>,
 }
 
 impl Map {
     /// An empty map.
     pub fn new(config: MapConfig) -> Result<Self> {
         config.validate()?;
-        Ok(Self { config, tiles: HashMap::new(), merged: TriMesh::default(), frames: 0, scratch: FrameRaster::default(), residuals: Vec::new() })
+        Ok(Self { config, tiles: HashMap::new(), merged: TriMesh::default(), frames: 0, scratch: FrameRaster::default(), finalised: OnceLock::new() })
     }
 
     /// Its configuration.
@@ -176,32 +195,46 @@ impl Map {
     }
 
     /// Fuses one keyframe mesh given in its camera frame (x right, y down, z forward) with the pose that
-    /// maps it to the world. Without the camera, "where in the image" is the angle off the optical axis,
-    /// normalised by the largest one among the mesh's vertices.
+    /// maps it to the world, with key [`Map::frames`] (its place in delivery order). Without the camera,
+    /// "where in the image" is the angle off the optical axis, normalised by the largest one among the
+    /// mesh's vertices.
     pub fn insert(&mut self, mesh_in_camera: &TriMesh, world_from_camera: &Pose) -> Result<InsertStats> {
-        self.insert_impl(mesh_in_camera, world_from_camera, None)
+        let key = self.next_key()?;
+        self.insert_keyed(key, mesh_in_camera, world_from_camera, None)
     }
 
     /// [`Map::insert`] with the keyframe's camera and image: the image position is the pixel's distance
     /// from the principal point over the half diagonal, and cells (and the merged mesh) get colours.
     pub fn insert_with_image(&mut self, mesh_in_camera: &TriMesh, world_from_camera: &Pose, camera: &Camera, image: &RgbTexture) -> Result<InsertStats> {
-        if (image.width, image.height) != (camera.width, camera.height) {
-            return Err(MapError::ImageSize { got_w: image.width, got_h: image.height, want_w: camera.width, want_h: camera.height });
-        }
-        self.insert_impl(mesh_in_camera, world_from_camera, Some((camera, image)))
+        let key = self.next_key()?;
+        self.insert_keyed(key, mesh_in_camera, world_from_camera, Some((camera, image)))
     }
 
-    fn insert_impl(&mut self, mesh: &TriMesh, world_from_camera: &Pose, view: Option<(&Camera, &RgbTexture)>) -> Result<InsertStats> {
+    fn next_key(&self) -> Result<u32> {
+        u32::try_from(self.frames).map_err(|_| MapError::TooManyKeyframes { frames: self.frames })
+    }
+
+    /// Fuses one keyframe with an explicit `key` (unique per map: its place in the delivery order of all
+    /// keyframes, so that maps of parts of a flight built apart [`Map::merge`] into the map of the whole),
+    /// and with its camera and image when given (see [`Map::insert_with_image`]).
+    pub fn insert_keyed(&mut self, key: u32, mesh_in_camera: &TriMesh, world_from_camera: &Pose, view: Option<(&Camera, &RgbTexture)>) -> Result<InsertStats> {
+        if let Some((camera, image)) = view
+            && (image.width, image.height) != (camera.width, camera.height)
+        {
+            return Err(MapError::ImageSize { got_w: image.width, got_h: image.height, want_w: camera.width, want_h: camera.height });
+        }
+        self.finalised = OnceLock::new();
+        let mesh = mesh_in_camera;
         mesh.validate()?;
         let corners = corners(mesh, world_from_camera, view.map(|v| v.0));
-        let mut stats = InsertStats { frame_factor: 1.0, ..InsertStats::default() };
+        let mut stats = InsertStats::default();
         let Some(bounds) = self.footprint(mesh, &corners)? else {
             self.frames += 1;
             return Ok(stats);
         };
         self.rasterise(mesh, &corners, bounds, view);
         stats.cells_measured = self.scratch.z.iter().filter(|z| z.is_finite()).count();
-        stats.new_tiles = self.fuse(&mut stats);
+        stats.new_tiles = self.fuse(key, &mut stats);
         if self.config.keep_merged_mesh {
             let mut world = TriMesh { vertices: corners.iter().map(|c| c.p).collect(), faces: mesh.faces.clone(), colors: None, uvs: None };
             if let Some((_, image)) = view {
@@ -310,39 +343,11 @@ impl Map {
     }
 
     /// Fuses the scratch raster into the tiles; returns the number of tiles it allocated.
-    fn fuse(&mut self, stats: &mut InsertStats) -> usize {
+    fn fuse(&mut self, key: u32, stats: &mut InsertStats) -> usize {
         let params = self.config.params;
         let fusion = self.config.fusion;
         let use_image = fusion == Fusion::Robust;
         let s = &self.scratch;
-        // The frame gate: how far this keyframe is from what two or more others agreed on.
-        let mut factor = 1.0;
-        if fusion == Fusion::Robust {
-            self.residuals.clear();
-            let mut sigmas = Vec::new();
-            for row in 0..s.h {
-                for col in 0..s.w {
-                    let k = row * s.w + col;
-                    if !s.z[k].is_finite() {
-                        continue;
-                    }
-                    let (ix, iy) = (s.ix0 + col as i64, s.iy0 + row as i64);
-                    if let Some(tile) = self.tiles.get(&(ix.div_euclid(TILE_CELLS), iy.div_euclid(TILE_CELLS))) {
-                        let c = cell_index(ix, iy);
-                        if tile.count[c] >= 2 {
-                            self.residuals.push((s.z[k] - f64::from(tile.height[c])).abs());
-                            sigmas.push(params.measurement_variance(f64::from(s.range[k]), f64::from(s.radius[k]), true).sqrt());
-                        }
-                    }
-                }
-            }
-            if !sigmas.is_empty() {
-                let mid = sigmas.len() / 2;
-                let median_sigma = *sigmas.select_nth_unstable_by(mid, f64::total_cmp).1;
-                factor = frame_factor(&mut self.residuals, median_sigma, &params);
-            }
-        }
-        stats.frame_factor = factor;
         let mut new_tiles = 0;
         let (tx0, tx1) = (s.ix0.div_euclid(TILE_CELLS), (s.ix0 + s.w as i64 - 1).div_euclid(TILE_CELLS));
         let (ty0, ty1) = (s.iy0.div_euclid(TILE_CELLS), (s.iy0 + s.h as i64 - 1).div_euclid(TILE_CELLS));
@@ -369,29 +374,29 @@ impl Map {
                         }
                         let c = cell_index(ix, iy);
                         let var = params.measurement_variance(f64::from(s.range[k]), f64::from(s.radius[k]), use_image);
-                        let weight = factor / var;
-                        let update = match fusion {
-                            Fusion::Kalman => kalman_update(&mut tile.height[c], &mut tile.variance[c], z, var, params.gate_sigmas),
-                            Fusion::Robust => {
-                                tile.samples[c].push(z, weight);
-                                let (h, v) = tile.samples[c].estimate(params.gate_sigmas).expect("a sample was just pushed");
-                                tile.height[c] = h as f32;
-                                tile.variance[c] = v as f32;
-                                if (z - h).powi(2) * weight <= params.gate_sigmas.powi(2) { Update::Accepted } else { Update::Rejected }
+                        let rgb = (!s.color.is_empty()).then(|| s.color[k]);
+                        let update = match tile {
+                            Tile::Kalman(t) => {
+                                let update = kalman_update(&mut t.height[c], &mut t.variance[c], z, var, params.gate_sigmas);
+                                // The orthophoto keeps the colour of the most nadir, closest view.
+                                let view_weight = (1.0 / params.measurement_variance(f64::from(s.range[k]), f64::from(s.radius[k]), true)) as f32;
+                                if let Some(rgb) = rgb
+                                    && update == Update::Accepted
+                                    && view_weight > t.color_weight[c]
+                                {
+                                    t.color[c] = rgb;
+                                    t.color_weight[c] = view_weight;
+                                }
+                                update
+                            }
+                            Tile::Robust(views) => {
+                                let view = View { key, height: z as f32, weight: (1.0 / var) as f32, rgb };
+                                if views[c].push(view) { Update::Accepted } else { Update::Rejected }
                             }
                         };
                         match update {
-                            Update::Accepted => {
-                                stats.cells_accepted += 1;
-                                tile.count[c] = tile.count[c].saturating_add(1);
-                            }
+                            Update::Accepted => stats.cells_accepted += 1,
                             Update::Rejected => stats.cells_rejected += 1,
-                        }
-                        // The orthophoto keeps the colour of the most nadir, closest view.
-                        let view_weight = (1.0 / params.measurement_variance(f64::from(s.range[k]), f64::from(s.radius[k]), true)) as f32;
-                        if !s.color.is_empty() && update == Update::Accepted && view_weight > tile.color_weight[c] {
-                            tile.color[c] = s.color[k];
-                            tile.color_weight[c] = view_weight;
                         }
                     }
                 }
@@ -400,10 +405,131 @@ impl Map {
         new_tiles
     }
 
+    /// The robust map's estimates (made once after each change).
+    fn finalised(&self) -> &Finalised {
+        self.finalised.get_or_init(|| {
+            let factors = self.frame_factors();
+            let gate = self.config.params.gate_sigmas;
+            let factor = |k: u32| factors.get(&k).copied().unwrap_or(1.0);
+            let tiles = self
+                .tiles
+                .iter()
+                .filter_map(|(&at, tile)| match tile {
+                    Tile::Kalman(_) => None,
+                    Tile::Robust(views) => {
+                        let mut e = Estimates::new();
+                        for (c, cell) in views.iter().enumerate() {
+                            if let Some(est) = cell.estimate(gate, factor) {
+                                e.height[c] = est.height as f32;
+                                e.variance[c] = est.variance as f32;
+                                if let Some(rgb) = est.rgb {
+                                    e.color[c] = rgb;
+                                    e.color_weight[c] = 1.0;
+                                }
+                            }
+                        }
+                        Some((at, e))
+                    }
+                })
+                .collect();
+            Finalised { factors, tiles }
+        })
+    }
+
+    /// The frame gate of [`Fusion::Robust`], decided on the whole map: per keyframe key, the factor its
+    /// weights are multiplied by, for the keyframes it judged wrong (the others keep 1). A keyframe is
+    /// judged on the cells where two or more other keyframes' views are kept, by the median of
+    /// |its height - the cell's ungated weighted median| against the median standard deviation of its
+    /// views there ([`frame_factor`]). Empty for [`Fusion::Kalman`] (its gate is per cell).
+    pub fn frame_factors(&self) -> BTreeMap<u32, f64> {
+        if let Some(f) = self.finalised.get() {
+            return f.factors.clone();
+        }
+        let params = self.config.params;
+        let mut per_key: HashMap<u32, (Vec<f64>, Vec<f64>)> = HashMap::new();
+        for tile in self.tiles.values() {
+            let Tile::Robust(views) = tile else { continue };
+            for cell in views.iter().filter(|c| c.n >= 3) {
+                let consensus = cell.estimate(params.gate_sigmas, |_| 1.0).expect("three views").height;
+                for v in cell.as_slice() {
+                    let entry = per_key.entry(v.key).or_default();
+                    entry.0.push((f64::from(v.height) - consensus).abs());
+                    entry.1.push((1.0 / f64::from(v.weight)).sqrt());
+                }
+            }
+        }
+        per_key
+            .into_iter()
+            .filter_map(|(key, (mut residuals, mut sigmas))| {
+                let mid = sigmas.len() / 2;
+                let median_sigma = *sigmas.select_nth_unstable_by(mid, f64::total_cmp).1;
+                let f = frame_factor(&mut residuals, median_sigma, &params);
+                (f != 1.0).then_some((key, f))
+            })
+            .collect()
+    }
+
+    /// The estimates of tile `at`, if allocated.
+    fn estimates(&self, at: (i64, i64)) -> Option<&Estimates> {
+        match self.tiles.get(&at)? {
+            Tile::Kalman(e) => Some(e),
+            Tile::Robust(_) => self.finalised().tiles.get(&at),
+        }
+    }
+
+    /// Adds the keyframes of `other` (a map with the same configuration, built from other keyframes with
+    /// other keys) to this one. For [`Fusion::Robust`] the result does not depend on how the keyframes
+    /// were split or in which order maps are merged: merging is associative and commutative, and a map
+    /// merged from parts equals the map of all keyframes inserted one by one. The merged meshes (when
+    /// kept) are concatenated in merge order. [`Fusion::Kalman`] maps do not merge.
+    pub fn merge(&mut self, other: &Map) -> Result<()> {
+        if self.config.fusion != Fusion::Robust {
+            return Err(MapError::NotMergeable { fusion: self.config.fusion.to_string() });
+        }
+        let strip = |c: &MapConfig| MapConfig { keep_merged_mesh: false, ..c.clone() };
+        if strip(&self.config) != strip(&other.config) {
+            return Err(MapError::ConfigMismatch { ours: format!("{:?}", strip(&self.config)), theirs: format!("{:?}", strip(&other.config)) });
+        }
+        self.finalised = OnceLock::new();
+        for (&at, tile) in &other.tiles {
+            let Tile::Robust(theirs) = tile else { unreachable!("a robust map holds robust tiles") };
+            match self.tiles.entry(at) {
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert(tile.clone());
+                }
+                std::collections::hash_map::Entry::Occupied(mut e) => {
+                    let Tile::Robust(ours) = e.get_mut() else { unreachable!("a robust map holds robust tiles") };
+                    for (a, b) in ours.iter_mut().zip(theirs) {
+                        a.merge(b);
+                    }
+                }
+            }
+        }
+        self.frames += other.frames;
+        if self.config.keep_merged_mesh {
+            self.merged.merge(&other.merged);
+        }
+        Ok(())
+    }
+
+    /// Keeps only the tiles for which `keep((tx, ty))` holds (tile (tx, ty) holds cells ix in
+    /// [tx, tx + 1) * [`TILE_CELLS`], iy likewise): a keyframe's map split by the tile blocks that reduce it.
+    pub fn retain_tiles(&mut self, mut keep: impl FnMut((i64, i64)) -> bool) {
+        self.finalised = OnceLock::new();
+        self.tiles.retain(|&at, _| keep(at));
+    }
+
+    /// The allocated tiles, sorted.
+    pub fn tiles(&self) -> Vec<(i64, i64)> {
+        let mut t: Vec<_> = self.tiles.keys().copied().collect();
+        t.sort_unstable();
+        t
+    }
+
     /// The fused height at world (x, y) (the cell containing it); `None` where nothing was seen.
     pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
         let (ix, iy) = self.cell_of(x, y);
-        let tile = self.tiles.get(&(ix.div_euclid(TILE_CELLS), iy.div_euclid(TILE_CELLS)))?;
+        let tile = self.estimates((ix.div_euclid(TILE_CELLS), iy.div_euclid(TILE_CELLS)))?;
         let h = tile.height[cell_index(ix, iy)];
         (!h.is_nan()).then_some(f64::from(h))
     }
@@ -417,7 +543,8 @@ impl Map {
     /// The dense raster of the cells seen so far (bounding box of the cells with data, row 0 north).
     pub fn dsm(&self) -> Result<crate::DsmRaster> {
         let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
-        for (&(tx, ty), tile) in &self.tiles {
+        let tiles: Vec<((i64, i64), &Estimates)> = self.tiles.keys().filter_map(|&at| Some((at, self.estimates(at)?))).collect();
+        for &((tx, ty), tile) in &tiles {
             for (c, h) in tile.height.iter().enumerate() {
                 if !h.is_nan() {
                     let ix = tx * TILE_CELLS + (c as i64 % TILE_CELLS);
@@ -443,7 +570,7 @@ impl Map {
             colors: vec![[0; 3]; w * h],
             has_color: vec![false; w * h],
         };
-        for (&(tx, ty), tile) in &self.tiles {
+        for &((tx, ty), tile) in &tiles {
             for c in 0..TILE_LEN {
                 if tile.height[c].is_nan() {
                     continue;
@@ -458,6 +585,125 @@ impl Map {
             }
         }
         Ok(out)
+    }
+}
+
+/// The first bytes of [`Map::to_bytes`].
+const STATE_MAGIC: &[u8; 8] = b"TMMAPST1";
+
+impl Map {
+    /// The fusion state of a [`Fusion::Robust`] map as bytes: its configuration, keyframe count and every
+    /// tile's kept views, in a canonical order, so two equal maps give equal bytes (the merged mesh is
+    /// not included). Layout, little-endian: `TMMAPST1`, u32 length + JSON of the [`MapConfig`], u64
+    /// keyframes, u64 tiles, then per tile (sorted) i64 tx, i64 ty and per cell (row-major in the tile)
+    /// u8 view count and per view u32 key, f32 height, f32 weight, u8 has-colour, 3 x u8 colour.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        if self.config.fusion != Fusion::Robust {
+            return Err(MapError::NotMergeable { fusion: self.config.fusion.to_string() });
+        }
+        let config = serde_json::to_vec(&self.config).expect("a map config encodes as JSON");
+        let mut out = Vec::with_capacity(32 + config.len() + self.tiles.len() * TILE_LEN * 2);
+        out.extend_from_slice(STATE_MAGIC);
+        out.extend_from_slice(&(config.len() as u32).to_le_bytes());
+        out.extend_from_slice(&config);
+        out.extend_from_slice(&(self.frames as u64).to_le_bytes());
+        out.extend_from_slice(&(self.tiles.len() as u64).to_le_bytes());
+        for at in self.tiles() {
+            let Tile::Robust(cells) = &self.tiles[&at] else { unreachable!("a robust map holds robust tiles") };
+            out.extend_from_slice(&at.0.to_le_bytes());
+            out.extend_from_slice(&at.1.to_le_bytes());
+            for cell in cells {
+                out.push(cell.n);
+                for v in cell.as_slice() {
+                    out.extend_from_slice(&v.key.to_le_bytes());
+                    out.extend_from_slice(&v.height.to_le_bytes());
+                    out.extend_from_slice(&v.weight.to_le_bytes());
+                    out.push(u8::from(v.rgb.is_some()));
+                    out.extend_from_slice(&v.rgb.unwrap_or_default());
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Reads [`Map::to_bytes`] back (without a merged mesh); refuses anything that is not a canonical
+    /// state, so that equal maps keep equal bytes.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Map> {
+        let mut r = Reader { bytes, at: 0 };
+        if r.take(8)? != STATE_MAGIC {
+            return Err(MapError::bad_state(0, "does not start with TMMAPST1"));
+        }
+        let len = r.u32()? as usize;
+        let config: MapConfig = serde_json::from_slice(r.take(len)?).map_err(|e| MapError::bad_state(12, format!("map config: {e}")))?;
+        if config.fusion != Fusion::Robust {
+            return Err(MapError::NotMergeable { fusion: config.fusion.to_string() });
+        }
+        let mut map = Map::new(config)?;
+        map.frames = usize::try_from(r.u64()?).map_err(|_| MapError::bad_state(r.at, "keyframe count too large"))?;
+        let tiles = r.u64()?;
+        let mut last = None;
+        for _ in 0..tiles {
+            let at = (r.u64()? as i64, r.u64()? as i64);
+            if last.is_some_and(|l| l >= at) {
+                return Err(MapError::bad_state(r.at, "tiles out of order"));
+            }
+            last = Some(at);
+            let mut cells = vec![CellViews::default(); TILE_LEN];
+            for cell in &mut cells {
+                let n = r.take(1)?[0] as usize;
+                if n > crate::fusion::MAX_SAMPLES {
+                    return Err(MapError::bad_state(r.at, format!("{n} views in a cell, at most {}", crate::fusion::MAX_SAMPLES)));
+                }
+                for i in 0..n {
+                    let key = r.u32()?;
+                    let height = f32::from_bits(r.u32()?);
+                    let weight = f32::from_bits(r.u32()?);
+                    let b = r.take(4)?;
+                    let rgb = match b[0] {
+                        0 if b[1..] == [0, 0, 0] => None,
+                        1 => Some([b[1], b[2], b[3]]),
+                        _ => return Err(MapError::bad_state(r.at, "bad colour flag")),
+                    };
+                    if !(height.is_finite() && weight.is_finite() && weight > 0.0) {
+                        return Err(MapError::bad_state(r.at, format!("view height {height} / weight {weight}: need finite and weight > 0")));
+                    }
+                    let view = View { key, height, weight, rgb };
+                    if i > 0 && !cell.views[i - 1].better(&view).is_lt() {
+                        return Err(MapError::bad_state(r.at, "views out of order"));
+                    }
+                    cell.views[i] = view;
+                    cell.n += 1;
+                }
+            }
+            map.tiles.insert(at, Tile::Robust(cells));
+        }
+        if r.at != bytes.len() {
+            return Err(MapError::bad_state(r.at, "trailing bytes"));
+        }
+        Ok(map)
+    }
+}
+
+/// A cursor over [`Map::to_bytes`].
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or_else(|| MapError::bad_state(self.at, "truncated"))?;
+        let out = &self.bytes[self.at..end];
+        self.at = end;
+        Ok(out)
+    }
+
+    fn u32(&mut self) -> Result<u32> {
+        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+    }
+
+    fn u64(&mut self) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
     }
 }
 

@@ -129,16 +129,26 @@ pub struct Mapper {
     map: Option<Map>,
     reconstructor: Option<Reconstructor>,
     update_s: f64,
+    next_key: u32,
 }
 
 impl Mapper {
     /// A mapper with no map yet; `refiner` is needed by [`Method::Refine`].
     pub fn new(options: MapOptions, refiner: Option<SharedRefiner>) -> Self {
-        Self { options, refiner, map: None, reconstructor: None, update_s: 0.0 }
+        Self { options, refiner, map: None, reconstructor: None, update_s: 0.0, next_key: 0 }
     }
 
-    /// Reconstructs `keyframe` and fuses it.
+    /// Reconstructs `keyframe` and fuses it with the next key (0, 1, 2 ... in the order keyframes are
+    /// added, skipped ones included).
     pub fn add(&mut self, keyframe: &Keyframe) -> Result<KeyframeOutcome> {
+        let key = self.next_key;
+        self.next_key = self.next_key.checked_add(1).ok_or(PipelineError::Map(terramesh_map::MapError::TooManyKeyframes { frames: key as usize + 1 }))?;
+        self.add_keyed(key, keyframe)
+    }
+
+    /// Reconstructs `keyframe` and fuses it with `key`, its place in the delivery order of every
+    /// keyframe of the map (so that maps of parts of the keyframes merge into the map of all of them).
+    pub fn add_keyed(&mut self, key: u32, keyframe: &Keyframe) -> Result<KeyframeOutcome> {
         let camera = keyframe.camera;
         if self.reconstructor.as_ref().is_none_or(|r| *r.camera() != camera) {
             self.reconstructor = Some(Reconstructor::new(self.options.method, &self.options.init, camera, self.refiner.clone())?);
@@ -174,7 +184,7 @@ impl Mapper {
         let image = RgbTexture::new(rgb.width, rgb.height, rgb.pixels.iter().flatten().copied().collect())?;
         let t = Instant::now();
         let stats = map
-            .insert_with_image(&rec.mesh, &keyframe.world_from_camera, &camera, &image)
+            .insert_keyed(key, &rec.mesh, &keyframe.world_from_camera, Some((&camera, &image)))
             .map_err(|error| PipelineError::Fusing { path: keyframe.cams_path.clone(), error })?;
         self.update_s += t.elapsed().as_secs_f64();
         Ok(KeyframeOutcome::Fused(stats))
