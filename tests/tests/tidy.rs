@@ -76,6 +76,7 @@ fn dependencies_point_down() {
         ("map", &["mesh", "render"][..]),
         ("refine", &["mesh", "render", "loss", "init", "data"][..]),
         ("pipeline", &["mesh", "data", "init", "refine", "map"][..]),
+        ("python", &["mesh", "render", "loss", "init", "data", "refine", "map", "pipeline"][..]),
         ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth", "pipeline"][..]),
     ]);
     for (krate, list) in dependencies() {
@@ -105,6 +106,15 @@ fn the_map_stays_light() {
     let deps = dependencies();
     for d in &deps["map"] {
         assert!(!["faer", "tch", "torch-sys", "terramesh-init", "terramesh-refine", "terramesh-data"].contains(&d.as_str()), "`map` must not depend on {d}");
+    }
+}
+
+#[test]
+fn only_the_bindings_name_pyo3() {
+    for (krate, list) in dependencies() {
+        for d in list.iter().filter(|d| ["pyo3", "numpy"].contains(&d.as_str())) {
+            assert_eq!(krate, "python", "only `python` may name {d}, but `{krate}` does");
+        }
     }
 }
 

@@ -58,7 +58,7 @@ fn run() -> Result<()> {
             print!("{}", setup::HELP);
             Ok(())
         }
-        "setup" => setup::setup(&args).map(|_| ()),
+        "setup" => setup::setup_with_wheel(&args).map(|_| ()),
         "test" if wants_help => {
             print!("{TEST_HELP}");
             Ok(())
@@ -114,20 +114,28 @@ pub(crate) fn run_checked(cmd: &mut Command, what: &str) -> Result<()> {
 const TEST_HELP: &str = "\
 cargo xtask test [-- <extra cargo test args>]
 
-Runs `cargo xtask setup` when needed (creates the Python environment on a new machine), then
+Runs `cargo xtask setup` (creates the Python environment on a new machine, builds and installs the
+`terramesh` wheel), then
 `cargo test --workspace --release` with the environment's interpreter in TERRAMESH_PYTHON (the dataset tests run
-real COLMAP through it), then `cargo bench --workspace --no-run` so the benchmarks keep compiling, then a
+real COLMAP through it), then `cargo bench --workspace --no-run` so the benchmarks keep compiling, then the
+Python package's pytest suite (crates/python/tests, against the `terramesh` binary just built), then a
 fuzz smoke: every target of `cargo xtask fuzz` but the one that links libtorch, for TERRAMESH_FUZZ_SECS
 seconds each with libFuzzer seed 1 (default 15; set TERRAMESH_SKIP_FUZZ=1 to leave it out locally, CI always runs it).
 ";
 
 fn test(args: &[String]) -> Result<()> {
-    let env = setup::setup(&[])?;
+    let env = setup::setup_with_wheel(&[])?;
     let extra: Vec<&String> = args.iter().skip_while(|a| *a != "--").skip(1).collect();
     let started = std::time::Instant::now();
     // `--release` runs the tests under the bench profile, so the benchmark build below reuses every artifact.
     run_checked(cargo(&env).args(["test", "--workspace", "--release", "--"]).args(extra), "cargo test")?;
     run_checked(cargo(&env).args(["bench", "--workspace", "--no-run"]), "cargo bench --no-run")?;
+    // The Python package against the Rust paths it wraps (the `terramesh` binary the tests above built).
+    let mut pytest = Command::new(&env.python);
+    pytest.current_dir(workspace_root()).args(["-m", "pytest", "-q", "crates/python/tests"]);
+    pytest.env("TERRAMESH_BIN", workspace_root().join("target/release/terramesh"));
+    env.apply(&mut pytest);
+    run_checked(&mut pytest, "pytest crates/python/tests")?;
     if std::env::var("TERRAMESH_SKIP_FUZZ").is_ok_and(|v| v == "1") {
         eprintln!("xtask test: fuzz smoke skipped (TERRAMESH_SKIP_FUZZ=1)");
     } else {

@@ -14,18 +14,25 @@ pub const TORCH_VERSION: &str = "2.13.0";
 pub const PYCOLMAP_VERSION: &str = "4.2.1";
 /// tifffile: the independent GeoTIFF reader the map tests check the DSM export with.
 pub const TIFFFILE_VERSION: &str = "2026.3.3";
+/// maturin: builds the `terramesh` wheel (crates/python).
+pub const MATURIN_VERSION: &str = "1.16.0";
+/// pytest: runs the Python package's tests.
+pub const PYTEST_VERSION: &str = "9.2.0";
 
 pub const HELP: &str = "\
 cargo xtask setup [--force]
 
 Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against),
-pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths) and tifffile==2026.3.3 (the
-independent GeoTIFF reader of the map tests) in
+pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths), tifffile==2026.3.3 (the
+independent GeoTIFF reader of the map tests), maturin==1.16.0 and pytest==9.2.0 (the Python package's
+build and tests) in
   $TERRAMESH_CACHE/venv-torch2.13.0-pycolmap4.2.1   (TERRAMESH_CACHE default: $XDG_CACHE_HOME/terramesh
                                                      or ~/.cache/terramesh)
 or uses $TERRAMESH_VENV when set, then links the workspace to it:
   .terramesh/libtorch -> <venv>/.../site-packages/torch   (read by .cargo/config.toml as LIBTORCH)
   .terramesh/python   -> <venv>/bin/python               (exported as TERRAMESH_PYTHON by xtask)
+then builds the `terramesh` wheel (crates/python, maturin, into target/wheels) and installs it into the
+environment, so `import terramesh` works there (the build is incremental: seconds when nothing changed).
 The download is ~4.7 GB once per machine; a clean clone reuses the cached environment, and a second run
 takes seconds. --force reinstalls the packages into the environment.
 ";
@@ -34,15 +41,20 @@ takes seconds. --force reinstalls the packages into the environment.
 pub struct Env {
     /// The environment's interpreter.
     pub python: PathBuf,
-    /// The `torch` package folder (holds `include/` and `lib/`).
-    pub libtorch: PathBuf,
+}
+
+/// `LIBTORCH` as every cargo command in the workspace sees it: `.cargo/config.toml` names
+/// `.terramesh/libtorch` relative to the workspace, and xtask exports the same path (the link, not its
+/// target), because torch-sys rebuilds (minutes) whenever the value changes.
+pub fn libtorch_env() -> PathBuf {
+    workspace_root().join(".terramesh/libtorch")
 }
 
 impl Env {
     /// Exports the environment to a child command.
     pub fn apply(&self, cmd: &mut Command) {
         cmd.env("TERRAMESH_PYTHON", &self.python)
-            .env("LIBTORCH", &self.libtorch)
+            .env("LIBTORCH", libtorch_env())
             .env("LIBTORCH_CXX11_ABI", "1")
             .env_remove("LIBTORCH_USE_PYTORCH");
     }
@@ -53,7 +65,9 @@ const MARKER: &str = ".terramesh-setup-ok";
 /// The marker names every pinned package, so an environment made before a package was added is topped
 /// up (pip skips what is already there) instead of being trusted.
 fn marker_text() -> String {
-    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION}\n")
+    format!(
+        "torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} maturin=={MATURIN_VERSION} pytest=={PYTEST_VERSION}\n"
+    )
 }
 
 fn venv_dir() -> Result<PathBuf> {
@@ -89,7 +103,45 @@ pub fn setup(args: &[String]) -> Result<Env> {
     }
     let libtorch = locate_torch(&python, &venv)?;
     link_workspace(&libtorch, &python)?;
-    Ok(Env { python, libtorch })
+    Ok(Env { python })
+}
+
+/// [`setup`], then builds the `terramesh` wheel with maturin and installs it into the environment.
+pub fn setup_with_wheel(args: &[String]) -> Result<Env> {
+    let env = setup(args)?;
+    install_wheel(&env)?;
+    Ok(env)
+}
+
+/// Builds crates/python into target/wheels (release, abi3) and installs it, replacing an older one.
+fn install_wheel(env: &Env) -> Result<()> {
+    let root = workspace_root();
+    let wheels = root.join("target/wheels");
+    // Only this build's wheel may be installed: an older one would be picked up otherwise.
+    let _ = std::fs::remove_dir_all(&wheels);
+    let mut build = Command::new(&env.python);
+    build
+        .current_dir(&root)
+        .args(["-m", "maturin", "build", "--release", "--quiet", "--manifest-path", "crates/python/Cargo.toml", "--out"])
+        .arg(&wheels)
+        .arg("--interpreter")
+        .arg(&env.python);
+    env.apply(&mut build);
+    run_checked(&mut build, "maturin build (the terramesh wheel)")?;
+    let wheel = std::fs::read_dir(&wheels)
+        .with_context(|| format!("cannot read {}", wheels.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|e| e == "whl"))
+        .with_context(|| format!("maturin left no wheel in {}", wheels.display()))?;
+    run_checked(
+        Command::new(&env.python)
+            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "--no-input", "--no-deps", "--force-reinstall"])
+            .arg(&wheel),
+        "pip install (the terramesh wheel)",
+    )?;
+    eprintln!("xtask setup: installed {}", wheel.display());
+    Ok(())
 }
 
 fn install(venv: &Path, python: &Path) -> Result<()> {
@@ -118,6 +170,8 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
             &format!("torch=={TORCH_VERSION}"),
             &format!("pycolmap=={PYCOLMAP_VERSION}"),
             &format!("tifffile=={TIFFFILE_VERSION}"),
+            &format!("maturin=={MATURIN_VERSION}"),
+            &format!("pytest=={PYTEST_VERSION}"),
             "numpy",
         ]),
         "pip install",

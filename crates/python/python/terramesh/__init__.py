@@ -1,0 +1,42 @@
+"""TerraMesh: metric terrain meshes from aerial keyframes (Feng & Atanasov, ICRA 2021, made fast).
+
+A thin skin over the Rust crates: NumPy arrays in and out (dtype and shape in every docstring and in the
+type stubs), the GIL released in every heavy call, and every library error raised as one
+``TerraMeshError`` carrying the library's own message. Each function runs the same Rust path as the
+``terramesh`` command line tool.
+
+    >>> import numpy as np, terramesh as tm
+    >>> cam = tm.Camera(64.0, 64.0, 32.0, 32.0, 64, 64)
+    >>> sparse = np.zeros((64, 64)); sparse[8::16, 8::16] = 50.0
+    >>> V, F = tm.initialize(sparse, cam, grid=8)
+    >>> V.shape, F.shape, V.dtype, F.dtype
+    ((64, 3), (98, 3), dtype('float64'), dtype('uint32'))
+"""
+
+from ._native import (
+    Camera,
+    Dataset,
+    Map,
+    Refiner,
+    Sequence,
+    TerraMeshError,
+    initialize,
+    l2,
+    l3,
+    render_depth,
+    sd_tri,
+)
+
+__all__ = [
+    "Camera",
+    "Dataset",
+    "Map",
+    "Refiner",
+    "Sequence",
+    "TerraMeshError",
+    "initialize",
+    "l2",
+    "l3",
+    "render_depth",
+    "sd_tri",
+]

@@ -1,0 +1,117 @@
+"""Type stubs of the native module (``terramesh._native``); see the ``terramesh`` package docstring."""
+
+from os import PathLike
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+F32 = npt.NDArray[np.float32]
+U32 = npt.NDArray[np.uint32]
+U8 = npt.NDArray[np.uint8]
+
+class TerraMeshError(Exception):
+    """Raised by every TerraMesh call that fails; the message is the Rust library's own."""
+
+class Camera:
+    """A pinhole camera (pixels): u = cx + fx x / z, v = cy + fy y / z; pixel (i, j) centre at (j + .5, i + .5)."""
+
+    def __init__(self, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> None: ...
+    @property
+    def fx(self) -> float: ...
+    @property
+    def fy(self) -> float: ...
+    @property
+    def cx(self) -> float: ...
+    @property
+    def cy(self) -> float: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+
+def initialize(
+    sparse: F64,
+    camera: Camera,
+    grid: int = 32,
+    *,
+    method: Literal["init", "init-ls", "init-original", "init-huber"] = "init",
+    data_loss: Literal["l1", "huber", "squared"] | None = None,
+    smoothness: Literal["squared", "l21"] | None = None,
+    w_laplacian: float | None = None,
+    irls_iterations: int | None = None,
+    huber_k: float | None = None,
+    units: Literal["inverse-depth", "depth"] | None = None,
+) -> tuple[F64, U32]:
+    """The fast initialiser. sparse: (H, W) float64 metres, 0 = none. Returns V (grid**2, 3) float64
+    (camera frame) and F (m, 3) uint32."""
+
+def sd_tri(sparse: F64, camera: Camera) -> tuple[F64, U32]:
+    """SD-tri. sparse: (H, W) float64 metres, 0 = none. Returns V (n, 3) float64, F (m, 3) uint32."""
+
+def render_depth(v: F64, f: U32, camera: Camera) -> F64:
+    """Depth image (H, W) float64, camera z in metres, 0.0 where nothing is hit. V (n, 3) float64, F (m, 3) uint32."""
+
+def l2(v: F64, f: U32, camera: Camera, depth: F64) -> tuple[float, float]:
+    """(l2 metres, coverage) against depth (H, W) float64 metres, 0 = invalid."""
+
+def l3(v: F64, f: U32, camera: Camera, depth: F64, samples: int = 10000, seed: int = 1) -> float:
+    """Symmetric Euclidean chamfer (metres) against the pseudo-GT mesh of depth (H, W) float64."""
+
+class Refiner:
+    """The learned refiner; path=None loads $TERRAMESH_MODEL or the bundled model."""
+
+    def __init__(self, path: str | PathLike[str] | None = None, device: Literal["auto", "cpu", "cuda"] = "auto") -> None: ...
+    @property
+    def grid(self) -> int:
+        """Grid vertices per side of the meshes this model refines."""
+    def refine(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> F64:
+        """rgb (H, W, 3) uint8, sparse (H, W) float64 metres, V (grid**2, 3) float64 -> V (grid**2, 3) float64."""
+
+class Map:
+    """The global map: keyframe meshes fused into a tiled DSM with variance."""
+
+    def __init__(
+        self, resolution: float = 0.5, fusion: Literal["robust", "kalman"] = "robust", *, epsg: int | None = None, keep_merged_mesh: bool = True
+    ) -> None: ...
+    def insert(
+        self, v: F64, f: U32, world_from_camera: F64, rgb: U8 | None = None, camera: Camera | None = None, key: int | None = None
+    ) -> list[tuple[str, float]]:
+        """V (n, 3) float64 camera frame, F (m, 3) uint32, world_from_camera (4, 4) float64 row-major,
+        rgb (H, W, 3) uint8 with its camera; key: place in delivery order (default: frames so far)."""
+    def dsm(self) -> tuple[F32, F32, tuple[float, float, float, float, float, float]]:
+        """(height (H, W) float32 m, variance (H, W) float32 m^2, NaN = no data; GDAL geotransform)."""
+    def write(self, out_dir: str | PathLike[str], preview: bool = False) -> list[str]:
+        """Writes the map's products (as `terramesh map`, without report.json); returns their paths."""
+    def merge(self, other: Map) -> None:
+        """Adds another robust map's keyframes (associative, commutative)."""
+    def to_bytes(self) -> bytes:
+        """The robust map's fusion state, canonical bytes."""
+    @staticmethod
+    def from_bytes(data: bytes) -> Map: ...
+    @property
+    def frames(self) -> int: ...
+    @property
+    def tile_count(self) -> int: ...
+    def height_at(self, x: float, y: float) -> float | None: ...
+
+class Sequence:
+    """A sequence folder in the TerrainMesh layout."""
+
+    def __init__(self, path: str | PathLike[str], depth_scale: float) -> None: ...
+    @property
+    def path(self) -> str: ...
+    @property
+    def name(self) -> str: ...
+    def ids(self) -> list[str]: ...
+    def camera(self, id: str) -> Camera: ...
+    def keyframe(self, id: str, points: int = 1000, noisy: bool = True) -> dict[str, object]:
+        """camera, world_from_camera (4, 4) float64, rgb (H, W, 3) uint8, depth / sparse (H, W) float64 metres."""
+
+class Dataset:
+    """A dataset in the TerrainMesh layout (split/sequence/...)."""
+
+    def __init__(self, root: str | PathLike[str], depth_scale: float) -> None: ...
+    def splits(self) -> list[str]: ...
+    def sequences(self, split: str) -> list[Sequence]: ...

@@ -1,0 +1,536 @@
+//! The `terramesh` Python package's native module (`terramesh._native`): a thin skin over the TerraMesh
+//! crates, as polars and pydantic-core are. Types and logic live in Rust (`terramesh-pipeline` and the
+//! crates it calls); this module converts NumPy arrays (dtype and shape in every docstring and in the
+//! `.pyi` stubs), releases the GIL around every heavy call, and turns each library error into one
+//! `terramesh.TerraMeshError` with the library's own message.
+//!
+//! It is not a second implementation of anything: every function calls the same Rust path as the
+//! `terramesh` command, and the pytest suite (`tests/`) checks that they agree exactly. It is the only
+//! crate that names pyo3.
+
+use std::path::PathBuf;
+
+use numpy::ndarray::{Array2, Array3};
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::exceptions::{PyException, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+use terramesh_data::{DepthImage, SparseDepthImage};
+use terramesh_init::{DataUnits, SmoothnessNorm};
+use terramesh_map::{ExportOptions, Fusion, MapConfig};
+use terramesh_mesh::glam::{DMat4, DVec3};
+use terramesh_mesh::io::RgbTexture;
+use terramesh_mesh::{GridMesh, Pose, TriMesh};
+use terramesh_pipeline::{DataLossKind, DeviceChoice, InitOptions, Method, ModelSource, Reconstructor, SharedRefiner};
+
+pyo3::create_exception!(
+    _native,
+    TerraMeshError,
+    PyException,
+    "Raised by every TerraMesh call that fails; the message is the Rust library's own."
+);
+
+/// One library error as the one Python exception.
+fn err(e: impl std::fmt::Display) -> PyErr {
+    TerraMeshError::new_err(e.to_string())
+}
+
+/// An (H, W) float64 array as a depth image of metres.
+fn depth_image(depth: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<DepthImage> {
+    let a = depth.as_array();
+    let (h, w) = a.dim();
+    DepthImage::new(w as u32, h as u32, a.iter().copied().collect()).map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
+}
+
+/// An (n, 3) float64 array as vertices.
+fn vertices(v: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<DVec3>> {
+    let a = v.as_array();
+    if a.ncols() != 3 {
+        return Err(PyValueError::new_err(format!("V must have shape (n, 3), got {:?}", a.shape())));
+    }
+    Ok(a.rows().into_iter().map(|r| DVec3::new(r[0], r[1], r[2])).collect())
+}
+
+/// (n, 3) float64 vertices and (m, 3) uint32 faces as a mesh.
+fn mesh(v: &PyReadonlyArray2<'_, f64>, f: &PyReadonlyArray2<'_, u32>) -> PyResult<TriMesh> {
+    let fa = f.as_array();
+    if fa.ncols() != 3 {
+        return Err(PyValueError::new_err(format!("F must have shape (m, 3), got {:?}", fa.shape())));
+    }
+    let faces = fa.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+    TriMesh::new(vertices(v)?, faces).map_err(err)
+}
+
+type MeshArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<u32>>);
+
+/// A mesh as (V (n, 3) float64, F (m, 3) uint32).
+fn mesh_arrays<'py>(py: Python<'py>, m: &TriMesh) -> MeshArrays<'py> {
+    let v = Array2::from_shape_vec((m.vertices.len(), 3), m.vertices.iter().flat_map(|p| [p.x, p.y, p.z]).collect()).expect("n x 3");
+    let f = Array2::from_shape_vec((m.faces.len(), 3), m.faces.iter().flatten().copied().collect()).expect("m x 3");
+    (v.into_pyarray(py), f.into_pyarray(py))
+}
+
+/// A 4 x 4 row-major matrix as a pose.
+fn pose(m: &PyReadonlyArray2<'_, f64>) -> PyResult<Pose> {
+    let a = m.as_array();
+    if a.dim() != (4, 4) {
+        return Err(PyValueError::new_err(format!("world_from_camera must have shape (4, 4), got {:?}", a.shape())));
+    }
+    let row_major: Vec<f64> = a.iter().copied().collect();
+    let cols = DMat4::from_cols_array(&row_major.try_into().expect("16 values")).transpose();
+    Pose::from_matrix(cols).map_err(err)
+}
+
+/// An (H, W, 3) uint8 array as RGB pixels.
+fn rgb_pixels(rgb: &PyReadonlyArray3<'_, u8>) -> PyResult<(u32, u32, Vec<[u8; 3]>)> {
+    let a = rgb.as_array();
+    let (h, w, c) = a.dim();
+    if c != 3 {
+        return Err(PyValueError::new_err(format!("rgb must have shape (H, W, 3), got {:?}", a.shape())));
+    }
+    let flat: Vec<u8> = a.iter().copied().collect();
+    Ok((w as u32, h as u32, flat.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()))
+}
+
+/// A pinhole camera: focal lengths and principal point in pixels, image size; pixel (row i, col j) has
+/// its centre at (u, v) = (j + 0.5, i + 0.5), u = cx + fx x / z, v = cy + fy y / z (x right, y down,
+/// z forward).
+#[pyclass(name = "Camera", module = "terramesh._native", frozen, eq)]
+#[derive(Clone, Copy, PartialEq)]
+struct PyCamera {
+    inner: terramesh_mesh::Camera,
+}
+
+#[pymethods]
+impl PyCamera {
+    #[new]
+    fn new(fx: f64, fy: f64, cx: f64, cy: f64, width: u32, height: u32) -> PyResult<Self> {
+        Ok(Self { inner: terramesh_mesh::Camera::new(fx, fy, cx, cy, width, height).map_err(err)? })
+    }
+
+    /// Focal length along x, pixels.
+    #[getter]
+    fn fx(&self) -> f64 {
+        self.inner.fx
+    }
+    /// Focal length along y, pixels.
+    #[getter]
+    fn fy(&self) -> f64 {
+        self.inner.fy
+    }
+    /// Principal point x, pixels.
+    #[getter]
+    fn cx(&self) -> f64 {
+        self.inner.cx
+    }
+    /// Principal point y, pixels.
+    #[getter]
+    fn cy(&self) -> f64 {
+        self.inner.cy
+    }
+    /// Image width, pixels.
+    #[getter]
+    fn width(&self) -> u32 {
+        self.inner.width
+    }
+    /// Image height, pixels.
+    #[getter]
+    fn height(&self) -> u32 {
+        self.inner.height
+    }
+
+    fn __repr__(&self) -> String {
+        let c = &self.inner;
+        format!("Camera(fx={}, fy={}, cx={}, cy={}, width={}, height={})", c.fx, c.fy, c.cx, c.cy, c.width, c.height)
+    }
+}
+
+fn parse<T>(name: &str, value: Option<&str>, choices: &[(&str, T)]) -> PyResult<Option<T>>
+where
+    T: Copy,
+{
+    let Some(v) = value else { return Ok(None) };
+    choices.iter().find(|(n, _)| *n == v).map(|(_, t)| Some(*t)).ok_or_else(|| {
+        let names: Vec<_> = choices.iter().map(|(n, _)| *n).collect();
+        PyValueError::new_err(format!("{name} must be one of {}, got {v:?}", names.join(", ")))
+    })
+}
+
+/// The keyframe reconstruction of `method` on the measurements of `sparse`, as `terramesh reconstruct`.
+fn reconstruct(py: Python<'_>, method: Method, options: InitOptions, sparse: &PyReadonlyArray2<'_, f64>, camera: &PyCamera) -> PyResult<TriMesh> {
+    let image = depth_image(sparse, "sparse")?;
+    let camera = camera.inner;
+    py.detach(move || {
+        let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
+        let mut r = Reconstructor::new(method, &options, camera, None)?;
+        r.reconstruct_keyframe(&measurements, None).map(|r| r.mesh)
+    })
+    .map_err(err)
+}
+
+/// The fast initialiser (`terramesh reconstruct --method init`, or an `init-*` preset with `method`).
+///
+/// sparse: (H, W) float64, metres, 0 = no measurement (the camera's size); camera: its Camera.
+/// Returns V (n, 3) float64 in the camera frame (n = grid * grid) and F (m, 3) uint32.
+#[pyfunction]
+#[pyo3(signature = (sparse, camera, grid=32, *, method="init", data_loss=None, smoothness=None, w_laplacian=None, irls_iterations=None, huber_k=None, units=None))]
+#[allow(clippy::too_many_arguments)]
+fn initialize<'py>(
+    py: Python<'py>,
+    sparse: PyReadonlyArray2<'py, f64>,
+    camera: &PyCamera,
+    grid: usize,
+    method: &str,
+    data_loss: Option<&str>,
+    smoothness: Option<&str>,
+    w_laplacian: Option<f64>,
+    irls_iterations: Option<usize>,
+    huber_k: Option<f64>,
+    units: Option<&str>,
+) -> PyResult<MeshArrays<'py>> {
+    let method = match method {
+        "init" => Method::Init,
+        "init-ls" => Method::InitLs,
+        "init-original" => Method::InitOriginal,
+        "init-huber" => Method::InitHuber,
+        m => return Err(PyValueError::new_err(format!("method must be one of init, init-ls, init-original, init-huber, got {m:?}"))),
+    };
+    let options = InitOptions {
+        grid,
+        data_loss: parse("data_loss", data_loss, &[("l1", DataLossKind::L1), ("huber", DataLossKind::Huber), ("squared", DataLossKind::Squared)])?,
+        smoothness: parse("smoothness", smoothness, &[("squared", SmoothnessNorm::Squared), ("l21", SmoothnessNorm::L21)])?,
+        w_laplacian,
+        irls_iterations,
+        huber_k,
+        units: parse("units", units, &[("inverse-depth", DataUnits::InverseDepth), ("depth", DataUnits::Depth)])?,
+    };
+    let m = reconstruct(py, method, options, &sparse, camera)?;
+    Ok(mesh_arrays(py, &m))
+}
+
+/// The paper's SD-tri baseline (`terramesh reconstruct --method sdtri`): Delaunay triangulation of the
+/// sparse pixels lifted with their depths.
+///
+/// sparse: (H, W) float64, metres, 0 = no measurement. Returns V (n, 3) float64 (camera frame), F (m, 3) uint32.
+#[pyfunction]
+fn sd_tri<'py>(py: Python<'py>, sparse: PyReadonlyArray2<'py, f64>, camera: &PyCamera) -> PyResult<MeshArrays<'py>> {
+    let m = reconstruct(py, Method::Sdtri, InitOptions::default(), &sparse, camera)?;
+    Ok(mesh_arrays(py, &m))
+}
+
+/// The depth image of a camera-frame mesh: (H, W) float64 camera z in metres, 0.0 where nothing is hit.
+///
+/// V: (n, 3) float64; F: (m, 3) uint32.
+#[pyfunction]
+#[pyo3(name = "render_depth")]
+fn render_depth_py<'py>(py: Python<'py>, v: PyReadonlyArray2<'py, f64>, f: PyReadonlyArray2<'py, u32>, camera: &PyCamera) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let m = mesh(&v, &f)?;
+    let camera = camera.inner;
+    let depth = py.detach(move || terramesh_render::render_depth(&m, &camera)).map_err(err)?;
+    Ok(Array2::from_shape_vec((camera.height as usize, camera.width as usize), depth).expect("H x W").into_pyarray(py))
+}
+
+/// l2 of DESIGN.md (paper eq. (2)): mean |rendered depth - depth| over pixels valid in both, metres, and
+/// the coverage (pixels valid in both / pixels valid in depth), as `terramesh eval`.
+///
+/// V: (n, 3) float64; F: (m, 3) uint32; depth: (H, W) float64 metres, 0 = invalid. Returns (l2, coverage).
+#[pyfunction]
+fn l2(py: Python<'_>, v: PyReadonlyArray2<'_, f64>, f: PyReadonlyArray2<'_, u32>, camera: &PyCamera, depth: PyReadonlyArray2<'_, f64>) -> PyResult<(f64, f64)> {
+    let m = mesh(&v, &f)?;
+    let depth = depth_image(&depth, "depth")?;
+    let camera = camera.inner;
+    let out = py.detach(move || terramesh_loss::l2(&m, &camera, &depth.depth_m)).map_err(err)?;
+    Ok((out.value, out.coverage))
+}
+
+/// l3 of DESIGN.md (paper eq. (3)): the symmetric mean Euclidean chamfer distance between `samples`
+/// area-uniform points of the mesh and of the pseudo-ground-truth mesh of `depth`, metres, as
+/// `terramesh eval` (seed 1 by default).
+///
+/// V: (n, 3) float64; F: (m, 3) uint32; depth: (H, W) float64 metres, 0 = invalid.
+#[pyfunction]
+#[pyo3(signature = (v, f, camera, depth, samples=10_000, seed=1))]
+fn l3(py: Python<'_>, v: PyReadonlyArray2<'_, f64>, f: PyReadonlyArray2<'_, u32>, camera: &PyCamera, depth: PyReadonlyArray2<'_, f64>, samples: usize, seed: u64) -> PyResult<f64> {
+    let m = mesh(&v, &f)?;
+    let depth = depth_image(&depth, "depth")?;
+    let camera = camera.inner;
+    py.detach(move || {
+        let cloud = terramesh_loss::PointCloud::from_depth(&depth.depth_m, &camera, &terramesh_loss::PseudoGtOptions { stride: 1, samples, seed })?;
+        terramesh_loss::l3(&m, &cloud, &terramesh_loss::L3Options { samples, seed }).map(|o| o.value)
+    })
+    .map_err(err)
+}
+
+/// The learned refiner (paper Sec. V-B). `path`: a checkpoint (`NAME.safetensors` beside `NAME.json`, or
+/// their stem); default: $TERRAMESH_MODEL, else the model bundled with TerraMesh. `device`: "auto"
+/// (CUDA when available), "cpu" or "cuda".
+#[pyclass(name = "Refiner", module = "terramesh._native", frozen)]
+struct PyRefiner {
+    inner: SharedRefiner,
+}
+
+#[pymethods]
+impl PyRefiner {
+    #[new]
+    #[pyo3(signature = (path=None, device="auto"))]
+    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str) -> PyResult<Self> {
+        let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
+        let source = ModelSource { path, device };
+        Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
+    }
+
+    /// Grid vertices per side of the meshes this model refines (its initialiser's grid).
+    #[getter]
+    fn grid(&self) -> usize {
+        self.inner.config().grid
+    }
+
+    /// Refines an initial grid mesh (`initialize(sparse, camera, grid=refiner.grid)`'s V), as
+    /// `terramesh reconstruct --method refine` does after its initialiser.
+    ///
+    /// rgb: (H, W, 3) uint8; sparse: (H, W) float64 metres, 0 = none (its pixels are the distance
+    /// transform's mask); V: (grid * grid, 3) float64 camera frame. Returns V (grid * grid, 3) float64.
+    fn refine<'py>(&self, py: Python<'py>, rgb: PyReadonlyArray3<'py, u8>, sparse: PyReadonlyArray2<'py, f64>, camera: &PyCamera, v: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (w, h, rgb) = rgb_pixels(&rgb)?;
+        let camera = camera.inner;
+        if (w, h) != (camera.width, camera.height) {
+            return Err(PyValueError::new_err(format!("rgb is {w} x {h} but the camera is {} x {}", camera.width, camera.height)));
+        }
+        let image = depth_image(&sparse, "sparse")?;
+        let verts = vertices(&v)?;
+        let grid = self.inner.config().grid;
+        if verts.len() != grid * grid {
+            return Err(PyValueError::new_err(format!("V has {} vertices but this model refines {grid} x {grid} grids", verts.len())));
+        }
+        let refiner = self.inner.clone();
+        let out = py
+            .detach(move || -> terramesh_pipeline::Result<TriMesh> {
+                let faces = GridMesh::new(grid, camera.width, camera.height).map_err(terramesh_pipeline::PipelineError::from)?.faces().to_vec();
+                let initial = TriMesh::new(verts, faces)?;
+                let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
+                let mask = terramesh_pipeline::measurement_mask(&measurements, &camera);
+                let input = terramesh_refine::RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask };
+                Ok(refiner.refine(&input)?.mesh().clone())
+            })
+            .map_err(err)?;
+        Ok(mesh_arrays(py, &out).0)
+    }
+}
+
+/// The global map (`terramesh map`'s): keyframe meshes fused into a tiled height grid (DSM) with
+/// variance. `fusion`: "robust" (ours; mergeable, see `merge`) or "kalman" (the reference filter).
+#[pyclass(name = "Map", module = "terramesh._native")]
+struct PyMap {
+    inner: terramesh_map::Map,
+}
+
+#[pymethods]
+impl PyMap {
+    #[new]
+    #[pyo3(signature = (resolution=0.5, fusion="robust", *, epsg=None, keep_merged_mesh=true))]
+    fn new(resolution: f64, fusion: &str, epsg: Option<u16>, keep_merged_mesh: bool) -> PyResult<Self> {
+        let fusion = parse("fusion", Some(fusion), &[("robust", Fusion::Robust), ("kalman", Fusion::Kalman)])?.expect("given");
+        let config = MapConfig { resolution_m: resolution, fusion, epsg, keep_merged_mesh, ..MapConfig::default() };
+        Ok(Self { inner: terramesh_map::Map::new(config).map_err(err)? })
+    }
+
+    /// Fuses one keyframe mesh (camera frame) with its pose. V: (n, 3) float64; F: (m, 3) uint32;
+    /// world_from_camera: (4, 4) float64, row-major [R t; 0 1]; rgb: (H, W, 3) uint8 with `camera` (then
+    /// cells get colours and the image position weights the views). `key`: the keyframe's place in delivery
+    /// order (default: the number fused so far), unique per map. Returns the insert's statistics as a dict.
+    #[pyo3(signature = (v, f, world_from_camera, rgb=None, camera=None, key=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn insert(
+        &mut self,
+        py: Python<'_>,
+        v: PyReadonlyArray2<'_, f64>,
+        f: PyReadonlyArray2<'_, u32>,
+        world_from_camera: PyReadonlyArray2<'_, f64>,
+        rgb: Option<PyReadonlyArray3<'_, u8>>,
+        camera: Option<&PyCamera>,
+        key: Option<u32>,
+    ) -> PyResult<Vec<(&'static str, f64)>> {
+        let m = mesh(&v, &f)?;
+        let pose = pose(&world_from_camera)?;
+        let view = match (rgb, camera) {
+            (Some(rgb), Some(camera)) => {
+                let (w, h, px) = rgb_pixels(&rgb)?;
+                Some((camera.inner, RgbTexture::new(w, h, px.into_iter().flatten().collect()).map_err(err)?))
+            }
+            (None, None) => None,
+            _ => return Err(PyValueError::new_err("rgb and camera go together: give both or neither")),
+        };
+        let key = match key {
+            Some(k) => k,
+            None => u32::try_from(self.inner.frames()).map_err(|_| err("too many keyframes"))?,
+        };
+        let map = &mut self.inner;
+        let s = py.detach(move || map.insert_keyed(key, &m, &pose, view.as_ref().map(|(c, i)| (c, i)))).map_err(err)?;
+        Ok(vec![
+            ("cells_measured", s.cells_measured as f64),
+            ("cells_accepted", s.cells_accepted as f64),
+            ("cells_rejected", s.cells_rejected as f64),
+            ("new_tiles", s.new_tiles as f64),
+        ])
+    }
+
+    /// The DSM: (height (H, W) float32 metres, variance (H, W) float32 m^2, both NaN where no data, and
+    /// the GDAL geotransform (origin_x, resolution, 0, origin_y, 0, -resolution); row 0 is north).
+    fn dsm<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>, (f64, f64, f64, f64, f64, f64))> {
+        let map = &self.inner;
+        let d = py.detach(move || map.dsm()).map_err(err)?;
+        let shape = (d.height as usize, d.width as usize);
+        let geo = (d.min_x, d.resolution_m, 0.0, d.max_y, 0.0, -d.resolution_m);
+        Ok((Array2::from_shape_vec(shape, d.heights).expect("H x W").into_pyarray(py), Array2::from_shape_vec(shape, d.variance).expect("H x W").into_pyarray(py), geo))
+    }
+
+    /// Writes every product of `terramesh map` but report.json (dsm.tif, variance.tif, dsm.json, terrain
+    /// GLB, orthophoto, merged mesh when kept, hillshade with `preview`) into `out_dir`; returns the paths.
+    #[pyo3(signature = (out_dir, preview=false))]
+    fn write(&self, py: Python<'_>, out_dir: PathBuf, preview: bool) -> PyResult<Vec<PathBuf>> {
+        let map = &self.inner;
+        let options = ExportOptions { preview, merged_mesh: map.config().keep_merged_mesh };
+        py.detach(move || {
+            std::fs::create_dir_all(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
+            terramesh_map::write_outputs(map, &out_dir, &options, &terramesh_map::NoProgress).map(|r| r.files).map_err(|e| e.to_string())
+        })
+        .map_err(err)
+    }
+
+    /// Adds the keyframes of `other` (same configuration, other keys); robust maps only. Merging is
+    /// associative and commutative: any partition of the keyframes, merged in any order, gives the map
+    /// of all of them.
+    fn merge(&mut self, py: Python<'_>, other: &PyMap) -> PyResult<()> {
+        let (map, other) = (&mut self.inner, &other.inner);
+        py.detach(move || map.merge(other)).map_err(err)
+    }
+
+    /// The fusion state as bytes (robust maps; canonical, so equal maps give equal bytes).
+    fn to_bytes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyBytes>> {
+        let map = &self.inner;
+        let b = py.detach(move || map.to_bytes()).map_err(err)?;
+        Ok(PyBytes::new(py, &b))
+    }
+
+    /// A map read back from `to_bytes`.
+    #[staticmethod]
+    fn from_bytes(py: Python<'_>, data: Vec<u8>) -> PyResult<Self> {
+        Ok(Self { inner: py.detach(move || terramesh_map::Map::from_bytes(&data)).map_err(err)? })
+    }
+
+    /// Keyframes fused.
+    #[getter]
+    fn frames(&self) -> usize {
+        self.inner.frames()
+    }
+
+    /// Tiles allocated (64 x 64 cells each).
+    #[getter]
+    fn tile_count(&self) -> usize {
+        self.inner.tile_count()
+    }
+
+    /// The fused height at world (x, y), or None where nothing was seen.
+    fn height_at(&self, py: Python<'_>, x: f64, y: f64) -> Option<f64> {
+        let map = &self.inner;
+        py.detach(move || map.height_at(x, y))
+    }
+}
+
+/// A sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Depths/`, `Pcds_N/` ...), depth
+/// PNGs in metres = value / depth_scale.
+#[pyclass(name = "Sequence", module = "terramesh._native", frozen)]
+struct PySequence {
+    inner: terramesh_data::Sequence,
+}
+
+#[pymethods]
+impl PySequence {
+    #[new]
+    fn new(path: PathBuf, depth_scale: f64) -> PyResult<Self> {
+        Ok(Self { inner: terramesh_data::Sequence::open(&path, depth_scale).map_err(err)? })
+    }
+
+    /// The sequence's folder.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.inner.dir().to_path_buf()
+    }
+
+    /// Its name (the folder's).
+    #[getter]
+    fn name(&self) -> String {
+        self.inner.name().to_string()
+    }
+
+    /// The keyframe ids (`NNNN`), in delivery order.
+    fn ids(&self) -> PyResult<Vec<String>> {
+        self.inner.frame_ids().map_err(err)
+    }
+
+    /// The Camera of keyframe `id`.
+    fn camera(&self, id: &str) -> PyResult<PyCamera> {
+        Ok(PyCamera { inner: self.inner.read_cams(id).map_err(err)?.camera })
+    }
+
+    /// Keyframe `id` with the sparse depths of `Pcds_{points}` (noisy) or `Pcds_{points}_gt`, as a dict:
+    /// camera (Camera), world_from_camera ((4, 4) float64, row-major), rgb ((H, W, 3) uint8), depth and
+    /// sparse ((H, W) float64 metres, 0 = none).
+    #[pyo3(signature = (id, points=1000, noisy=true))]
+    fn keyframe<'py>(&self, py: Python<'py>, id: &str, points: usize, noisy: bool) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        let seq = &self.inner;
+        let s = py.detach(move || seq.sample(id, points, noisy)).map_err(err)?;
+        let (w, h) = (s.camera.width as usize, s.camera.height as usize);
+        let d = pyo3::types::PyDict::new(py);
+        d.set_item("camera", PyCamera { inner: s.camera })?;
+        let m = s.world_from_camera.to_matrix().transpose().to_cols_array();
+        d.set_item("world_from_camera", Array2::from_shape_vec((4, 4), m.to_vec()).expect("4 x 4").into_pyarray(py))?;
+        let rgb: Vec<u8> = s.rgb.pixels.iter().flatten().copied().collect();
+        d.set_item("rgb", Array3::from_shape_vec((h, w, 3), rgb).expect("H x W x 3").into_pyarray(py))?;
+        d.set_item("depth", Array2::from_shape_vec((h, w), s.depth.depth_m).expect("H x W").into_pyarray(py))?;
+        d.set_item("sparse", Array2::from_shape_vec((h, w), s.sparse.to_image().depth_m).expect("H x W").into_pyarray(py))?;
+        Ok(d)
+    }
+}
+
+/// A dataset in the TerrainMesh layout (`split/seq/...`).
+#[pyclass(name = "Dataset", module = "terramesh._native", frozen)]
+struct PyDataset {
+    inner: terramesh_data::Dataset,
+}
+
+#[pymethods]
+impl PyDataset {
+    #[new]
+    fn new(root: PathBuf, depth_scale: f64) -> PyResult<Self> {
+        Ok(Self { inner: terramesh_data::Dataset::open(&root, depth_scale).map_err(err)? })
+    }
+
+    /// The split names (`train`, `val`, `test` ...).
+    fn splits(&self) -> PyResult<Vec<String>> {
+        self.inner.splits().map_err(err)
+    }
+
+    /// The sequences of `split`.
+    fn sequences(&self, split: &str) -> PyResult<Vec<PySequence>> {
+        Ok(self.inner.sequences(split).map_err(err)?.into_iter().map(|inner| PySequence { inner }).collect())
+    }
+}
+
+/// The native module: see the `terramesh` package for the documented interface.
+#[pymodule]
+#[pyo3(name = "_native")]
+fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("TerraMeshError", m.py().get_type::<TerraMeshError>())?;
+    m.add_class::<PyCamera>()?;
+    m.add_class::<PyRefiner>()?;
+    m.add_class::<PyMap>()?;
+    m.add_class::<PySequence>()?;
+    m.add_class::<PyDataset>()?;
+    m.add_function(wrap_pyfunction!(initialize, m)?)?;
+    m.add_function(wrap_pyfunction!(sd_tri, m)?)?;
+    m.add_function(wrap_pyfunction!(render_depth_py, m)?)?;
+    m.add_function(wrap_pyfunction!(l2, m)?)?;
+    m.add_function(wrap_pyfunction!(l3, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,206 @@
+"""Each function of the `terramesh` package against the Rust path it wraps, exactly: the `terramesh`
+command line on the same files (its OBJ meshes and JSON metrics print shortest round-trip floats, its map
+writes the same GeoTIFF bytes)."""
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import terramesh as tm
+from conftest import cli, read_obj
+
+POINTS = 300
+
+
+def frame(data, seq_index=0, k=0, noisy=False):
+    seq = tm.Sequence(data.sequences[seq_index], data.scale)
+    fid = seq.ids()[k]
+    return seq, fid, seq.keyframe(fid, points=POINTS, noisy=noisy)
+
+
+def sparse_png(seq, fid):
+    return Path(seq.path) / f"Pcds_{POINTS}_gt" / f"{fid}.png"
+
+
+def test_the_dataset_reader_reads_what_the_layout_holds(data):
+    ds = tm.Dataset(data.root, data.scale)
+    assert ds.splits() == ["test"]
+    seqs = ds.sequences("test")
+    assert [Path(s.path) for s in seqs] == data.sequences
+    seq, fid, kf = frame(data)
+    assert seq.ids() == ["0000", "0001", "0002", "0003"]
+    cam = kf["camera"]
+    assert (cam.width, cam.height) == (64, 64) and cam == seq.camera(fid)
+    assert kf["rgb"].shape == (64, 64, 3) and kf["rgb"].dtype == np.uint8
+    assert kf["depth"].shape == (64, 64) and kf["depth"].dtype == np.float64
+    # The sparse depths are the PNG's values / scale: multiples of 1 / scale, fewer than the points asked.
+    s = kf["sparse"]
+    assert 0 < np.count_nonzero(s) <= POINTS
+    assert np.allclose(s * data.scale, np.round(s * data.scale), atol=1e-9)
+    # world_from_camera is the Cams file's extrinsic, row-major.
+    lines = (Path(seq.path) / "Cams" / f"{fid}.txt").read_text().split("extrinsic")[1].split()
+    assert np.array_equal(kf["world_from_camera"], np.array([float(x) for x in lines[:16]]).reshape(4, 4))
+
+
+@pytest.mark.parametrize("method", ["init", "init-ls", "init-huber", "sdtri"])
+def test_reconstruction_equals_the_cli(data, tmp_path, method):
+    seq, fid, kf = frame(data)
+    out = tmp_path / "m.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--method", method, "--grid", 12, "--out", out)
+    v_cli, f_cli = read_obj(out)
+    if method == "sdtri":
+        v, f = tm.sd_tri(kf["sparse"], kf["camera"])
+    else:
+        v, f = tm.initialize(kf["sparse"], kf["camera"], grid=12, method=method)
+        assert v.shape == (144, 3)
+    assert v.dtype == np.float64 and f.dtype == np.uint32
+    assert np.array_equal(v, v_cli) and np.array_equal(f, f_cli)
+
+
+def test_initialiser_options_reach_the_solver(data, tmp_path):
+    seq, fid, kf = frame(data)
+    out = tmp_path / "m.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--method", "init", "--grid", 10, "--data-loss", "l1", "--smoothness", "squared", "--w-laplacian", 2.0, "--irls-iterations", 3, "--units", "depth", "--out", out)
+    v, _ = tm.initialize(kf["sparse"], kf["camera"], 10, data_loss="l1", smoothness="squared", w_laplacian=2.0, irls_iterations=3, units="depth")
+    assert np.array_equal(v, read_obj(out)[0])
+    default, _ = tm.initialize(kf["sparse"], kf["camera"], 10)
+    assert not np.array_equal(v, default)
+
+
+def test_metrics_equal_terramesh_eval(data, tmp_path):
+    seq, fid, kf = frame(data)
+    v, f = tm.initialize(kf["sparse"], kf["camera"], grid=12)
+    out = tmp_path / "m.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--method", "init", "--grid", 12, "--out", out)
+    res = cli("eval", "--mesh", out, "--gt-depth", Path(seq.path) / "Depths" / f"{fid}.png", "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--json", "--samples", 2000)
+    want = json.loads(res.stdout)
+    l2, coverage = tm.l2(v, f, kf["camera"], kf["depth"])
+    assert (l2, coverage) == (want["l2"], want["coverage"])
+    assert tm.l3(v, f, kf["camera"], kf["depth"], samples=2000) == want["l3"]
+
+
+def test_render_depth_of_a_plane_is_its_depth():
+    cam = tm.Camera(32.0, 32.0, 16.0, 16.0, 32, 32)
+    # A fronto-parallel square at z = 10 m covering the image: every pixel sees 10 m.
+    v = np.array([[-20.0, -20.0, 10.0], [20.0, -20.0, 10.0], [20.0, 20.0, 10.0], [-20.0, 20.0, 10.0]])
+    f = np.array([[0, 2, 1], [0, 3, 2]], dtype=np.uint32)
+    d = tm.render_depth(v, f, cam)
+    assert d.shape == (32, 32) and d.dtype == np.float64
+    assert np.all(d == 10.0)
+    # Half the square: the other half is 0.0 (nothing hit), and l2 against itself is 0 over all of it.
+    half = tm.render_depth(v, f[:1], cam)
+    assert 0 < np.count_nonzero(half) < 32 * 32 and set(np.unique(half)) == {0.0, 10.0}
+    assert tm.l2(v, f, cam, d) == (0.0, 1.0)
+
+
+def test_the_refiner_equals_the_cli(data, tmp_path):
+    seq, fid, kf = frame(data)
+    refiner = tm.Refiner(device="cpu")
+    out = tmp_path / "m.obj"
+    cams = Path(seq.path) / "Cams" / f"{fid}.txt"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--out", out)
+    v0, f = tm.initialize(kf["sparse"], kf["camera"], grid=refiner.grid)
+    v1 = refiner.refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    v_cli, f_cli = read_obj(out)
+    assert np.array_equal(v1, v_cli) and np.array_equal(f, f_cli)
+
+
+def map_cli(data, seq_dir, out, fusion="robust", method="init"):
+    cli("map", seq_dir, "--out", out, "--clean", "--points", POINTS, "--method", method, "--fusion", fusion, "--resolution", 1.0, "--grid", 12)
+
+
+def map_py(data, seq_dir, fusion="robust", keys=None):
+    """The map of a sequence built in Python: the reader, the initialiser and Map.insert."""
+    seq = tm.Sequence(seq_dir, data.scale)
+    m = tm.Map(resolution=1.0, fusion=fusion)
+    for key, fid in enumerate(seq.ids()):
+        if keys is not None and key not in keys:
+            continue
+        kf = seq.keyframe(fid, points=POINTS, noisy=False)
+        v, f = tm.initialize(kf["sparse"], kf["camera"], grid=12)
+        m.insert(v, f, kf["world_from_camera"], rgb=kf["rgb"], camera=kf["camera"], key=key)
+    return m
+
+
+@pytest.mark.parametrize("fusion", ["robust", "kalman"])
+def test_the_map_writes_the_bytes_of_terramesh_map(data, tmp_path, fusion):
+    seq_dir = data.sequences[0]
+    map_cli(data, seq_dir, tmp_path / "cli", fusion)
+    m = map_py(data, seq_dir, fusion)
+    assert m.frames == 4
+    files = m.write(tmp_path / "py")
+    names = sorted(Path(p).name for p in files)
+    assert names == sorted(p.name for p in (tmp_path / "cli").iterdir() if p.name != "report.json")
+    for name in names:
+        assert (tmp_path / "py" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name
+    h, var, geo = m.dsm()
+    assert h.dtype == np.float32 and var.shape == h.shape
+    sidecar = json.loads((tmp_path / "cli" / "dsm.json").read_text())
+    assert geo == (sidecar["origin_x"], 1.0, 0.0, sidecar["origin_y"], 0.0, -1.0)
+    assert h.shape == (sidecar["height"], sidecar["width"])
+    assert np.count_nonzero(~np.isnan(h)) == sidecar["valid_cells"]
+    x, y = geo[0] + 0.5, geo[3] - 0.5
+    assert m.height_at(x, y) == (None if np.isnan(h[0, 0]) else float(h[0, 0]))
+
+
+def test_partial_maps_merge_into_the_whole(data):
+    seq_dir = data.sequences[1]
+    whole = map_py(data, seq_dir)
+    a, b = map_py(data, seq_dir, keys={0, 3}), map_py(data, seq_dir, keys={1, 2})
+    b = tm.Map.from_bytes(b.to_bytes())
+    b.merge(a)
+    assert b.to_bytes() == whole.to_bytes()
+    hw, vw, gw = whole.dsm()
+    hb, vb, gb = b.dsm()
+    assert gw == gb and np.array_equal(hw, hb, equal_nan=True) and np.array_equal(vw, vb, equal_nan=True)
+    with pytest.raises(tm.TerraMeshError, match="a kalman map does not merge"):
+        tm.Map(fusion="kalman").to_bytes()
+
+
+def test_library_errors_are_one_exception_with_the_cli_message(data, tmp_path):
+    missing = tmp_path / "nothing"
+    res = cli("map", missing, "--out", tmp_path / "out", "--depth-scale", 100, ok=False)
+    assert res.returncode == 1
+    with pytest.raises(tm.TerraMeshError) as e:
+        tm.Sequence(missing, 100.0)
+    assert res.stderr.strip() == f"error: {e.value}"
+    with pytest.raises(tm.TerraMeshError, match="resolution_m"):
+        tm.Map(resolution=0.0)
+    with pytest.raises(tm.TerraMeshError, match="no valid sparse depth measurement"):
+        tm.initialize(np.zeros((16, 16)), tm.Camera(16.0, 16.0, 8.0, 8.0, 16, 16), grid=4)
+    with pytest.raises(tm.TerraMeshError, match="no such refiner checkpoint file|loading the refiner model"):
+        tm.Refiner(tmp_path / "nope")
+    # Shapes and dtypes are the binding's own checks: ValueError / TypeError.
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        tm.render_depth(np.zeros((4, 2)), np.zeros((1, 3), dtype=np.uint32), tm.Camera(8.0, 8.0, 4.0, 4.0, 8, 8))
+    with pytest.raises(TypeError):
+        tm.sd_tri(np.zeros((8, 8), dtype=np.float32), tm.Camera(8.0, 8.0, 4.0, 4.0, 8, 8))
+
+
+def test_heavy_calls_release_the_gil():
+    # While one thread sits in l3 (100 000 samples a side, well over 100 ms), another keeps running
+    # Python: it could not if the GIL were held.
+    cam = tm.Camera(256.0, 256.0, 128.0, 128.0, 256, 256)
+    v = np.array([[-200.0, -200.0, 100.0], [200.0, -200.0, 100.0], [200.0, 200.0, 100.0], [-200.0, 200.0, 100.0]])
+    f = np.array([[0, 2, 1], [0, 3, 2]], dtype=np.uint32)
+    depth = np.full((256, 256), 100.0)
+    done = threading.Event()
+    ticks = 0
+
+    def heavy():
+        tm.l3(v, f, cam, depth, samples=100_000)
+        done.set()
+
+    t = threading.Thread(target=heavy)
+    started = time.perf_counter()
+    t.start()
+    while not done.is_set():
+        ticks += 1
+        time.sleep(0.001)
+    t.join()
+    assert time.perf_counter() - started > 0.05
+    assert ticks >= 10, ticks
