@@ -1,6 +1,7 @@
 """Type stubs of the native module (``terramesh._native``); see the ``terramesh`` package docstring."""
 
 from os import PathLike
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -82,7 +83,7 @@ class Map:
         rgb (H, W, 3) uint8 with its camera; key: place in delivery order (default: frames so far)."""
     def dsm(self) -> tuple[F32, F32, tuple[float, float, float, float, float, float]]:
         """(height (H, W) float32 m, variance (H, W) float32 m^2, NaN = no data; GDAL geotransform)."""
-    def write(self, out_dir: str | PathLike[str], preview: bool = False) -> list[str]:
+    def write(self, out_dir: str | PathLike[str], preview: bool = False) -> list[Path]:
         """Writes the map's products (as `terramesh map`, without report.json); returns their paths."""
     def merge(self, other: Map) -> None:
         """Adds another robust map's keyframes (associative, commutative)."""
@@ -101,7 +102,7 @@ class Sequence:
 
     def __init__(self, path: str | PathLike[str], depth_scale: float) -> None: ...
     @property
-    def path(self) -> str: ...
+    def path(self) -> Path: ...
     @property
     def name(self) -> str: ...
     def ids(self) -> list[str]: ...
