@@ -92,6 +92,9 @@ fn rgb_pixels(rgb: &PyReadonlyArray3<'_, u8>) -> PyResult<(u32, u32, Vec<[u8; 3]
     Ok((w as u32, h as u32, flat.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()))
 }
 
+/// (height, variance, GDAL geotransform) of [`PyMap::dsm`].
+type DsmArrays<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>, (f64, f64, f64, f64, f64, f64));
+
 /// A pinhole camera: focal lengths and principal point in pixels, image size; pixel (row i, col j) has
 /// its centre at (u, v) = (j + 0.5, i + 0.5), u = cx + fx x / z, v = cy + fy y / z (x right, y down,
 /// z forward).
@@ -376,7 +379,7 @@ impl PyMap {
 
     /// The DSM: (height (H, W) float32 metres, variance (H, W) float32 m^2, both NaN where no data, and
     /// the GDAL geotransform (origin_x, resolution, 0, origin_y, 0, -resolution); row 0 is north).
-    fn dsm<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>, (f64, f64, f64, f64, f64, f64))> {
+    fn dsm<'py>(&self, py: Python<'py>) -> PyResult<DsmArrays<'py>> {
         let map = &self.inner;
         let d = py.detach(move || map.dsm()).map_err(err)?;
         let shape = (d.height as usize, d.width as usize);
