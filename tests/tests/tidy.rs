@@ -40,7 +40,7 @@ fn dependencies() -> BTreeMap<String, Vec<String>> {
 #[test]
 fn heavy_libraries_enter_through_one_crate_each() {
     let deps = dependencies();
-    for k in ["mesh", "render", "loss", "init", "data", "map", "synth", "refine", "ingest", "terramesh"] {
+    for k in ["mesh", "render", "loss", "init", "data", "map", "synth", "refine", "ingest", "pipeline", "terramesh"] {
         assert!(deps.contains_key(k), "crate `{k}` of DESIGN.md is missing, found {:?}", deps.keys());
     }
     for (krate, list) in &deps {
@@ -48,10 +48,15 @@ fn heavy_libraries_enter_through_one_crate_each() {
             if d == "faer" {
                 assert_eq!(krate, "init", "only `init` may name faer, but `{krate}` does");
             }
-            if d == "tch" || d == "torch-sys" {
+            if d == "tch" {
+                assert!(krate == "refine" || krate == "terramesh", "only `refine` and the binary may name tch, but `{krate}` does");
+            }
+            // torch-sys only for the build scripts' rpath (DESIGN.md "External parts"), in the crates
+            // whose binaries (tests, the Python extension) load libtorch.
+            if d == "torch-sys" {
                 assert!(
-                    krate == "refine" || krate == "terramesh",
-                    "only `refine` and the binary may name {d}, but `{krate}` does"
+                    ["refine", "pipeline", "python", "terramesh"].contains(&krate.as_str()),
+                    "only `refine`, `pipeline`, `python` and the binary may name torch-sys, but `{krate}` does"
                 );
             }
         }
@@ -71,7 +76,9 @@ fn dependencies_point_down() {
         ("map", &["mesh", "render"][..]),
         ("ingest", &["mesh", "data"][..]),
         ("refine", &["mesh", "render", "loss", "init", "data"][..]),
-        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth", "ingest"][..]),
+        ("pipeline", &["mesh", "data", "init", "refine", "map"][..]),
+        ("python", &["mesh", "render", "loss", "init", "data", "refine", "map", "pipeline"][..]),
+        ("terramesh", &["mesh", "render", "loss", "init", "data", "refine", "map", "synth", "ingest", "pipeline"][..]),
     ]);
     for (krate, list) in dependencies() {
         let ok = allowed.get(krate.as_str()).unwrap_or_else(|| panic!("crate `{krate}` is not in DESIGN.md's map"));
@@ -100,6 +107,15 @@ fn the_map_stays_light() {
     let deps = dependencies();
     for d in &deps["map"] {
         assert!(!["faer", "tch", "torch-sys", "terramesh-init", "terramesh-refine", "terramesh-data"].contains(&d.as_str()), "`map` must not depend on {d}");
+    }
+}
+
+#[test]
+fn only_the_bindings_name_pyo3() {
+    for (krate, list) in dependencies() {
+        for d in list.iter().filter(|d| ["pyo3", "numpy"].contains(&d.as_str())) {
+            assert_eq!(krate, "python", "only `python` may name {d}, but `{krate}` does");
+        }
     }
 }
 

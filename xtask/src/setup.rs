@@ -19,19 +19,26 @@ pub const TIFFFILE_VERSION: &str = "2026.3.3";
 pub const RASTERIO_VERSION: &str = "1.4.4";
 /// Pillow: writes the JPEG EXIF GPS fixtures of the ingest tests (cp311 manylinux wheels).
 pub const PILLOW_VERSION: &str = "13.0.0";
+/// maturin: builds the `terramesh` wheel (crates/python).
+pub const MATURIN_VERSION: &str = "1.16.0";
+/// pytest: runs the Python package's tests.
+pub const PYTEST_VERSION: &str = "9.2.0";
 
 pub const HELP: &str = "\
 cargo xtask setup [--force]
 
 Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against),
-pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths) and tifffile==2026.3.3 (the
-independent GeoTIFF reader of the map tests) and rasterio==1.4.4 (GDAL: EPSG codes, bounds, overviews
-and the UTM reference of the georeferencing tests) and pillow==13.0.0 (the EXIF GPS fixtures) in
+pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths), tifffile==2026.3.3 (the
+independent GeoTIFF reader of the map tests), rasterio==1.4.4 (GDAL: EPSG codes, bounds, overviews
+and the UTM reference of the georeferencing tests), pillow==13.0.0 (the EXIF GPS fixtures), maturin==1.16.0
+and pytest==9.2.0 (the Python package's build and tests) in
   $TERRAMESH_CACHE/venv-torch2.13.0-pycolmap4.2.1   (TERRAMESH_CACHE default: $XDG_CACHE_HOME/terramesh
                                                      or ~/.cache/terramesh)
 or uses $TERRAMESH_VENV when set, then links the workspace to it:
   .terramesh/libtorch -> <venv>/.../site-packages/torch   (read by .cargo/config.toml as LIBTORCH)
   .terramesh/python   -> <venv>/bin/python               (exported as TERRAMESH_PYTHON by xtask)
+then builds the `terramesh` wheel (crates/python, maturin, into target/wheels) and installs it into the
+environment, so `import terramesh` works there (the build is incremental: seconds when nothing changed).
 The download is ~4.7 GB once per machine; a clean clone reuses the cached environment, and a second run
 takes seconds. --force reinstalls the packages into the environment.
 ";
@@ -40,15 +47,20 @@ takes seconds. --force reinstalls the packages into the environment.
 pub struct Env {
     /// The environment's interpreter.
     pub python: PathBuf,
-    /// The `torch` package folder (holds `include/` and `lib/`).
-    pub libtorch: PathBuf,
+}
+
+/// `LIBTORCH` as every cargo command in the workspace sees it: `.cargo/config.toml` names
+/// `.terramesh/libtorch` relative to the workspace, and xtask exports the same path (the link, not its
+/// target), because torch-sys rebuilds (minutes) whenever the value changes.
+pub fn libtorch_env() -> PathBuf {
+    workspace_root().join(".terramesh/libtorch")
 }
 
 impl Env {
     /// Exports the environment to a child command.
     pub fn apply(&self, cmd: &mut Command) {
         cmd.env("TERRAMESH_PYTHON", &self.python)
-            .env("LIBTORCH", &self.libtorch)
+            .env("LIBTORCH", libtorch_env())
             .env("LIBTORCH_CXX11_ABI", "1")
             .env_remove("LIBTORCH_USE_PYTORCH");
     }
@@ -59,7 +71,9 @@ const MARKER: &str = ".terramesh-setup-ok";
 /// The marker names every pinned package, so an environment made before a package was added is topped
 /// up (pip skips what is already there) instead of being trusted.
 fn marker_text() -> String {
-    format!("torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} rasterio=={RASTERIO_VERSION} pillow=={PILLOW_VERSION}\n")
+    format!(
+        "torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} rasterio=={RASTERIO_VERSION} pillow=={PILLOW_VERSION} maturin=={MATURIN_VERSION} pytest=={PYTEST_VERSION}\n"
+    )
 }
 
 fn venv_dir() -> Result<PathBuf> {
@@ -95,7 +109,45 @@ pub fn setup(args: &[String]) -> Result<Env> {
     }
     let libtorch = locate_torch(&python, &venv)?;
     link_workspace(&libtorch, &python)?;
-    Ok(Env { python, libtorch })
+    Ok(Env { python })
+}
+
+/// [`setup`], then builds the `terramesh` wheel with maturin and installs it into the environment.
+pub fn setup_with_wheel(args: &[String]) -> Result<Env> {
+    let env = setup(args)?;
+    install_wheel(&env)?;
+    Ok(env)
+}
+
+/// Builds crates/python into target/wheels (release, abi3) and installs it, replacing an older one.
+fn install_wheel(env: &Env) -> Result<()> {
+    let root = workspace_root();
+    let wheels = root.join("target/wheels");
+    // Only this build's wheel may be installed: an older one would be picked up otherwise.
+    let _ = std::fs::remove_dir_all(&wheels);
+    let mut build = Command::new(&env.python);
+    build
+        .current_dir(&root)
+        .args(["-m", "maturin", "build", "--release", "--quiet", "--manifest-path", "crates/python/Cargo.toml", "--out"])
+        .arg(&wheels)
+        .arg("--interpreter")
+        .arg(&env.python);
+    env.apply(&mut build);
+    run_checked(&mut build, "maturin build (the terramesh wheel)")?;
+    let wheel = std::fs::read_dir(&wheels)
+        .with_context(|| format!("cannot read {}", wheels.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|e| e == "whl"))
+        .with_context(|| format!("maturin left no wheel in {}", wheels.display()))?;
+    run_checked(
+        Command::new(&env.python)
+            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "--no-input", "--no-deps", "--force-reinstall"])
+            .arg(&wheel),
+        "pip install (the terramesh wheel)",
+    )?;
+    eprintln!("xtask setup: installed {}", wheel.display());
+    Ok(())
 }
 
 fn install(venv: &Path, python: &Path) -> Result<()> {
@@ -126,6 +178,8 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
             &format!("tifffile=={TIFFFILE_VERSION}"),
             &format!("rasterio=={RASTERIO_VERSION}"),
             &format!("pillow=={PILLOW_VERSION}"),
+            &format!("maturin=={MATURIN_VERSION}"),
+            &format!("pytest=={PYTEST_VERSION}"),
             "numpy",
         ]),
         "pip install",
