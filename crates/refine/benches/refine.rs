@@ -1,7 +1,7 @@
 //! Refiner timings on one 512 x 512 keyframe (1024 vertices, 1000 sparse points) on the CPU with the
 //! machine's cores: input preparation (render + EDT + resampling), the forward pass of the `cpu` model
-//! (128 px backbone input) and of the paper's (512 px), and the whole keyframe (initialise + prepare +
-//! refine). Weights are random: time does not depend on them.
+//! (128 px backbone input), of the `transfer` model (256 px, extra inputs) and of the paper's (512 px),
+//! and the whole keyframe (initialise + prepare + refine). Weights are random: time does not depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -25,10 +25,16 @@ fn bench(c: &mut Criterion) {
     }
     let mut init = Initializer::new(GridMesh::new(32, 512, 512).unwrap(), camera).unwrap();
     let initial = init.initialize(&measurements, &InitConfig::default()).unwrap().mesh;
-    let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask };
+    let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
     let mut group = c.benchmark_group("refine_512px");
     group.sample_size(10);
-    for (name, config) in [("cpu_model", ModelConfig::cpu()), ("paper_model", ModelConfig::paper())] {
+    for (name, config) in [
+        ("cpu_model", ModelConfig::cpu()),
+        // The transfer preset's model: 256 px backbone input and every extra input (residual channel,
+        // per-vertex residuals, image gradients); its forward budget is 60 ms on 2 cores.
+        ("transfer_model", ModelConfig::transfer()),
+        ("paper_model", ModelConfig::paper()),
+    ] {
         let refiner = Refiner::new(config, Device::Cpu, 0).unwrap();
         let prepared = refiner.prepare(&input).unwrap();
         group.bench_function(format!("prepare/{name}"), |b| b.iter(|| refiner.prepare(&input).unwrap()));

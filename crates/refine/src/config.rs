@@ -127,13 +127,114 @@ pub struct Normalisation {
     pub edt_reference_px: f64,
     /// Upper clamp of the EDT channel.
     pub edt_clamp: f64,
+    /// Gain of the sparse residuals ([`ExtraInputs::sparse_residual`], [`ExtraInputs::vertex_residuals`]):
+    /// 20, so a mesh 5 % off a measurement reads 1.
+    #[serde(default = "default_residual_gain")]
+    pub residual_gain: f64,
+    /// Clamp of the scaled residuals (outliers read as at most this far).
+    #[serde(default = "default_residual_clamp")]
+    pub residual_clamp: f64,
+    /// Gain of the luminance gradients ([`ExtraInputs::image_gradients`]).
+    #[serde(default = "default_gradient_gain")]
+    pub gradient_gain: f64,
+}
+
+fn default_residual_gain() -> f64 {
+    20.0
+}
+
+fn default_residual_clamp() -> f64 {
+    2.0
+}
+
+fn default_gradient_gain() -> f64 {
+    4.0
 }
 
 impl Default for Normalisation {
     fn default() -> Self {
-        Self { rd_gain: 10.0, edt_divisor: 20.0, edt_reference_px: 512.0, edt_clamp: 2.0 }
+        Self {
+            rd_gain: 10.0,
+            edt_divisor: 20.0,
+            edt_reference_px: 512.0,
+            edt_clamp: 2.0,
+            residual_gain: default_residual_gain(),
+            residual_clamp: default_residual_clamp(),
+            gradient_gain: default_gradient_gain(),
+        }
     }
 }
+
+/// Inputs beyond the paper's three variants, each one that a model trained on generated keyframes can
+/// still read on a real one (all off in older checkpoints: their output does not change).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ExtraInputs {
+    /// A backbone channel of the sparse residuals: at each backbone cell holding sparse depths, the mean of
+    /// `residual_gain * (d / z_s - d / rho)` (rho = the initial mesh's depth at the point's pixel, d the
+    /// keyframe's scale: how far the mesh is from the measurement, in relative inverse depth), clamped to
+    /// [-`residual_clamp`, `residual_clamp`]; 0 where a cell has none.
+    #[serde(default)]
+    pub sparse_residual: bool,
+    /// Per-vertex features appended to every graph convolution's input: the median and the mean absolute
+    /// sparse residual (scaled and clamped as the channel) over the sparse depths within two grid cells of
+    /// the vertex, and log(1 + their count) / log(11): where the mesh disagrees with the measurements and
+    /// how much evidence there is.
+    #[serde(default)]
+    pub vertex_residuals: bool,
+    /// Two backbone channels: the horizontal and vertical Sobel gradients of the image's luminance (in
+    /// [0, 1] units, times `gradient_gain`): edges that survive changes of colour and exposure.
+    #[serde(default)]
+    pub image_gradients: bool,
+}
+
+impl ExtraInputs {
+    /// Backbone channels they add.
+    pub fn image_channels(&self) -> i64 {
+        i64::from(self.sparse_residual) + 2 * i64::from(self.image_gradients)
+    }
+
+    /// Per-vertex features they add.
+    pub fn vertex_features(&self) -> i64 {
+        if self.vertex_residuals { VERTEX_RESIDUAL_FEATURES } else { 0 }
+    }
+
+    /// All of them.
+    pub fn all() -> Self {
+        Self { sparse_residual: true, vertex_residuals: true, image_gradients: true }
+    }
+
+    /// A short name for run folders and tables (`none`, or the parts joined by `+`).
+    pub fn name(&self) -> String {
+        let parts: Vec<&str> = [(self.sparse_residual, "residual"), (self.vertex_residuals, "vertex-residuals"), (self.image_gradients, "gradients")]
+            .iter()
+            .filter(|p| p.0)
+            .map(|p| p.1)
+            .collect();
+        if parts.is_empty() { "none".into() } else { parts.join("+") }
+    }
+}
+
+impl std::str::FromStr for ExtraInputs {
+    type Err = RefineError;
+    /// `none`, `all`, or a comma- or plus-separated list of `residual`, `vertex-residuals`, `gradients`.
+    fn from_str(s: &str) -> Result<Self> {
+        let mut x = Self::default();
+        for part in s.split([',', '+']).map(str::trim).filter(|p| !p.is_empty()) {
+            match part.to_ascii_lowercase().as_str() {
+                "none" => {}
+                "all" => x = Self::all(),
+                "residual" | "sparse-residual" => x.sparse_residual = true,
+                "vertex-residuals" | "vertex" => x.vertex_residuals = true,
+                "gradients" | "image-gradients" => x.image_gradients = true,
+                _ => return Err(RefineError::bad("inputs", part, "none, all, or residual, vertex-residuals, gradients")),
+            }
+        }
+        Ok(x)
+    }
+}
+
+/// Features per vertex of [`ExtraInputs::vertex_residuals`].
+pub const VERTEX_RESIDUAL_FEATURES: i64 = 3;
 
 /// Every shape of the refiner.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -160,6 +261,9 @@ pub struct ModelConfig {
     /// The initialiser of the meshes it refines (absent in older checkpoints: the robust default).
     #[serde(default)]
     pub initialiser: Initialiser,
+    /// Inputs beyond the paper's (absent in older checkpoints: none).
+    #[serde(default)]
+    pub extra: ExtraInputs,
 }
 
 impl ModelConfig {
@@ -176,6 +280,7 @@ impl ModelConfig {
             normalisation: Normalisation::default(),
             offsets: Offsets::Free3d,
             initialiser: Initialiser::Robust,
+            extra: ExtraInputs::default(),
         }
     }
 
@@ -186,6 +291,17 @@ impl ModelConfig {
     /// (docs/MODEL.md).
     pub fn cpu() -> Self {
         Self { backbone_px: 128, offsets: Offsets::AlongRay, ..Self::paper() }
+    }
+
+    /// The transfer model: the CPU model's along-ray offsets with a 256 px backbone input (the default
+    /// for new training presets; 512 px stays the paper's) and every extra input.
+    pub fn transfer() -> Self {
+        Self { backbone_px: 256, extra: ExtraInputs::all(), ..Self::cpu() }
+    }
+
+    /// Backbone input channels: the variant's and the extra inputs'.
+    pub fn image_channels(&self) -> i64 {
+        self.channels.count() + self.extra.image_channels()
     }
 
     /// Number of grid vertices.
@@ -216,6 +332,9 @@ impl ModelConfig {
             ("edt_divisor", n.edt_divisor),
             ("edt_reference_px", n.edt_reference_px),
             ("edt_clamp", n.edt_clamp),
+            ("residual_gain", n.residual_gain),
+            ("residual_clamp", n.residual_clamp),
+            ("gradient_gain", n.gradient_gain),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(RefineError::bad(name, v, "must be finite and > 0"));
@@ -247,5 +366,22 @@ mod tests {
         c.validate().unwrap();
         assert!(ModelConfig { backbone_px: 100, ..c }.validate().is_err());
         assert!(ModelConfig { grid: 1, ..c }.validate().is_err());
+    }
+
+    /// A config written before the extra inputs existed reads as none of them, with the default gains.
+    #[test]
+    fn older_configs_read_without_extra_inputs() {
+        let old = r#"{"channels":"rgb-rd-edt","grid":32,"backbone_px":128,"hidden":64,"stages":3,"gconvs_per_stage":3,
+            "normalisation":{"rd_gain":10.0,"edt_divisor":20.0,"edt_reference_px":512.0,"edt_clamp":2.0},
+            "offsets":"along-ray","initialiser":"robust"}"#;
+        let c: ModelConfig = serde_json::from_str(old).unwrap();
+        assert_eq!(c, ModelConfig::cpu());
+        assert_eq!(c.image_channels(), 5);
+        let t = ModelConfig::transfer();
+        assert_eq!((t.backbone_px, t.image_channels(), t.extra.vertex_features()), (256, 8, 3));
+        assert_eq!("residual+gradients".parse::<ExtraInputs>().unwrap().name(), "residual+gradients");
+        assert_eq!("all".parse::<ExtraInputs>().unwrap(), ExtraInputs::all());
+        assert_eq!("none".parse::<ExtraInputs>().unwrap(), ExtraInputs::default());
+        assert!("depth".parse::<ExtraInputs>().is_err());
     }
 }

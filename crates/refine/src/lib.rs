@@ -8,9 +8,12 @@
 //! `terramesh-render`, and enter autograd as `sum(v * dL/dv)`.
 
 mod adam;
+pub mod augment;
 pub mod checkpoint;
+pub mod checks;
 pub mod config;
 mod error;
+pub mod gate;
 pub mod model;
 mod refiner;
 pub mod resnet;
@@ -18,11 +21,13 @@ pub mod tensors;
 pub mod train;
 
 pub use adam::Adam;
+pub use augment::AugmentConfig;
 pub use checkpoint::{CheckpointMeta, Precision, TrainingInfo};
 pub use config::{Channels, Initialiser, ModelConfig, Normalisation, Offsets};
 pub use error::{RefineError, Result};
+pub use gate::{GateConfig, GateMode, GateReport};
 pub use model::RefinerNet;
-pub use refiner::{Refined, Refiner};
+pub use refiner::{Gated, Refined, Refiner};
 pub use tch;
 pub use tensors::{PreparedInput, RefineInput};
 

@@ -93,9 +93,11 @@ impl Stage {
     fn new(p: &nn::Path<'_>, config: &ModelConfig, first: bool) -> Self {
         let h = config.hidden;
         let features: i64 = STAGE_CHANNELS.iter().sum();
-        let c_in0 = h + 3 + if first { 0 } else { h };
+        // Coordinates (3) and any per-vertex input features are re-appended to every layer's input.
+        let appended = 3 + config.extra.vertex_features();
+        let c_in0 = h + appended + if first { 0 } else { h };
         let gconvs = (0..config.gconvs_per_stage)
-            .map(|i| GraphConv::new(&(p / "gconv" / i), if i == 0 { c_in0 } else { h + 3 }, h))
+            .map(|i| GraphConv::new(&(p / "gconv" / i), if i == 0 { c_in0 } else { h + appended }, h))
             .collect();
         // Zero-initialised head: an untrained stage returns its input mesh exactly.
         let zero = nn::LinearConfig { ws_init: nn::Init::Const(0.0), bs_init: Some(nn::Init::Const(0.0)), bias: true };
@@ -114,11 +116,16 @@ impl Stage {
         vertices_norm: &Tensor,
         intrinsics_norm: &Tensor,
         previous: Option<&Tensor>,
+        vertex_features: Option<&Tensor>,
         edges: &GraphEdges,
     ) -> (Tensor, Tensor) {
-        // Coordinates re-appended to every layer's input: (x/d, y/d, z/d - 1), centred on the mean depth.
+        // Coordinates re-appended to every layer's input: (x/d, y/d, z/d - 1), centred on the mean depth,
+        // followed by the per-vertex input features when the model has them.
         let shift = Tensor::from_slice(&[0f32, 0.0, 1.0]).to_device(vertices_norm.device());
-        let coords = vertices_norm - shift;
+        let coords = match vertex_features {
+            Some(f) => Tensor::cat(&[vertices_norm - shift, f.to_kind(Kind::Float)], 2),
+            None => vertices_norm - shift,
+        };
         let reduced = vert_align(maps, vertices_norm, intrinsics_norm).apply(&self.reduce).relu();
         let mut x = match previous {
             Some(p) => Tensor::cat(&[&reduced, p, &coords], 2),
@@ -154,7 +161,7 @@ impl RefinerNet {
     /// Builds the network's variables in `root` (random weights, zero offset heads).
     pub fn new(root: &nn::Path<'_>, config: ModelConfig) -> Result<Self> {
         config.validate()?;
-        let backbone = ResNet18::new(&(root / "backbone"), config.channels.count());
+        let backbone = ResNet18::new(&(root / "backbone"), config.image_channels());
         let stages = (0..config.stages).map(|i| Stage::new(&(root / format!("stage{i}")), &config, i == 0)).collect();
         let edges = GraphEdges::grid(config.grid, root.device())?;
         Ok(Self { config, backbone, stages, edges })
@@ -175,13 +182,34 @@ impl RefinerNet {
                 self.config.vertices()
             )));
         }
+        let want_features = self.config.extra.vertex_features();
+        match &batch.vertex_features {
+            None if want_features > 0 => {
+                return Err(crate::RefineError::BadInput(format!("the model reads {want_features} features per vertex, the batch has none")));
+            }
+            Some(f) if f.size() != [size[0], size[1], want_features] => {
+                return Err(crate::RefineError::BadInput(format!(
+                    "vertex features of shape {:?}, the model needs [batch, {}, {want_features}]",
+                    f.size(),
+                    size[1]
+                )));
+            }
+            _ => {}
+        }
         let maps = self.backbone.forward(&batch.images.to_kind(Kind::Float), train);
         let mut vertices = batch.vertices_norm.shallow_clone();
         let mut previous: Option<Tensor> = None;
         let mut out = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
             // A new tensor each stage (tch's `+=` is in place and would clobber what autograd saved).
-            let (moved, features) = stage.forward(&maps, &vertices, &batch.intrinsics_norm, previous.as_ref(), &self.edges);
+            let (moved, features) = stage.forward(
+                &maps,
+                &vertices,
+                &batch.intrinsics_norm,
+                previous.as_ref(),
+                batch.vertex_features.as_ref(),
+                &self.edges,
+            );
             vertices = moved;
             out.push(vertices.shallow_clone());
             previous = Some(features);

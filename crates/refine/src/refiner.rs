@@ -8,6 +8,7 @@ use terramesh_mesh::TriMesh;
 
 use crate::checkpoint::{self, CheckpointMeta, Precision, TrainingInfo};
 use crate::config::ModelConfig;
+use crate::gate::{self, GateConfig, GateReport};
 use crate::model::RefinerNet;
 use crate::tensors::{self, Batch, PreparedInput, RefineInput};
 use crate::{RefineError, Result};
@@ -26,12 +27,25 @@ impl Refined {
     }
 }
 
-/// A refiner model and its variables on one device.
+/// A keyframe refined and then gated against its sparse depths ([`crate::gate`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gated {
+    /// The refiner's own stages, ungated.
+    pub refined: Refined,
+    /// The gated final mesh: the initial mesh plus the kept share of the refined offsets.
+    pub mesh: TriMesh,
+    /// What the gate decided.
+    pub report: GateReport,
+}
+
+/// A refiner model and its variables on one device, and the gate its refinements pass
+/// ([`Refiner::refine_gated`]; [`GateConfig::default`] unless [`Refiner::with_gate`] says otherwise).
 #[derive(Debug)]
 pub struct Refiner {
     vs: VarStore,
     net: RefinerNet,
     training: Option<TrainingInfo>,
+    gate: GateConfig,
 }
 
 impl Refiner {
@@ -44,7 +58,7 @@ impl Refiner {
         tch::manual_seed(seed as i64);
         let vs = VarStore::new(device);
         let net = RefinerNet::new(&vs.root(), config)?;
-        Ok(Self { vs, net, training: None })
+        Ok(Self { vs, net, training: None, gate: GateConfig::default() })
     }
 
     /// Loads a checkpoint (`NAME.safetensors` + `NAME.json`; either path or the stem) onto `device`,
@@ -70,6 +84,18 @@ impl Refiner {
             training: training.or_else(|| self.training.clone()),
         };
         meta.write(&json)
+    }
+
+    /// The same model with the gate `gate` (checked).
+    pub fn with_gate(mut self, gate: GateConfig) -> Result<Self> {
+        gate.validate()?;
+        self.gate = gate;
+        Ok(self)
+    }
+
+    /// The gate of [`Refiner::refine_gated`].
+    pub fn gate(&self) -> &GateConfig {
+        &self.gate
     }
 
     /// The model's configuration.
@@ -105,6 +131,15 @@ impl Refiner {
     /// Refines one keyframe.
     pub fn refine(&self, input: &RefineInput<'_>) -> Result<Refined> {
         Ok(self.refine_batch(std::slice::from_ref(input))?.pop().expect("one input gives one output"))
+    }
+
+    /// Refines one keyframe and gates the result against its sparse depths (`input.sparse`): the refined
+    /// offsets are kept only where the refined mesh agrees with them at least as well as the initial mesh
+    /// does ([`crate::gate`]).
+    pub fn refine_gated(&self, input: &RefineInput<'_>) -> Result<Gated> {
+        let refined = self.refine(input)?;
+        let (mesh, report) = gate::gate(input.initial, refined.mesh(), input.camera, self.config().grid, input.sparse, &self.gate)?;
+        Ok(Gated { refined, mesh, report })
     }
 
     /// Refines keyframes in one batch (any mix of cameras; inference batch norms). Deterministic on CPU.

@@ -3,6 +3,7 @@
 
 use tch::{Device, Kind, Tensor};
 use terramesh_mesh::glam::DVec3;
+use terramesh_init::DepthMeasurement;
 use terramesh_mesh::{Camera, TriMesh};
 
 use crate::config::{Channels, ModelConfig};
@@ -19,6 +20,9 @@ pub struct RefineInput<'a> {
     pub initial: &'a TriMesh,
     /// Where a sparse depth was measured, row-major (for the EDT channel).
     pub sparse_mask: &'a [bool],
+    /// The sparse depths themselves (for the residual inputs of [`crate::config::ExtraInputs`] and the
+    /// do-no-harm gate; the paper's inputs read only the mask).
+    pub sparse: &'a [DepthMeasurement],
 }
 
 /// The tensors of one keyframe, on the CPU.
@@ -32,6 +36,8 @@ pub struct PreparedInput {
     pub intrinsics_norm: [f32; 4],
     /// The metric scale d (mean initial vertex depth, metres): vertices in metres = `vertices_norm * d`.
     pub scale_m: f64,
+    /// Per-vertex features `[vertices, F]` when the model reads them ([`crate::config::ExtraInputs::vertex_residuals`]).
+    pub vertex_features: Option<Tensor>,
 }
 
 /// A batch of prepared keyframes, on the model's device.
@@ -45,6 +51,8 @@ pub struct Batch {
     pub intrinsics_norm: Tensor,
     /// `[batch]`: the metric scale of each keyframe, metres.
     pub scale_m: Tensor,
+    /// `[batch, vertices, F]` when the model reads per-vertex features.
+    pub vertex_features: Option<Tensor>,
 }
 
 impl Batch {
@@ -58,11 +66,18 @@ impl Batch {
         let intr: Vec<f32> = inputs.iter().flat_map(|p| p.intrinsics_norm).collect();
         let intrinsics_norm = Tensor::from_slice(&intr).view([inputs.len() as i64, 4]);
         let scales: Vec<f32> = inputs.iter().map(|p| p.scale_m as f32).collect();
+        let features: Vec<&Tensor> = inputs.iter().filter_map(|p| p.vertex_features.as_ref()).collect();
+        let vertex_features = match features.len() {
+            0 => None,
+            n if n == inputs.len() => Some(Tensor::f_stack(&features, 0)?.to_device(device)),
+            _ => return Err(RefineError::BadInput("a batch mixes keyframes with and without vertex features".into())),
+        };
         Ok(Self {
             images: images.to_device(device),
             vertices_norm: vertices_norm.to_device(device),
             intrinsics_norm: intrinsics_norm.to_device(device),
             scale_m: Tensor::from_slice(&scales).to_device(device),
+            vertex_features,
         })
     }
 }
@@ -123,15 +138,20 @@ pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Prepared
         )));
     }
     let scale_m = mean_depth(&input.initial.vertices)?;
-    let channels = config.channels.count() as usize;
+    let extra = config.extra;
+    let base = config.channels.count() as usize;
+    // Full-resolution channels: the variant's, then the luminance gradients; the residual channel is
+    // built at the backbone's resolution and appended after the resampling.
+    let channels = base + 2 * usize::from(extra.image_gradients);
     let mut data = vec![0f32; channels * pixels];
     for (i, p) in input.rgb.iter().enumerate() {
         for c in 0..3 {
             data[c * pixels + i] = p[c] as f32 / 255.0;
         }
     }
+    let needs_rho = matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) || extra.sparse_residual || extra.vertex_residuals;
+    let rho = if needs_rho { terramesh_render::render_depth(input.initial, camera)? } else { Vec::new() };
     if matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) {
-        let rho = terramesh_render::render_depth(input.initial, camera)?;
         let gain = config.normalisation.rd_gain;
         for (i, &r) in rho.iter().enumerate() {
             if r > 0.0 && r.is_finite() {
@@ -148,15 +168,113 @@ pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Prepared
             data[4 * pixels + i] = (e * factor).min(n.edt_clamp) as f32;
         }
     }
+    if extra.image_gradients {
+        let gain = config.normalisation.gradient_gain;
+        let (gx, gy) = luminance_gradients(input.rgb, w, h);
+        data[base * pixels..(base + 1) * pixels].iter_mut().zip(&gx).for_each(|(d, g)| *d = (gain * g) as f32);
+        data[(base + 1) * pixels..(base + 2) * pixels].iter_mut().zip(&gy).for_each(|(d, g)| *d = (gain * g) as f32);
+    }
     let full = Tensor::from_slice(&data).view([1, channels as i64, h as i64, w as i64]);
-    let image = resample(&full, config.backbone_px)?.squeeze_dim(0);
+    let mut image = resample(&full, config.backbone_px)?.squeeze_dim(0);
+    let residuals = if extra.sparse_residual || extra.vertex_residuals {
+        sparse_residuals(config, input, &rho, scale_m)
+    } else {
+        Vec::new()
+    };
+    if extra.sparse_residual {
+        let side = config.backbone_px as usize;
+        let (mut sum, mut count) = (vec![0f64; side * side], vec![0u32; side * side]);
+        for &(u, v, r) in &residuals {
+            let col = ((u / w as f64 * side as f64).floor() as usize).min(side - 1);
+            let row = ((v / h as f64 * side as f64).floor() as usize).min(side - 1);
+            sum[row * side + col] += r;
+            count[row * side + col] += 1;
+        }
+        let cell: Vec<f32> = sum.iter().zip(&count).map(|(s, &c)| if c > 0 { (s / c as f64) as f32 } else { 0.0 }).collect();
+        let channel = Tensor::from_slice(&cell).view([1, side as i64, side as i64]);
+        image = Tensor::f_cat(&[image, channel], 0)?;
+    }
+    let vertex_features = if extra.vertex_residuals {
+        Some(vertex_residual_features(config, camera, &residuals)?)
+    } else {
+        None
+    };
     let intrinsics_norm = [
         (camera.fx / w as f64) as f32,
         (camera.fy / h as f64) as f32,
         (camera.cx / w as f64) as f32,
         (camera.cy / h as f64) as f32,
     ];
-    Ok(PreparedInput { image, vertices_norm: vertices_to_tensor(&input.initial.vertices, scale_m), intrinsics_norm, scale_m })
+    Ok(PreparedInput {
+        image,
+        vertices_norm: vertices_to_tensor(&input.initial.vertices, scale_m),
+        intrinsics_norm,
+        scale_m,
+        vertex_features,
+    })
+}
+
+/// Every usable sparse depth as (u, v, scaled residual): `residual_gain * (d / z_s - d / rho)` at its
+/// pixel (rho = the initial mesh's rendered depth), clamped; points off the image or where the mesh
+/// covers nothing are left out.
+pub fn sparse_residuals(config: &ModelConfig, input: &RefineInput<'_>, rho: &[f64], scale_m: f64) -> Vec<(f64, f64, f64)> {
+    let (w, h) = (input.camera.width as usize, input.camera.height as usize);
+    let n = &config.normalisation;
+    input
+        .sparse
+        .iter()
+        .filter(|m| m.check(input.camera).is_none())
+        .filter_map(|m| {
+            let (col, row) = (m.u.floor(), m.v.floor());
+            if !(col >= 0.0 && row >= 0.0 && (col as usize) < w && (row as usize) < h) {
+                return None;
+            }
+            let r = rho[row as usize * w + col as usize];
+            (r > 0.0 && r.is_finite()).then(|| {
+                let res = n.residual_gain * (scale_m / m.depth_m - scale_m / r);
+                (m.u, m.v, res.clamp(-n.residual_clamp, n.residual_clamp))
+            })
+        })
+        .collect()
+}
+
+/// Per vertex: the median and mean absolute scaled residual of the sparse depths within two grid cells,
+/// and log(1 + count) / log(11); zeros where there are none. `[vertices, 3]`, f32.
+fn vertex_residual_features(config: &ModelConfig, camera: &Camera, residuals: &[(f64, f64, f64)]) -> Result<Tensor> {
+    let nv = config.vertices();
+    let near = crate::gate::NearVertices::new(config.grid, camera)?;
+    let mut lists: Vec<Vec<f64>> = vec![Vec::new(); nv];
+    for &(u, v, r) in residuals {
+        near.for_each(u, v, 2.0, |i| lists[i].push(r));
+    }
+    let mut flat = Vec::with_capacity(nv * 3);
+    for list in &mut lists {
+        if list.is_empty() {
+            flat.extend([0f32, 0.0, 0.0]);
+            continue;
+        }
+        let mean_abs = list.iter().map(|r| r.abs()).sum::<f64>() / list.len() as f64;
+        let mid = list.len() / 2;
+        let median = *list.select_nth_unstable_by(mid, f64::total_cmp).1;
+        flat.extend([median as f32, mean_abs as f32, ((1.0 + list.len() as f64).ln() / 11f64.ln()) as f32]);
+    }
+    Ok(Tensor::from_slice(&flat).view([nv as i64, 3]))
+}
+
+/// Horizontal and vertical Sobel gradients of the luminance (RGB / 255, Rec. 601 weights), edges
+/// replicated, divided by 8 (so a step of 1 between neighbours reads about 0.5).
+pub fn luminance_gradients(rgb: &[[u8; 3]], w: usize, h: usize) -> (Vec<f64>, Vec<f64>) {
+    let y: Vec<f64> = rgb.iter().map(|p| (0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64) / 255.0).collect();
+    let at = |r: isize, c: isize| y[r.clamp(0, h as isize - 1) as usize * w + c.clamp(0, w as isize - 1) as usize];
+    let (mut gx, mut gy) = (vec![0.0; w * h], vec![0.0; w * h]);
+    for r in 0..h as isize {
+        for c in 0..w as isize {
+            let i = r as usize * w + c as usize;
+            gx[i] = ((at(r - 1, c + 1) + 2.0 * at(r, c + 1) + at(r + 1, c + 1)) - (at(r - 1, c - 1) + 2.0 * at(r, c - 1) + at(r + 1, c - 1))) / 8.0;
+            gy[i] = ((at(r + 1, c - 1) + 2.0 * at(r + 1, c) + at(r + 1, c + 1)) - (at(r - 1, c - 1) + 2.0 * at(r - 1, c) + at(r - 1, c + 1))) / 8.0;
+        }
+    }
+    (gx, gy)
 }
 
 /// Resamples `[1, C, H, W]` to `[1, C, side, side]` keeping pixel-centre alignment: an exact area
@@ -195,6 +313,22 @@ mod tests {
     fn gradients_become_scaled_rows() {
         let g = gradient_to_tensor(&[DVec3::new(1.0, 2.0, 3.0)], 0.5);
         assert_eq!(Vec::<f32>::try_from(g.view([-1])).unwrap(), vec![0.5, 1.0, 1.5]);
+    }
+
+    #[test]
+    fn sobel_gradients_of_a_ramp_and_a_constant() {
+        // Luminance rising by 1/255 * 30 per column: gx = 30 / 255 * 8 / 8 inside, gy = 0.
+        let (w, h) = (6usize, 5usize);
+        let rgb: Vec<[u8; 3]> = (0..w * h).map(|i| [(30 * (i % w)) as u8; 3]).collect();
+        let (gx, gy) = luminance_gradients(&rgb, w, h);
+        for r in 0..h {
+            for c in 1..w - 1 {
+                assert!((gx[r * w + c] - 30.0 / 255.0).abs() < 1e-12, "{}", gx[r * w + c]);
+                assert!(gy[r * w + c].abs() < 1e-12);
+            }
+        }
+        let (gx, gy) = luminance_gradients(&vec![[7, 7, 7]; 12], 4, 3);
+        assert!(gx.iter().chain(&gy).all(|g| *g == 0.0));
     }
 
     #[test]

@@ -21,6 +21,7 @@ use terramesh_loss::{L3Options, LossWeights, Objective, PointCloud, PseudoGtOpti
 use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, CsrMatrix, GridMesh, TriMesh};
 
+use crate::augment::AugmentConfig;
 use crate::checkpoint::{self, Precision, TrainingInfo};
 use crate::config::ModelConfig;
 use crate::tensors::{self, Batch, PreparedInput, RefineInput};
@@ -63,6 +64,9 @@ pub struct TrainConfig {
     /// checkpoint by the mean relative validation l2: without it, keyframes flown at 500 m outweigh
     /// those at 65 m about sevenfold and the model learns the high altitude at the low one's expense.
     pub relative_loss: bool,
+    /// Augmentation of the training keyframes (absent in older training states: none).
+    #[serde(default)]
+    pub augment: AugmentConfig,
 }
 
 impl TrainConfig {
@@ -85,6 +89,7 @@ impl TrainConfig {
             max_train_frames: None,
             max_val_frames: None,
             relative_loss: true,
+            augment: AugmentConfig::default(),
         }
     }
 
@@ -101,12 +106,28 @@ impl TrainConfig {
         }
     }
 
-    /// A preset by name (`paper`, `cpu`).
+    /// Training for transfer to real images ([`ModelConfig::transfer`]: 256 px backbone input): every
+    /// training keyframe augmented per step ([`AugmentConfig::transfer`]: the eight pixel-grid
+    /// symmetries, photometric changes, 300-2000 sparse depths with region dropout and a randomised error
+    /// level), 30 epochs with a patience of 3 (augmented epochs are noisier).
+    pub fn transfer() -> Self {
+        Self {
+            preset: "transfer".into(),
+            model: ModelConfig::transfer(),
+            epochs: 30,
+            plateau_patience: 3,
+            augment: AugmentConfig::transfer(),
+            ..Self::cpu()
+        }
+    }
+
+    /// A preset by name (`paper`, `cpu`, `transfer`).
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "paper" => Ok(Self::paper()),
             "cpu" => Ok(Self::cpu()),
-            _ => Err(RefineError::bad("preset", name, "one of paper, cpu")),
+            "transfer" => Ok(Self::transfer()),
+            _ => Err(RefineError::bad("preset", name, "one of paper, cpu, transfer")),
         }
     }
 
@@ -120,6 +141,7 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<()> {
         self.model.validate()?;
         self.loss_weights().validate()?;
+        self.augment.validate()?;
         if self.batch_size == 0 || self.epochs == 0 || self.l3_samples == 0 || self.state_every_steps == 0 {
             return Err(RefineError::bad("batch_size / epochs / l3_samples / state_every_steps", 0, "must be > 0"));
         }
@@ -139,6 +161,16 @@ pub struct TrainSample {
     pub prepared: PreparedInput,
     /// What its meshes are scored against (plain data, shared across threads).
     pub truth: Truth,
+    /// The dataset keyframe it was prepared from, kept when training augments it (each step prepares a
+    /// new augmented copy; see [`TrainSample::with_source`]).
+    pub source: Option<Arc<Sample>>,
+}
+
+impl TrainSample {
+    /// The same sample, keeping `source` for augmentation.
+    pub fn with_source(self, source: Sample) -> Self {
+        Self { source: Some(Arc::new(source)), ..self }
+    }
 }
 
 /// The ground truth of one keyframe and its initial mesh.
@@ -289,6 +321,22 @@ pub fn load_split(
     max: Option<usize>,
     progress: &dyn TrainProgress,
 ) -> Result<Vec<TrainSample>> {
+    load_split_with(data, depth_scale, split, config, max, false, progress)
+}
+
+/// [`load_split`], keeping each keyframe's dataset sample when `keep_source` (the training split of an
+/// augmented run). Its sparse depths then come from the `Pcds_N` folder that can serve the augmentation's
+/// largest draw (the smallest N >= `points_max`, else the largest N there is), so that density
+/// randomisation can also add points; the prepared (unaugmented) input keeps `config.sparse_points`.
+pub fn load_split_with(
+    data: &Path,
+    depth_scale: f64,
+    split: &str,
+    config: &TrainConfig,
+    max: Option<usize>,
+    keep_source: bool,
+    progress: &dyn TrainProgress,
+) -> Result<Vec<TrainSample>> {
     let dataset = Dataset::open(data, depth_scale)?;
     let mut frames = Vec::new();
     for seq in dataset.sequences(split)? {
@@ -316,7 +364,19 @@ pub fn load_split(
             if sample.sparse.len() < MIN_SPARSE {
                 return Ok(None);
             }
-            prepare_sample(&model, &sample, initialisers).map(Some)
+            let prepared = prepare_sample(&model, &sample, initialisers)?;
+            if !keep_source {
+                return Ok(Some(prepared));
+            }
+            let want = config.augment.sparse.points_max;
+            let counts = seq.sparse_counts(config.noisy)?;
+            let source_n = counts.iter().copied().find(|&n| n >= want).or(counts.last().copied()).unwrap_or(config.sparse_points);
+            let source = if source_n > config.sparse_points && seq.sparse_path(id, source_n, config.noisy).exists() {
+                seq.sample(id, source_n, config.noisy)?
+            } else {
+                sample
+            };
+            Ok(Some(prepared.with_source(source)))
         })
         .collect::<Result<_>>()?;
     let prepared: Vec<TrainSample> = prepared.into_iter().flatten().collect();
@@ -359,14 +419,61 @@ pub fn prepare_sample(
 ) -> Result<TrainSample> {
     let initial = initial_mesh(model, sample, initialisers)?;
     let mask = sample.sparse.mask();
-    let input = RefineInput { camera: &sample.camera, rgb: &sample.rgb.pixels, initial: &initial, sparse_mask: &mask };
+    let sparse: Vec<Measurement> = sample.sparse.points.iter().map(|p| Measurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+    let input = RefineInput { camera: &sample.camera, rgb: &sample.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &sparse };
     let prepared = tensors::prepare(model, &input)?;
     let target = PointCloud::from_depth(&sample.depth.depth_m, &sample.camera, &PseudoGtOptions::default())?;
     Ok(TrainSample {
         name: format!("{}/{}/{}", sample.split, sample.sequence, sample.frame_id),
         prepared,
         truth: Truth { camera: sample.camera, gt_depth_m: sample.depth.depth_m.clone(), target: Arc::new(target), initial },
+        source: None,
     })
+}
+
+/// The seed of the augmentation of the `k`-th keyframe of step `step` of epoch `epoch`: a function of the
+/// run's seed and the position alone, so that a resumed run draws what the uninterrupted one drew.
+pub fn augment_seed(seed: u64, epoch: usize, step: usize, k: usize) -> u64 {
+    let mut x = seed ^ 0xA076_1D64_78BD_642F;
+    for v in [epoch as u64, step as u64, k as u64] {
+        x = (x ^ v).wrapping_mul(0xE703_7ED1_A0B4_28DB);
+        x ^= x >> 29;
+    }
+    x
+}
+
+thread_local! {
+    /// Initialisers per (grid, camera) of the augmented keyframes this worker thread has prepared
+    /// (the symbolic factorisation is reused across steps; a quarter turn or mirror is a new camera).
+    static AUGMENT_INITIALISERS: std::cell::RefCell<HashMap<usize, HashMap<CameraKey, Initializer>>> =
+        std::cell::RefCell::new(HashMap::new());
+}
+
+/// Augmented copies of the training keyframes `idx`, prepared in parallel.
+fn augmented_batch(config: &TrainConfig, train_set: &[TrainSample], idx: &[usize], epoch: usize, step: usize) -> Result<Vec<TrainSample>> {
+    // The dataset samples only: a prepared sample's tensors stay on this thread.
+    let sources: Vec<Arc<Sample>> = idx
+        .iter()
+        .map(|&i| {
+            train_set[i].source.clone().ok_or_else(|| {
+                RefineError::BadInput(format!(
+                    "{}: augmented training needs each keyframe's dataset sample (load the split with keep_source)",
+                    train_set[i].name
+                ))
+            })
+        })
+        .collect::<Result<_>>()?;
+    sources
+        .par_iter()
+        .enumerate()
+        .map(|(k, source)| {
+            let sample = config.augment.apply(source, augment_seed(config.seed, epoch, step, k))?;
+            AUGMENT_INITIALISERS.with(|cell| {
+                let mut all = cell.borrow_mut();
+                prepare_sample(&config.model, &sample, all.entry(config.model.grid).or_default())
+            })
+        })
+        .collect()
 }
 
 /// The shared topology every keyframe's loss needs.
@@ -604,7 +711,13 @@ pub fn train(
                 return Ok(TrainOutcome { records, finished: false });
             }
             let idx = &order[step * config.batch_size..((step + 1) * config.batch_size).min(order.len())];
-            let samples: Vec<&TrainSample> = idx.iter().map(|&i| &train_set[i]).collect();
+            let augmented: Vec<TrainSample> = if config.augment.enabled {
+                augmented_batch(config, train_set, idx, epoch, step)?
+            } else {
+                Vec::new()
+            };
+            let samples: Vec<&TrainSample> =
+                if config.augment.enabled { augmented.iter().collect() } else { idx.iter().map(|&i| &train_set[i]).collect() };
             let batch = Batch::stack(&samples.iter().map(|s| &s.prepared).collect::<Vec<_>>(), device)?;
             adam.zero_grad();
             let stages = refiner.net().forward(&batch, true)?;

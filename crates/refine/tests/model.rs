@@ -36,7 +36,8 @@ fn refine_returns_the_initial_mesh_when_untrained() {
     let mut cache = Default::default();
     let t = terramesh_refine::train::prepare_sample(&model, &s, &mut cache).unwrap();
     let mask = s.sparse.mask();
-    let input = RefineInput { camera: &s.camera, rgb: &s.rgb.pixels, initial: &t.truth.initial, sparse_mask: &mask };
+    let sparse: Vec<_> = s.sparse.points.iter().map(|p| terramesh_init::DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+    let input = RefineInput { camera: &s.camera, rgb: &s.rgb.pixels, initial: &t.truth.initial, sparse_mask: &mask, sparse: &sparse };
     let out = refiner.refine(&input).unwrap();
     assert_eq!(out.stages.len(), 3);
     for (a, b) in out.mesh().vertices.iter().zip(&t.truth.initial.vertices) {
@@ -54,7 +55,30 @@ fn refine_returns_the_initial_mesh_when_untrained() {
 /// receives a non-zero gradient from the loss surrogate.
 #[test]
 fn every_parameter_receives_a_gradient() {
-    let model = small_model();
+    every_parameter_of(small_model());
+}
+
+/// The same with every extra input (residual channel, per-vertex residual features, image gradients):
+/// their weights learn too.
+#[test]
+fn every_parameter_of_the_model_with_extra_inputs_receives_a_gradient() {
+    let model = terramesh_refine::ModelConfig { extra: terramesh_refine::config::ExtraInputs::all(), ..small_model() };
+    let samples = train_samples(&model, 1);
+    let p = &samples[0].prepared;
+    assert_eq!(p.image.size(), vec![8, 64, 64], "5 + 1 residual + 2 gradient channels");
+    let f = p.vertex_features.as_ref().expect("vertex features");
+    assert_eq!(f.size(), vec![256, 3]);
+    // The block's sparse depths sit on the sagging initial mesh: some vertex reads a residual.
+    assert!(f.abs().max().double_value(&[]) > 0.0);
+    // The extended model refuses a batch prepared for the paper's inputs (no vertex features).
+    let plain = train_samples(&small_model(), 1);
+    let batch = Batch::stack(&[&plain[0].prepared], Device::Cpu).unwrap();
+    let refiner = Refiner::new(model, Device::Cpu, 3).unwrap();
+    assert!(refiner.net().forward(&batch, false).is_err());
+    every_parameter_of(model);
+}
+
+fn every_parameter_of(model: terramesh_refine::ModelConfig) {
     let refiner = Refiner::new(model, Device::Cpu, 2).unwrap();
     let samples = train_samples(&model, 2);
     let batch = Batch::stack(&samples.iter().map(|s| &s.prepared).collect::<Vec<_>>(), Device::Cpu).unwrap();

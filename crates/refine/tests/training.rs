@@ -98,3 +98,43 @@ fn killed_training_resumes_to_the_same_result() {
     assert!(wa == wb, "resumed weights differ from the uninterrupted run's");
     assert_eq!(state_files(b.path()).len(), 1, "{:?}", state_files(b.path()));
 }
+
+/// Augmented training (every augmentation at once: symmetries, photometric, density, dropout, noise
+/// level) trains, draws the same keyframes in a resumed run as in an uninterrupted one, and refuses
+/// keyframes without their dataset sample.
+#[test]
+fn augmented_training_is_deterministic_and_resumes() {
+    tch::set_num_threads(2);
+    let model = terramesh_refine::ModelConfig { extra: terramesh_refine::config::ExtraInputs::all(), ..small_model() };
+    let mut cache = std::collections::HashMap::new();
+    let train_set: Vec<_> = (0..4)
+        .map(|i| {
+            let s = common::sample(i, 8 + (i as u32 * 7) % 30, 12 + (i as u32 * 11) % 26, 22, 60);
+            terramesh_refine::train::prepare_sample(&model, &s, &mut cache).unwrap().with_source(s)
+        })
+        .collect();
+    let val_set = train_samples(&model, 2);
+    let mut augment = terramesh_refine::AugmentConfig::transfer();
+    augment.sparse.points_min = 20;
+    augment.sparse.points_max = 60;
+    let cfg = TrainConfig { epochs: 2, augment, model, ..config() };
+    let a = tempfile::tempdir().unwrap();
+    let whole = train(&cfg, &train_set, &val_set, &RunDir(a.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    assert!(whole.finished && whole.records.iter().all(|r| r.train.total.is_finite()));
+    let b = tempfile::tempdir().unwrap();
+    let run = RunDir(b.path().to_path_buf());
+    let stop = RunOptions { stop_after_steps: Some(3), ..Default::default() };
+    assert!(!train(&cfg, &train_set, &val_set, &run, Device::Cpu, &stop, &Silent).unwrap().finished);
+    let rest = train(&cfg, &train_set, &val_set, &run, Device::Cpu, &RunOptions { resume: true, ..Default::default() }, &Silent).unwrap();
+    for (x, y) in whole.records.iter().zip(&rest.records) {
+        assert!((x.train.total - y.train.total).abs() < 1e-6, "{:?} vs {:?}", x.train, y.train);
+    }
+    let wa = std::fs::read(a.path().join("last.safetensors")).unwrap();
+    let wb = std::fs::read(b.path().join("last.safetensors")).unwrap();
+    assert!(wa == wb, "resumed augmented run differs from the uninterrupted one");
+    // Keyframes prepared without their source cannot be augmented: a clear error, not silence.
+    let c = tempfile::tempdir().unwrap();
+    let plain = train_samples(&model, 2);
+    let err = train(&cfg, &plain, &val_set, &RunDir(c.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
+    assert!(err.to_string().contains("keep_source"), "{err}");
+}

@@ -76,6 +76,10 @@ pub struct BenchArgs {
     /// Skip the timings.
     #[arg(long)]
     skip_timing: bool,
+    /// Skip the refiner checks (do-no-harm shares with and without the gate; the image-use check with
+    /// the right, a black and a mirrored image).
+    #[arg(long)]
+    skip_refiner_checks: bool,
     /// Seconds to spend on each timed stage (at least 5 runs each).
     #[arg(long, default_value_t = 1.0)]
     stage_secs: f64,
@@ -170,6 +174,7 @@ struct Results {
     table1: Vec<Score>,
     map: Vec<MapRow>,
     timings: Vec<Stage>,
+    refiner_checks: Option<RefinerChecks>,
     ratios: Vec<(String, f64)>,
     criterion: BTreeMap<String, f64>,
     notes: Vec<String>,
@@ -210,6 +215,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
         }),
         _ => Vec::new(),
     };
+    let refiner_checks = match (&dataset, a.skip_refiner_checks) {
+        (Some(d), false) => Some(refiner_checks(d, &a, &ours)?),
+        _ => None,
+    };
     let timings = if a.skip_timing { Vec::new() } else { timings(&ours, a.stage_secs, &mut notes)? };
     let criterion = match &a.criterion {
         Some(dir) => collect_criterion(dir)?,
@@ -227,6 +236,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         table1,
         map: maps,
         timings,
+        refiner_checks,
         criterion,
         notes,
     };
@@ -412,6 +422,55 @@ fn accuracy(d: &Dataset, a: &BenchArgs, columns: &[Column], notes: &mut Vec<Stri
             millis_median: median(ms),
         })
         .collect())
+}
+
+/// The refiner checks of `terramesh bench` on the split: per camera and over all keyframes.
+#[derive(Clone, Debug, Serialize)]
+struct RefinerChecks {
+    /// The sparse depths they ran on.
+    points: usize,
+    noisy: bool,
+    /// (camera label or `all`, summary).
+    rows: Vec<(String, terramesh_refine::checks::CheckSummary)>,
+}
+
+/// Runs [`terramesh_refine::checks::check_keyframe`] with the shipped (or `--model`) refiner on every
+/// keyframe of the split with noisy 1000-point sparse depths (the first of `--points` when 1000 is not
+/// among them).
+fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &Rc<Refiner>) -> Result<RefinerChecks> {
+    use terramesh_refine::checks::{CheckSummary, check_keyframe};
+    let n = if a.points.contains(&1000) { 1000 } else { *a.points.first().context("--points is empty")? };
+    let frames = frames_of(d, a)?;
+    let bar = bar(frames.len(), "checks")?;
+    let mut per_camera: BTreeMap<String, Vec<terramesh_refine::checks::KeyframeCheck>> = BTreeMap::new();
+    let mut init: Option<(Camera, Initializer)> = None;
+    let grid = ours.config().grid;
+    for (seq, id) in &frames {
+        bar.inc(1);
+        let Ok(sparse) = seq.read_sparse(id, n, true) else { continue };
+        let meas = measurements(&sparse);
+        if meas.len() < terramesh_refine::train::MIN_SPARSE {
+            continue;
+        }
+        let camera = seq.read_cams(id)?.camera;
+        let depth = seq.read_depth(id)?;
+        let rgb = seq.read_image(id)?;
+        if init.as_ref().is_none_or(|(c, _)| *c != camera) {
+            init = Some((camera, Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?));
+        }
+        let (_, initializer) = init.as_mut().expect("set above");
+        let initial = initializer.initialize(&meas, &ours.config().initialiser.config())?.mesh;
+        let mask = measurement_mask(&meas, &camera);
+        let input = RefineInput { camera: &camera, rgb: &rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas };
+        let check = check_keyframe(ours, &input, &depth.depth_m, ours.gate())
+            .with_context(|| format!("{}/{id}: refiner checks", seq.name()))?;
+        per_camera.entry(camera_label(&camera)).or_default().push(check);
+    }
+    bar.finish_and_clear();
+    let all: Vec<_> = per_camera.values().flatten().copied().collect();
+    let mut rows: Vec<(String, CheckSummary)> = per_camera.iter().map(|(k, v)| (k.clone(), CheckSummary::of(v))).collect();
+    rows.push(("all".into(), CheckSummary::of(&all)));
+    Ok(RefinerChecks { points: n, noisy: true, rows })
 }
 
 /// Map rows: per test sequence and method (the original initialiser, the paper's best refiner, ours),
@@ -626,7 +685,7 @@ fn timings(ours: &Rc<Refiner>, secs: f64, notes: &mut Vec<String>) -> Result<Vec
         None,
         time_runs(secs, || Ok(terramesh_data::edt::distance_transform(&mask, 512, 512).map(|_| ())?))?,
     ));
-    let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask };
+    let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &sparse };
     push(stage("refine_prepare", "refiner input preparation (RGB, RD, EDT tensors)", None, time_runs(secs, || Ok(ours.prepare(&input).map(|_| ())?))?));
     let prepared = ours.prepare(&input)?;
     push(stage(
@@ -672,7 +731,7 @@ fn timings(ours: &Rc<Refiner>, secs: f64, notes: &mut Vec<String>) -> Result<Vec
         Some(250.0),
         time_runs(secs, || {
             let initial = init.initialize(&sparse, &InitConfig::default())?.mesh;
-            let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask };
+            let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &sparse };
             let refined = ours.refine(&input)?;
             map.insert(refined.mesh(), &look_down)?;
             Ok(())
@@ -850,6 +909,36 @@ fn report(r: &Results, columns: &[Column]) -> String {
             let _ = writeln!(o, "| {metric} | {label} | {} |", v.map(|x| format!("{x:.3}")).join(" | "));
         }
         let _ = writeln!(o, "\n![l2 against the number of sparse points](l2-vs-points.png)\n");
+    }
+    if let Some(c) = &r.refiner_checks {
+        let _ = writeln!(o, "## Refiner checks: does it help, does it harm, does it look at the image\n");
+        let _ = writeln!(
+            o,
+            "Mean l2 (metres) over the split's keyframes with {} {} sparse depths; the shipped (or `--model`) refiner on the robust initial mesh. *Gated*: the do-no-harm gate (`--gate per-vertex`, the default of every command; *global*: one decision per keyframe). *Harmed*: the share of keyframes whose l2 is more than 5 % above the initial mesh's. *Black* / *mirrored*: the same keyframe refined (no gate) from an all-black image and from the image mirrored left-right (its content where the sparse depths say nothing of it): a model that uses the image is clearly worse with either.\n",
+            c.points,
+            if c.noisy { "noisy" } else { "noiseless" }
+        );
+        let _ = writeln!(o, "| keyframes | n | initial | refined | gated | gated (global) | offsets kept | harmed: refined / gated / global | right image | black | mirrored |");
+        let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|---|");
+        for (label, s) in &c.rows {
+            let _ = writeln!(
+                o,
+                "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.0} % | {:.1} % / {:.1} % / {:.1} % | {:.3} | {:.3} | {:.3} |",
+                s.keyframes,
+                s.initial,
+                s.refined,
+                s.gated,
+                s.gated_global,
+                100.0 * s.kept,
+                100.0 * s.harmed,
+                100.0 * s.harmed_gated,
+                100.0 * s.harmed_gated_global,
+                s.refined,
+                s.black,
+                s.mirrored
+            );
+        }
+        o.push('\n');
     }
     if !r.map.is_empty() {
         let _ = writeln!(o, "## The global map: DSM error per test sequence\n");

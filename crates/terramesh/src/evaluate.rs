@@ -79,6 +79,10 @@ struct FrameScore {
     millis: f64,
     #[serde(flatten)]
     metrics: Metrics,
+    /// l2 over the pixels the SD-tri mesh of the same keyframe covers (when sdtri is among the methods):
+    /// SD-tri covers only the convex hull of its points, the grid meshes the whole image.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    l2_sdtri_pixels: Option<f64>,
 }
 
 /// Reads the depth scale from `root/manifest.json` (`config.camera.depth_scale` as terramesh-gen-dataset
@@ -156,6 +160,8 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
                 }
             };
             let meas = measurements(&sparse);
+            let first = scores.len();
+            let mut meshes = Vec::new();
             for r in reconstructors.iter_mut() {
                 let started = Instant::now();
                 let out = r.reconstruct_keyframe(&meas, rgb.as_ref().map(|i| i.pixels.as_slice()));
@@ -190,7 +196,16 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
                     vertices: out.mesh.vertices.len(),
                     millis,
                     metrics,
+                    l2_sdtri_pixels: None,
                 });
+                meshes.push((r.method(), out.mesh));
+            }
+            // Every method again, on the pixels SD-tri covers.
+            if let Some((_, sdtri)) = meshes.iter().find(|(m, _)| *m == Method::Sdtri) {
+                let mask = crate::metrics::covered_pixels(sdtri, &camera)?;
+                for (score, (_, mesh)) in scores[first..].iter_mut().zip(&meshes) {
+                    score.l2_sdtri_pixels = crate::metrics::l2_on(mesh, &camera, &depth.depth_m, &mask)?;
+                }
             }
         }
         bar.inc(1);
@@ -251,32 +266,43 @@ fn summary_table(scores: &[FrameScore], a: &EvaluateArgs, cameras: &[Camera], fr
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "Split `{}` of `{}`: {frames} keyframes{}; grid {} x {} for the initialiser. Means over keyframes (metres); time = median per keyframe.\n",
+        "Split `{}` of `{}`: {frames} keyframes{}; grid {} x {} for the initialiser. Means over keyframes (metres); time = median per keyframe{}.\n",
         a.split,
         a.data.display(),
         camera_phrase(cameras),
         a.init.grid,
         a.init.grid,
+        if a.methods.contains(&Method::Sdtri) {
+            "; *l2 on SD-tri's pixels*: every method scored only where the SD-tri mesh covers the image (the convex hull of its points), so that SD-tri's partial coverage is compared fairly"
+        } else {
+            ""
+        },
     );
     let header = |out: &mut String, first: &str| {
         let _ = writeln!(out, "| {first} | sparse points | {} |", methods.join(" | "));
         let _ = writeln!(out, "|---|---|{}", "---|".repeat(methods.len()));
     };
     type Pick = fn(&FrameScore) -> f64;
-    let blocks: [(&str, Pick, bool); 4] = [
+    let with_sdtri = a.methods.contains(&Method::Sdtri);
+    let blocks: [(&str, Pick, bool); 5] = [
         ("l2", |s| s.metrics.l2, true),
+        ("l2 on SD-tri's pixels", |s| s.l2_sdtri_pixels.unwrap_or(f64::NAN), true),
         ("l3", |s| s.metrics.l3, true),
         ("coverage", |s| s.metrics.coverage, true),
         ("time (ms)", |s| s.millis, false),
     ];
     header(&mut out, "metric");
     for (name, pick, mean) in blocks {
+        if name.starts_with("l2 on") && !with_sdtri {
+            continue;
+        }
         for &(n, noisy) in &rows {
             let cells: Vec<String> = methods
                 .iter()
                 .map(|m| match groups.get(&(n, noisy, m.clone())) {
-                    Some(g) if !g.is_empty() => {
-                        let v: Vec<f64> = g.iter().map(|s| pick(s)).collect();
+                    Some(g) if g.iter().any(|s| pick(s).is_finite()) => {
+                        // Keyframes where a value is undefined (no SD-tri pixel) are left out of its mean.
+                        let v: Vec<f64> = g.iter().map(|s| pick(s)).filter(|v| v.is_finite()).collect();
                         let x = if mean { v.iter().sum::<f64>() / v.len() as f64 } else { median(v) };
                         format!("{x:.3}")
                     }

@@ -153,6 +153,11 @@ pub struct ModelArgs {
     /// Device of the refiner: `cpu`, `cuda` or `auto` (CUDA when available).
     #[arg(long, default_value = "auto")]
     pub device: DeviceArg,
+    /// Do-no-harm gate on the refiner's output: `per-vertex` keeps each vertex's refined offset only
+    /// where the refined mesh agrees with the sparse depths around it at least as well as the initial
+    /// mesh; `global` decides once per keyframe; `off` takes the refiner's mesh as it comes.
+    #[arg(long, default_value = "per-vertex", value_name = "MODE")]
+    pub gate: terramesh_refine::GateMode,
 }
 
 /// `--device` values.
@@ -202,7 +207,8 @@ impl ModelArgs {
         terramesh_refine::set_threads_from_cores();
         let path = self.path();
         let refiner = Refiner::load(&path, self.device()?)
-            .with_context(|| format!("loading the refiner model {}", path.display()))?;
+            .with_context(|| format!("loading the refiner model {}", path.display()))?
+            .with_gate(terramesh_refine::GateConfig { mode: self.gate, ..Default::default() })?;
         Ok(Rc::new(refiner))
     }
 
@@ -317,10 +323,10 @@ impl Reconstructor {
             let init = self.initializer.as_mut().expect("refine has an initialiser");
             let initial = init.initialize(measurements, &self.config)?;
             let mask = measurement_mask(measurements, &self.camera);
-            let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask };
-            let refined = refiner.refine(&input)?;
-            let moved = refined
-                .mesh()
+            let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask, sparse: measurements };
+            let gated = refiner.refine_gated(&input)?;
+            let moved = gated
+                .mesh
                 .vertices
                 .iter()
                 .zip(&initial.mesh.vertices)
@@ -328,11 +334,12 @@ impl Reconstructor {
                 .sum::<f64>()
                 / initial.mesh.vertices.len().max(1) as f64;
             let note = format!(
-                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh",
-                refined.stages.len(),
-                refiner.device()
+                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh; {}",
+                gated.refined.stages.len(),
+                refiner.device(),
+                gated.report.summary()
             );
-            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: refined.mesh().clone(), note });
+            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: gated.mesh, note });
         }
         match &mut self.initializer {
             None => {

@@ -6,7 +6,7 @@ use std::sync::Mutex;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, load_split, train};
+use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, load_split, load_split_with, train};
 use terramesh_refine::{Channels, Precision, Refiner};
 
 use crate::methods::DeviceArg;
@@ -41,8 +41,9 @@ pub struct TrainArgs {
     /// Run folder: best.* and last.* checkpoints, state.* (for --resume), train.jsonl.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// `cpu` (128 px backbone input, 20 epochs: two CPU cores in well under an hour on `train-cpu`) or
-    /// `paper` (512 px, 200 epochs, for a GPU).
+    /// `cpu` (128 px backbone input, 20 epochs: two CPU cores in well under an hour on `train-cpu`),
+    /// `transfer` (256 px, every extra input, augmented training keyframes, 30 epochs) or `paper` (512 px,
+    /// 200 epochs, for a GPU).
     #[arg(long, default_value = "cpu")]
     preset: String,
     /// Input variant: rgb, rgb-rd, rgb-rd-edt [default: the preset's, rgb-rd-edt].
@@ -91,6 +92,48 @@ pub struct TrainArgs {
     /// Also write the best checkpoint in half precision here (the form TerraMesh ships).
     #[arg(long, value_name = "PATH")]
     ship: Option<PathBuf>,
+    /// Side of the square image the backbone sees, px [default: the preset's; 256 for `transfer`].
+    #[arg(long, value_name = "PX")]
+    backbone_px: Option<i64>,
+    /// Inputs beyond the variant's: `none`, `all`, or a `+`-list of `residual` (sparse-residual channel),
+    /// `vertex-residuals` (per-vertex residual features), `gradients` (image gradients) [default: the
+    /// preset's; `all` for `transfer`].
+    #[arg(long, value_name = "LIST")]
+    inputs: Option<terramesh_refine::config::ExtraInputs>,
+    /// Augment the training keyframes (`on`: the transfer ranges; `off`) [default: the preset's].
+    #[arg(long, value_name = "ON|OFF")]
+    augment: Option<OnOff>,
+    /// With --augment on: leave out the geometric part (rotations and mirror).
+    #[arg(long)]
+    no_symmetries: bool,
+    /// With --augment on: leave out the photometric part.
+    #[arg(long)]
+    no_photometric: bool,
+    /// With --augment on: the range of the sparse-depth count drawn per keyframe, `MIN-MAX`
+    /// [default: 300-2000].
+    #[arg(long, value_name = "MIN-MAX")]
+    points_range: Option<String>,
+    /// With --augment on: the range of the factor on the SfM error, `MIN-MAX` [default: 0.5-1.5].
+    #[arg(long, value_name = "MIN-MAX")]
+    noise_range: Option<String>,
+}
+
+/// `on` / `off`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnOff {
+    /// On.
+    On,
+    /// Off.
+    Off,
+}
+
+/// Parses `MIN-MAX`.
+fn range<T: std::str::FromStr + PartialOrd + Copy>(s: &str, what: &str) -> Result<(T, T)> {
+    let parsed = s.split_once('-').and_then(|(a, b)| Some((a.trim().parse::<T>().ok()?, b.trim().parse::<T>().ok()?)));
+    match parsed {
+        Some((a, b)) if a <= b => Ok((a, b)),
+        _ => anyhow::bail!("{what} `{s}`: want MIN-MAX with MIN <= MAX"),
+    }
 }
 
 struct Bars {
@@ -185,6 +228,33 @@ pub fn run(a: TrainArgs) -> Result<()> {
     config.relative_loss = !a.absolute_loss;
     config.max_train_frames = a.max_train_frames;
     config.max_val_frames = a.max_val_frames;
+    if let Some(px) = a.backbone_px {
+        config.model.backbone_px = px;
+    }
+    if let Some(x) = a.inputs {
+        config.model.extra = x;
+    }
+    match a.augment {
+        Some(OnOff::On) if !config.augment.enabled => config.augment = terramesh_refine::AugmentConfig::transfer(),
+        Some(OnOff::Off) => config.augment = terramesh_refine::AugmentConfig::default(),
+        _ => {}
+    }
+    let tuning = a.no_symmetries || a.no_photometric || a.points_range.is_some() || a.noise_range.is_some();
+    if tuning && !config.augment.enabled {
+        anyhow::bail!("--no-symmetries, --no-photometric, --points-range and --noise-range need --augment on (or the transfer preset)");
+    }
+    if a.no_symmetries {
+        config.augment.symmetries = false;
+    }
+    if a.no_photometric {
+        config.augment.photometric = terramesh_refine::augment::Photometric::none();
+    }
+    if let Some(r) = &a.points_range {
+        (config.augment.sparse.points_min, config.augment.sparse.points_max) = range(r, "--points-range")?;
+    }
+    if let Some(r) = &a.noise_range {
+        (config.augment.sparse.noise_scale_min, config.augment.sparse.noise_scale_max) = range(r, "--noise-range")?;
+    }
     config.validate()?;
     let threads = terramesh_refine::set_threads_from_cores();
     let device = a.device.device()?;
@@ -199,15 +269,17 @@ pub fn run(a: TrainArgs) -> Result<()> {
             .progress_chars("=> "),
     };
     eprintln!(
-        "training the {} refiner ({}, {} vertices, {} initial meshes, {} px backbone input) on {} with {threads} threads on {device:?}",
+        "training the {} refiner ({}, extra inputs {}, {} vertices, {} initial meshes, {} px backbone input, augmentation {}) on {} with {threads} threads on {device:?}",
         config.preset,
         config.model.channels.name(),
+        config.model.extra.name(),
         config.model.vertices(),
         config.model.initialiser.name(),
         config.model.backbone_px,
+        if config.augment.enabled { "on" } else { "off" },
         a.data.display()
     );
-    let train_set = load_split(&a.data, scale, "train", &config, config.max_train_frames, &bars)?;
+    let train_set = load_split_with(&a.data, scale, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
     let val_set = load_split(&a.data, scale, "val", &config, config.max_val_frames, &bars)?;
     eprintln!("{} training and {} validation keyframes", train_set.len(), val_set.len());
     let run = RunDir(a.out.clone());
