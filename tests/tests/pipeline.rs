@@ -393,8 +393,16 @@ fn bench_scores_every_column_and_map_deterministically() {
         assert!(mae < flat, "{row}");
         assert!(row["merged_mesh"]["coverage"].as_f64().unwrap() > 0.3, "{row}");
     }
+    // The refiner checks: every keyframe (noiseless here), shares in [0, 1], deterministic.
+    assert_eq!(a["refiner_checks"], b["refiner_checks"]);
+    let all = a["refiner_checks"]["rows"].as_array().unwrap().iter().find(|r| r[0] == "all").unwrap()[1].clone();
+    assert_eq!(all["keyframes"], 4, "{all}");
+    for key in ["harmed", "harmed_gated", "harmed_gated_global", "kept"] {
+        let v = all[key].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
     let md = std::fs::read_to_string(dir.path().join("a/results.md")).unwrap();
-    assert!(md.contains("## Table I") && md.contains("## The global map"), "{md}");
+    assert!(md.contains("## Table I") && md.contains("## The global map") && md.contains("## Refiner checks"), "{md}");
     let plot = image::open(dir.path().join("a/l2-vs-points.png")).unwrap();
     assert!(plot.width() > 500 && plot.height() > 300);
 }

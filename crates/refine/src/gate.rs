@@ -19,11 +19,12 @@
 //! between (t = `tolerance`), and the gated mesh is v = v_init + w (v_refined - v_init) (along the same ray
 //! when the model moves vertices along rays). Vertices with fewer than `min_points` sparse depths around
 //! them take the keyframe's global weight, the same rule over all its sparse depths; in `Global` mode every
-//! vertex takes it. The tolerance is in units of the noise: the initial mesh is fitted to these very
-//! points (it overfits their noise a little), so a mesh at the true surface scores about 0.5 above a mesh
-//! through the noisy points themselves (the mean of r^2 / 2 at r ~ N(0, sigma^2)); the default t = 0.5
-//! accepts what the noise cannot tell apart from an improvement and rejects what moves clearly away from
-//! the measurements.
+//! vertex takes it. The tolerance is in units of the noise (a mean cost increase of 0.5 is a mesh about
+//! one sigma further from the points). The default t = 0.1 was chosen on 26 held-out generated keyframes
+//! (the `train-cpu` test fixtures and both `sensat-tiny` splits, the bundled model): t = 0.5 / 0.25 / 0.1
+//! left 38 / 25 / 12 %, 11 / 11 / 0 % and 33 / 22 / 11 % of them more than 5 % worse than their initial
+//! mesh (ungated: 50, 22 and 33 %), while still keeping 33-48 % of the offsets
+//! (`examples/gate_sweep.rs`).
 
 use serde::{Deserialize, Serialize};
 use terramesh_init::DepthMeasurement;
@@ -102,7 +103,7 @@ impl Default for GateConfig {
             mode: GateMode::PerVertex,
             radius_cells: 2.0,
             min_points: 4,
-            tolerance: 0.5,
+            tolerance: 0.1,
             huber_k: 1.345,
             cap: 4.0,
             tail_slope: 0.1,

@@ -269,8 +269,11 @@ fn columns(a: &BenchArgs, ours: &Rc<Refiner>, device: Device, notes: &mut Vec<St
         for (name, g, label) in VARIANTS.iter().filter(|v| v.1 == grid) {
             let path = a.models.as_ref().map(|m| m.join(name).join("best"));
             let loaded = match &path {
+                // Every refiner column passes the same gate as ours (`--gate`; `off` for the paper's table).
                 Some(p) if crate::methods::check_model_file(p).is_ok() => Some(
-                    Refiner::load(p, device).with_context(|| format!("loading the variant {}", p.display()))?,
+                    Refiner::load(p, device)
+                        .with_context(|| format!("loading the variant {}", p.display()))?
+                        .with_gate(*ours.gate())?,
                 ),
                 _ => None,
             };
@@ -436,7 +439,7 @@ struct RefinerChecks {
 
 /// Runs [`terramesh_refine::checks::check_keyframe`] with the shipped (or `--model`) refiner on every
 /// keyframe of the split with noisy 1000-point sparse depths (the first of `--points` when 1000 is not
-/// among them).
+/// among them; the noiseless ones where a dataset has no noisy ones).
 fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &Rc<Refiner>) -> Result<RefinerChecks> {
     use terramesh_refine::checks::{CheckSummary, check_keyframe};
     let n = if a.points.contains(&1000) { 1000 } else { *a.points.first().context("--points is empty")? };
@@ -445,9 +448,19 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &Rc<Refiner>) -> Result<Refi
     let mut per_camera: BTreeMap<String, Vec<terramesh_refine::checks::KeyframeCheck>> = BTreeMap::new();
     let mut init: Option<(Camera, Initializer)> = None;
     let grid = ours.config().grid;
+    let mut clean = 0usize;
     for (seq, id) in &frames {
         bar.inc(1);
-        let Ok(sparse) = seq.read_sparse(id, n, true) else { continue };
+        let sparse = match seq.read_sparse(id, n, true) {
+            Ok(s) => s,
+            Err(_) => match seq.read_sparse(id, n, false) {
+                Ok(s) => {
+                    clean += 1;
+                    s
+                }
+                Err(_) => continue,
+            },
+        };
         let meas = measurements(&sparse);
         if meas.len() < terramesh_refine::train::MIN_SPARSE {
             continue;
@@ -470,7 +483,7 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &Rc<Refiner>) -> Result<Refi
     let all: Vec<_> = per_camera.values().flatten().copied().collect();
     let mut rows: Vec<(String, CheckSummary)> = per_camera.iter().map(|(k, v)| (k.clone(), CheckSummary::of(v))).collect();
     rows.push(("all".into(), CheckSummary::of(&all)));
-    Ok(RefinerChecks { points: n, noisy: true, rows })
+    Ok(RefinerChecks { points: n, noisy: clean == 0, rows })
 }
 
 /// Map rows: per test sequence and method (the original initialiser, the paper's best refiner, ours),

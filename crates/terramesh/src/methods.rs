@@ -155,7 +155,8 @@ pub struct ModelArgs {
     pub device: DeviceArg,
     /// Do-no-harm gate on the refiner's output: `per-vertex` keeps each vertex's refined offset only
     /// where the refined mesh agrees with the sparse depths around it at least as well as the initial
-    /// mesh; `global` decides once per keyframe; `off` takes the refiner's mesh as it comes.
+    /// mesh; `global` decides once per keyframe; `off` takes the refiner's mesh as it comes (`bench`
+    /// gates every refiner column alike: `off` gives the paper's Table I).
     #[arg(long, default_value = "per-vertex", value_name = "MODE")]
     pub gate: terramesh_refine::GateMode,
 }
