@@ -44,6 +44,8 @@ pub struct ModelSource {
     pub path: Option<PathBuf>,
     /// Where it runs.
     pub device: DeviceChoice,
+    /// The do-no-harm gate on its output (see `terramesh_refine::GateMode`).
+    pub gate: terramesh_refine::GateMode,
 }
 
 impl ModelSource {
@@ -66,7 +68,9 @@ impl ModelSource {
         terramesh_refine::set_threads_from_cores();
         let path = self.path();
         let device = self.device.device()?;
-        let refiner = Refiner::load(&path, device).map_err(|error| PipelineError::LoadModel { path, error })?;
+        let refiner = Refiner::load(&path, device)
+            .and_then(|r| r.with_gate(terramesh_refine::GateConfig { mode: self.gate, ..Default::default() }))
+            .map_err(|error| PipelineError::LoadModel { path, error })?;
         Ok(SharedRefiner::new(refiner))
     }
 
@@ -132,6 +136,11 @@ impl SharedRefiner {
         Ok(self.lock().refine(input)?)
     }
 
+    /// [`Refiner::refine_gated`]: the refined mesh behind the model's do-no-harm gate.
+    pub fn refine_gated(&self, input: &RefineInput<'_>) -> Result<terramesh_refine::Gated> {
+        Ok(self.lock().refine_gated(input)?)
+    }
+
     /// [`Refiner::prepare`].
     pub fn prepare(&self, input: &RefineInput<'_>) -> Result<PreparedInput> {
         Ok(self.lock().prepare(input)?)
@@ -153,7 +162,7 @@ mod tests {
         let stem = dir.path().join("m");
         let e = check_model_file(&stem).unwrap_err().to_string();
         assert_eq!(e, format!("{}: no such refiner checkpoint file", dir.path().join("m.safetensors").display()));
-        let source = ModelSource { path: Some(stem), device: DeviceChoice::Cpu };
+        let source = ModelSource { path: Some(stem), device: DeviceChoice::Cpu, ..Default::default() };
         assert!(!source.available());
         assert_eq!(default_method(true, &source), Method::Init);
         assert!(source.load_for(&[Method::Init, Method::Sdtri]).unwrap().is_none());
@@ -162,7 +171,7 @@ mod tests {
 
     #[test]
     fn the_bundled_model_loads_on_the_cpu() {
-        let source = ModelSource { path: Some(terramesh_refine::bundled_model()), device: DeviceChoice::Cpu };
+        let source = ModelSource { path: Some(terramesh_refine::bundled_model()), device: DeviceChoice::Cpu, ..Default::default() };
         assert!(source.available());
         assert_eq!(default_method(true, &source), Method::Refine);
         assert_eq!(default_method(false, &source), Method::Init);

@@ -79,10 +79,10 @@ impl Reconstructor {
             let init = self.initializer.as_mut().expect("refine has an initialiser");
             let initial = init.initialize(measurements, &self.config)?;
             let mask = measurement_mask(measurements, &self.camera);
-            let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask };
-            let refined = refiner.refine(&input)?;
-            let moved = refined
-                .mesh()
+            let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask, sparse: measurements };
+            let gated = refiner.refine_gated(&input)?;
+            let moved = gated
+                .mesh
                 .vertices
                 .iter()
                 .zip(&initial.mesh.vertices)
@@ -90,11 +90,12 @@ impl Reconstructor {
                 .sum::<f64>()
                 / initial.mesh.vertices.len().max(1) as f64;
             let note = format!(
-                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh",
-                refined.stages.len(),
-                refiner.device()
+                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh; {}",
+                gated.refined.stages.len(),
+                refiner.device(),
+                gated.report.summary()
             );
-            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: refined.mesh().clone(), note });
+            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: gated.mesh, note });
         }
         match &mut self.initializer {
             None => {

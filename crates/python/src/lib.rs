@@ -275,10 +275,11 @@ struct PyRefiner {
 #[pymethods]
 impl PyRefiner {
     #[new]
-    #[pyo3(signature = (path=None, device="auto"))]
-    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str) -> PyResult<Self> {
+    #[pyo3(signature = (path=None, device="auto", gate="per-vertex"))]
+    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str, gate: &str) -> PyResult<Self> {
         let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
-        let source = ModelSource { path, device };
+        let gate = gate.parse::<terramesh_refine::GateMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let source = ModelSource { path, device, gate };
         Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
     }
 
@@ -289,7 +290,8 @@ impl PyRefiner {
     }
 
     /// Refines an initial grid mesh (`initialize(sparse, camera, grid=refiner.grid)`'s V), as
-    /// `terramesh reconstruct --method refine` does after its initialiser.
+    /// `terramesh reconstruct --method refine` does after its initialiser, behind the model's do-no-harm
+    /// gate (`gate` of the constructor: "per-vertex", "global" or "off").
     ///
     /// rgb: (H, W, 3) uint8; sparse: (H, W) float64 metres, 0 = none (its pixels are the distance
     /// transform's mask); V: (grid * grid, 3) float64 camera frame. Returns V (grid * grid, 3) float64.
@@ -312,8 +314,8 @@ impl PyRefiner {
                 let initial = TriMesh::new(verts, faces)?;
                 let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
                 let mask = terramesh_pipeline::measurement_mask(&measurements, &camera);
-                let input = terramesh_refine::RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask };
-                Ok(refiner.refine(&input)?.mesh().clone())
+                let input = terramesh_refine::RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
+                Ok(refiner.refine_gated(&input)?.mesh)
             })
             .map_err(err)?;
         Ok(mesh_arrays(py, &out).0)
@@ -392,7 +394,7 @@ impl PyMap {
     #[pyo3(signature = (out_dir, preview=false))]
     fn write(&self, py: Python<'_>, out_dir: PathBuf, preview: bool) -> PyResult<Vec<PathBuf>> {
         let map = &self.inner;
-        let options = ExportOptions { preview, merged_mesh: map.config().keep_merged_mesh };
+        let options = ExportOptions { preview, merged_mesh: map.config().keep_merged_mesh, cog: false };
         py.detach(move || {
             std::fs::create_dir_all(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
             terramesh_map::write_outputs(map, &out_dir, &options, &terramesh_map::NoProgress).map(|r| r.files).map_err(|e| e.to_string())

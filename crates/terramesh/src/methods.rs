@@ -160,6 +160,12 @@ pub struct ModelArgs {
     /// Device of the refiner: `cpu`, `cuda` or `auto` (CUDA when available).
     #[arg(long, default_value = "auto")]
     pub device: DeviceArg,
+    /// Do-no-harm gate on the refiner's output: `per-vertex` keeps each vertex's refined offset only
+    /// where the refined mesh agrees with the sparse depths around it at least as well as the initial
+    /// mesh; `global` decides once per keyframe; `off` takes the refiner's mesh as it comes (`bench`
+    /// gates every refiner column alike: `off` gives the paper's Table I).
+    #[arg(long, default_value = "per-vertex", value_name = "MODE")]
+    pub gate: terramesh_refine::GateMode,
 }
 
 /// `--device` values.
@@ -192,7 +198,7 @@ impl DeviceArg {
 impl ModelArgs {
     /// The pipeline's model source.
     pub fn source(&self) -> ModelSource {
-        ModelSource { path: self.model.clone(), device: self.device.choice() }
+        ModelSource { path: self.model.clone(), device: self.device.choice(), gate: self.gate }
     }
 
     /// The checkpoint path this resolves to.

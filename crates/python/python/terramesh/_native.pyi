@@ -61,9 +61,15 @@ def l3(v: F64, f: U32, camera: Camera, depth: F64, samples: int = 10000, seed: i
     """Symmetric Euclidean chamfer (metres) against the pseudo-GT mesh of depth (H, W) float64."""
 
 class Refiner:
-    """The learned refiner; path=None loads $TERRAMESH_MODEL or the bundled model."""
+    """The learned refiner; path=None loads $TERRAMESH_MODEL or the bundled model. Its output passes the
+    do-no-harm gate (gate="per-vertex", "global" or "off"), as every terramesh command's does."""
 
-    def __init__(self, path: str | PathLike[str] | None = None, device: Literal["auto", "cpu", "cuda"] = "auto") -> None: ...
+    def __init__(
+        self,
+        path: str | PathLike[str] | None = None,
+        device: Literal["auto", "cpu", "cuda"] = "auto",
+        gate: Literal["per-vertex", "global", "off"] = "per-vertex",
+    ) -> None: ...
     @property
     def grid(self) -> int:
         """Grid vertices per side of the meshes this model refines."""
