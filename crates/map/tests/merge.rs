@@ -64,7 +64,7 @@ fn map_of(keyframes: &[Keyframe], keys: impl IntoIterator<Item = usize>) -> Map 
 /// Every exported file's bytes.
 fn exports(map: &Map) -> Vec<(String, Vec<u8>)> {
     let dir = tempfile::tempdir().unwrap();
-    write_outputs(map, dir.path(), &ExportOptions { preview: true, merged_mesh: false }, &NoProgress).unwrap();
+    write_outputs(map, dir.path(), &ExportOptions { preview: true, merged_mesh: false, cog: false }, &NoProgress).unwrap();
     let mut files: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().path()).collect();
     files.sort();
     files.into_iter().map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap())).collect()
