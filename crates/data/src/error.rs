@@ -11,6 +11,18 @@ pub enum DataError {
         /// The file that was looked for.
         path: PathBuf,
     },
+    /// A sequence folder that was asked for is not there.
+    #[error("{path}: no such sequence folder")]
+    NoSequence {
+        /// The folder.
+        path: PathBuf,
+    },
+    /// A folder is not a sequence of the dataset layout.
+    #[error("{path}: not a sequence folder (it has no Images/)")]
+    NotASequence {
+        /// The folder.
+        path: PathBuf,
+    },
     /// A file or folder could not be read or written.
     #[error("{path}: {error}")]
     Io {

@@ -133,6 +133,17 @@ pub struct Sequence {
     depth_scale: f64,
 }
 
+/// Checks that `dir` is a sequence folder of the layout (it exists and has `Images/`).
+pub fn check_sequence_dir(dir: &Path) -> Result<()> {
+    if !dir.is_dir() {
+        return Err(DataError::NoSequence { path: dir.to_path_buf() });
+    }
+    if !dir.join(dirs::IMAGES).is_dir() {
+        return Err(DataError::NotASequence { path: dir.to_path_buf() });
+    }
+    Ok(())
+}
+
 impl Sequence {
     /// Opens an existing sequence folder (it must contain `Images/`).
     pub fn open(dir: impl AsRef<Path>, depth_scale: f64) -> Result<Self> {
@@ -147,10 +158,7 @@ impl Sequence {
 
     fn open_in_split(dir: &Path, split: &str, depth_scale: f64) -> Result<Self> {
         image_io::check_scale(depth_scale)?;
-        let images = dir.join(dirs::IMAGES);
-        if !images.is_dir() {
-            return Err(DataError::Missing { path: images });
-        }
+        check_sequence_dir(dir)?;
         Ok(Self::at(dir, split, depth_scale))
     }
 

@@ -91,12 +91,7 @@ pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize)
     };
     let Some(source) = source else {
         let Some(seq) = seq else { bail!("give a sequence folder, --colmap MODEL_DIR or --opensfm DIR") };
-        if !seq.is_dir() {
-            bail!("{}: no such sequence folder", seq.display());
-        }
-        if !seq.join("Images").is_dir() {
-            bail!("{}: not a sequence folder (it has no Images/)", seq.display());
-        }
+        terramesh_data::layout::check_sequence_dir(seq)?;
         let georef = if args.crs == CrsArg::Local { None } else { GeorefSidecar::read(seq)?.filter(|g| g.epsg.is_some()) };
         return Ok(Prepared { seq_dir: seq.to_path_buf(), depth_scale: None, georef, _cleanup: None });
     };
