@@ -151,6 +151,12 @@ pub enum IngestError {
         /// Why.
         reason: String,
     },
+    /// Structure from motion (the pycolmap subprocess) failed.
+    #[error("structure from motion: {message}")]
+    Sfm {
+        /// What failed.
+        message: String,
+    },
     /// An error of the dataset layout while writing the sequence.
     #[error(transparent)]
     Data(#[from] terramesh_data::DataError),

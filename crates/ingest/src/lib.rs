@@ -20,6 +20,7 @@ pub mod gps;
 pub mod keyframes;
 pub mod opensfm;
 mod reconstruction;
+pub mod sfm;
 pub mod utm;
 
 pub use camera_model::CameraModel;

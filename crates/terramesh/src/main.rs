@@ -10,6 +10,7 @@ mod ingest_cmd;
 mod map_cmd;
 mod metrics;
 mod methods;
+mod sfm_cmd;
 mod train;
 
 use std::path::PathBuf;
@@ -44,6 +45,9 @@ enum Command {
     /// Reconstruct every keyframe of a sequence, move it to the world frame and fuse it into the global
     /// map: merged mesh (GLB), fused DSM (GeoTIFF + variance + JSON sidecar, GLB terrain), orthophoto.
     Map(map_cmd::MapArgs),
+    /// Structure from motion (COLMAP through pycolmap) on a folder of drone images into WORKDIR/sparse/0,
+    /// resuming a killed run; with --map it goes on into `terramesh map` (WORKDIR/map).
+    Sfm(sfm_cmd::SfmArgs),
     /// Draw the paper's Fig. 4 for some keyframes: RGB, sparse depth, SD-tri, initialised, ground truth.
     Figure(figure::FigureArgs),
     /// Where TerraMesh stands: the paper's Table I on a dataset's test split (every column of the paper
@@ -112,6 +116,7 @@ fn main() {
         Command::Evaluate(a) => evaluate::run(a),
         Command::Train(a) => train::run(a),
         Command::Map(a) => map_cmd::run(a),
+        Command::Sfm(a) => sfm_cmd::run(a),
         Command::Figure(a) => figure::run(a),
         Command::Bench(a) => bench::run(a),
     };
