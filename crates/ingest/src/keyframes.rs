@@ -25,12 +25,83 @@ pub struct KeyframeOptions {
     pub min_track_length: usize,
     /// Largest mean reprojection error of a point that gives a depth, pixels of the original image.
     pub max_error_px: f64,
+    /// Which registered images become keyframes.
+    pub selection: Selection,
 }
 
 impl Default for KeyframeOptions {
     fn default() -> Self {
-        Self { width: Some(512), min_track_length: 3, max_error_px: 2.0 }
+        Self { width: Some(512), min_track_length: 3, max_error_px: 2.0, selection: Selection::All }
     }
+}
+
+/// Which registered images of a flight become keyframes.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub enum Selection {
+    /// Every registered image.
+    All,
+    /// By baseline and overlap, in name (capture) order: the first image is a keyframe, and a later
+    /// image becomes the next one when its baseline to the last keyframe reaches
+    /// `min_baseline_ratio` x that keyframe's median depth, or when it shares fewer than
+    /// `max_overlap` of the last keyframe's 3-D points. Dense flights (a photo every metre or two)
+    /// then give keyframes that each add new ground.
+    Auto {
+        /// Baseline that makes a keyframe, as a fraction of the last keyframe's median depth.
+        min_baseline_ratio: f64,
+        /// Shared fraction of the last keyframe's points below which an image is a keyframe.
+        max_overlap: f64,
+    },
+}
+
+impl Selection {
+    /// `auto` with its defaults: a keyframe every 20 % of the flying height, or where fewer than 60 %
+    /// of the last keyframe's points are still seen.
+    pub fn auto() -> Self {
+        Self::Auto { min_baseline_ratio: 0.2, max_overlap: 0.6 }
+    }
+}
+
+/// The registered images of `rec` that `selection` keeps as keyframes, in name order.
+pub fn select_keyframes(rec: &Reconstruction, selection: Selection) -> Result<Vec<u32>> {
+    let ids = rec.registered();
+    let Selection::Auto { min_baseline_ratio, max_overlap } = selection else { return Ok(ids) };
+    if !(min_baseline_ratio > 0.0 && min_baseline_ratio.is_finite()) {
+        return Err(IngestError::bad_parameter("keyframe baseline ratio", min_baseline_ratio, "must be finite and > 0"));
+    }
+    if !(0.0..=1.0).contains(&max_overlap) {
+        return Err(IngestError::bad_parameter("keyframe overlap", max_overlap, "must be in [0, 1]"));
+    }
+    let observed = |id: u32| -> std::collections::BTreeSet<u64> { rec.images[&id].points2d.iter().filter_map(|p| p.point3d_id).collect() };
+    let median_depth = |id: u32, points: &std::collections::BTreeSet<u64>| -> Option<f64> {
+        let pose = rec.images[&id].world_from_camera?;
+        let camera_from_world = pose.inverse();
+        let mut z: Vec<f64> = points.iter().filter_map(|p| rec.points.get(p)).map(|p| camera_from_world.transform_point(p.xyz).z).filter(|z| *z > 0.0).collect();
+        if z.is_empty() {
+            return None;
+        }
+        z.sort_by(f64::total_cmp);
+        Some(z[z.len() / 2])
+    };
+    let mut out = Vec::new();
+    let mut last: Option<(u32, std::collections::BTreeSet<u64>, Option<f64>)> = None;
+    for id in ids {
+        let points = observed(id);
+        let keep = match &last {
+            None => true,
+            Some((k, kp, depth)) => {
+                let baseline = (rec.images[&id].centre().unwrap_or_default() - rec.images[k].centre().unwrap_or_default()).length();
+                let far = depth.is_some_and(|d| baseline >= min_baseline_ratio * d);
+                let shared = if kp.is_empty() { 0.0 } else { kp.intersection(&points).count() as f64 / kp.len() as f64 };
+                far || shared < max_overlap
+            }
+        };
+        if keep {
+            let depth = median_depth(id, &points);
+            out.push(id);
+            last = Some((id, points, depth));
+        }
+    }
+    Ok(out)
 }
 
 /// One keyframe: what `terramesh map` needs of an image.
@@ -155,12 +226,13 @@ pub fn keyframes(rec: &Reconstruction, model_path: &Path, images_dir: Option<&Pa
     if !(options.max_error_px >= 0.0) {
         return Err(IngestError::bad_parameter("max reprojection error", options.max_error_px, "must be >= 0 px"));
     }
-    let ids = rec.registered();
-    let Some(&first) = ids.first() else {
+    let Some(&first) = rec.registered().first() else {
         return Err(IngestError::NoRegisteredImages { path: model_path.to_path_buf() });
     };
+    // Sizes are checked over every registered image, so the answer does not depend on the selection.
+    let all = rec.registered();
     let cam0 = rec.cameras[&rec.images[&first].camera_id];
-    for &id in &ids {
+    for &id in &all {
         let c = rec.cameras[&rec.images[&id].camera_id];
         if (c.width, c.height) != (cam0.width, cam0.height) {
             return Err(IngestError::MixedImageSizes {
@@ -173,6 +245,7 @@ pub fn keyframes(rec: &Reconstruction, model_path: &Path, images_dir: Option<&Pa
             });
         }
     }
+    let ids = select_keyframes(rec, options.selection)?;
     let mut out = Vec::with_capacity(ids.len());
     for id in ids {
         let image = &rec.images[&id];
@@ -269,6 +342,46 @@ pub fn write_sequence(keyframes: &[Keyframe], root: &Path, split: &str, name: &s
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// 20 nadir images 1 m apart along x at 50 m over a ground grid, each seeing the points within
+    /// 25 m of its centre in x (51 columns of points).
+    fn dense_flight() -> Reconstruction {
+        use crate::{ModelImage, Point2D, Point3D};
+        use terramesh_mesh::glam::{DMat3, DVec2, DVec3};
+        let mut rec = Reconstruction::default();
+        let mut pid = 0u64;
+        let mut ground = Vec::new();
+        for gx in -30..=50 {
+            for gy in -10..=10 {
+                pid += 1;
+                ground.push((pid, DVec3::new(gx as f64, 2.0 * gy as f64, 0.0)));
+                rec.points.insert(pid, Point3D { xyz: DVec3::new(gx as f64, 2.0 * gy as f64, 0.0), rgb: [0; 3], error_px: 0.5, track: Vec::new() });
+            }
+        }
+        for i in 0..20u32 {
+            let x = i as f64;
+            let pose = Pose::new(DMat3::from_diagonal(DVec3::new(1.0, -1.0, -1.0)), DVec3::new(x, 0.0, 50.0)).unwrap();
+            let points2d = ground.iter().filter(|(_, p)| (p.x - x).abs() <= 25.0).map(|(id, _)| Point2D { xy: DVec2::ZERO, point3d_id: Some(*id) }).collect();
+            rec.images.insert(i + 1, ModelImage { name: format!("DJI_{i:04}.JPG"), camera_id: 1, world_from_camera: Some(pose), points2d });
+        }
+        rec
+    }
+
+    #[test]
+    fn auto_keyframes_follow_the_baseline_and_the_overlap() {
+        let rec = dense_flight();
+        assert_eq!(select_keyframes(&rec, Selection::All).unwrap(), (1..=20).collect::<Vec<u32>>());
+        // Baseline: 0.25 x 50 m = 12.5 m, so x = 0 and 13 (the overlap, 38 / 51, stays above 0.6).
+        let by_baseline = Selection::Auto { min_baseline_ratio: 0.25, max_overlap: 0.6 };
+        assert_eq!(select_keyframes(&rec, by_baseline).unwrap(), vec![1, 14]);
+        // Overlap: (51 - s) / 51 < 0.9 first at s = 6 m: x = 0, 6, 12, 18.
+        let by_overlap = Selection::Auto { min_baseline_ratio: 10.0, max_overlap: 0.9 };
+        assert_eq!(select_keyframes(&rec, by_overlap).unwrap(), vec![1, 7, 13, 19]);
+        // The defaults on this flight: 10 m baseline.
+        assert_eq!(select_keyframes(&rec, Selection::auto()).unwrap(), vec![1, 11]);
+        assert!(select_keyframes(&rec, Selection::Auto { min_baseline_ratio: 0.0, max_overlap: 0.6 }).unwrap_err().to_string().contains("must be finite and > 0"));
+        assert!(select_keyframes(&rec, Selection::Auto { min_baseline_ratio: 0.2, max_overlap: 1.5 }).unwrap_err().to_string().contains("[0, 1]"));
+    }
 
     /// A smooth pattern on the normalised image plane (a scene seen by every camera the same way).
     fn pattern(n: DVec2) -> f64 {

@@ -25,7 +25,7 @@ pub mod utm;
 
 pub use camera_model::CameraModel;
 pub use error::{IngestError, Result};
-pub use keyframes::{Keyframe, KeyframeOptions, keyframes, write_sequence};
+pub use keyframes::{Keyframe, KeyframeOptions, Selection, keyframes, select_keyframes, write_sequence};
 pub use reconstruction::{ModelCamera, ModelImage, Point2D, Point3D, Reconstruction};
 pub use utm::UtmZone;
 pub use georef::{Georeference, georeference};

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Result, bail};
-use terramesh_ingest::{CrsChoice, FlightOptions, GeorefSidecar, KeyframeOptions, Source, ingest_flight};
+use terramesh_ingest::{CrsChoice, FlightOptions, GeorefSidecar, KeyframeOptions, Selection, Source, ingest_flight};
 
 /// Options of `terramesh map` for real flights.
 #[derive(clap::Args, Clone, Debug)]
@@ -34,9 +34,23 @@ pub struct IngestArgs {
     /// Largest mean reprojection error of a point that gives a sparse depth, pixels.
     #[arg(long, default_value_t = 2.0, value_name = "PX")]
     pub max_error_px: f64,
+    /// Which registered images become keyframes: `all`, or `auto` (in capture order, a new keyframe
+    /// once the baseline to the last reaches 20 % of its median depth or fewer than 60 % of its points
+    /// are still seen; for dense flights).
+    #[arg(long, default_value = "all")]
+    pub keyframes: KeyframesArg,
     /// Write the DSM and variance as cloud-optimised GeoTIFFs (internal overviews).
     #[arg(long)]
     pub cog: bool,
+}
+
+/// `--keyframes` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum KeyframesArg {
+    /// Every registered image.
+    All,
+    /// By baseline and overlap.
+    Auto,
 }
 
 /// `--crs` values.
@@ -129,7 +143,15 @@ pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize)
     let _ = std::fs::remove_dir_all(&root);
     let cleanup = Cleanup(root.clone());
     let options = FlightOptions {
-        keyframes: KeyframeOptions { width: Some(args.width), min_track_length: args.min_track_length, max_error_px: args.max_error_px },
+        keyframes: KeyframeOptions {
+            width: Some(args.width),
+            min_track_length: args.min_track_length,
+            max_error_px: args.max_error_px,
+            selection: match args.keyframes {
+                KeyframesArg::All => Selection::All,
+                KeyframesArg::Auto => Selection::auto(),
+            },
+        },
         crs: if args.crs == CrsArg::Local { CrsChoice::Local } else { CrsChoice::Auto },
         points,
         ..FlightOptions::default()

@@ -200,7 +200,7 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
     }
     let sim = terramesh_ingest::align::umeyama(&src, &dst).unwrap();
     let moved = rec.transformed(sim.scale, sim.rotation, sim.translation);
-    let options = terramesh_ingest::KeyframeOptions { width: Some(256), min_track_length: 2, max_error_px: 2.0 };
+    let options = terramesh_ingest::KeyframeOptions { width: Some(256), min_track_length: 2, ..Default::default() };
     let kf = terramesh_ingest::keyframes(&moved, &work.join("sparse/0"), Some(&images), &options).unwrap();
     let kp_seq = terramesh_ingest::write_sequence(&kf, &root.join("kp"), "test", "flight", 1000, 100.0).unwrap();
     // No ground-truth depth, as for the flight (0 = no data).
@@ -212,6 +212,15 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
     let kp = root.join("known_poses_sfm");
     let run = terramesh(&["map", s(&kp_seq), "--out", s(&kp), "--method", "init", "--depth-scale", "100", "--resolution", "0.2"]);
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+
+    // --keyframes auto maps the images that the baseline-and-overlap rule selects.
+    let auto = root.join("auto");
+    let run = terramesh(&["map", "--colmap", s(&work.join("sparse/0")), "--images", s(&images), "--keyframes", "auto", "--method", "init", "--width", "128", "--out", s(&auto)]);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(auto.join("report.json")).unwrap()).unwrap();
+    let selected = terramesh_ingest::select_keyframes(&rec, terramesh_ingest::Selection::auto()).unwrap();
+    println!("--keyframes auto: {} of {} images", selected.len(), rec.registered().len());
+    assert_eq!(report["frames"], selected.len());
 
     let maps = serde_json::json!([
         ["gps", map.join("dsm.tif"), ORIGIN[0], ORIGIN[1], ORIGIN[2]],
