@@ -20,7 +20,8 @@ fuzz/seeds/<target>; a crash, a timeout (10 s per input) or an input using more 
 leaves the input in fuzz/artifacts/<target> and fails. Prints per target the executions, seconds and
 libFuzzer's final coverage (cov, ft).
 
-Targets: depth_png, sparse_png, cams, obj, ply, glb, manifest, refiner_config. refiner_config links
+Targets: depth_png, sparse_png, cams, obj, ply, glb, manifest, colmap_bin, colmap_text, opensfm,
+refiner_config. refiner_config links
 libtorch (through terramesh-refine), whose build takes longer than all the others together; --no-refine
 leaves it out.
 
@@ -32,7 +33,7 @@ TERRAMESH_FUZZ_SECS seconds (default 15) with seed 1 unless TERRAMESH_SKIP_FUZZ=
 ";
 
 /// Every target of `fuzz/Cargo.toml`, in the order they run.
-pub const TARGETS: [&str; 8] = ["depth_png", "sparse_png", "cams", "obj", "ply", "glb", "manifest", "refiner_config"];
+pub const TARGETS: [&str; 11] = ["depth_png", "sparse_png", "cams", "obj", "ply", "glb", "manifest", "colmap_bin", "colmap_text", "opensfm", "refiner_config"];
 
 /// The target that needs the fuzz crate's `refine` feature (libtorch).
 const REFINE_TARGET: &str = "refiner_config";

@@ -7,7 +7,7 @@
 //! similarity that puts a reconstruction's camera centres onto their GPS positions.
 //!
 //! This crate reads and converts; it reconstructs nothing itself (structure from motion is COLMAP's,
-//! driven elsewhere), knows nothing of libtorch, and never panics on a malformed file: every bad input
+//! which [`sfm`] drives through pycolmap in a Python subprocess), knows nothing of libtorch, and never panics on a malformed file: every bad input
 //! is one [`IngestError`] naming the file and the rule it broke.
 
 pub mod align;

@@ -472,3 +472,36 @@ fn corrupted_opensfm_projects_give_errors_never_panics() {
     }
     assert!(rejected > 200, "{rejected}");
 }
+
+/// The committed seeds of the fuzz targets (`fuzz/seeds/{colmap_bin,colmap_text,opensfm}`, framed as
+/// the targets read them) are valid inputs, so fuzzing starts from the readers' accepting paths.
+#[test]
+fn the_fuzz_seeds_are_valid_models() {
+    use terramesh_ingest::colmap::{parse_binary, parse_text};
+    use terramesh_ingest::opensfm::parse_opensfm;
+    let seeds = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/seeds");
+    let files = |t: &str| -> Vec<Vec<u8>> {
+        let mut v: Vec<_> = std::fs::read_dir(seeds.join(t)).unwrap().map(|e| std::fs::read(e.unwrap().path()).unwrap()).collect();
+        v.sort();
+        v
+    };
+    let (bins, texts, odm) = (files("colmap_bin"), files("colmap_text"), files("opensfm"));
+    assert_eq!((bins.len(), texts.len(), odm.len()), (2, 2, 1));
+    let dir = Path::new("seed");
+    for b in &bins {
+        let a = u32::from_le_bytes(b[0..4].try_into().unwrap()) as usize;
+        let n = u32::from_le_bytes(b[4..8].try_into().unwrap()) as usize;
+        let rec = parse_binary(&b[8..8 + a], &b[8 + a..8 + a + n], &b[8 + a + n..], dir).unwrap();
+        assert_eq!((rec.registered().len(), rec.images.len(), rec.points.len()), (2, 2, 6));
+    }
+    for t in &texts {
+        let t = std::str::from_utf8(t).unwrap();
+        let p: Vec<&str> = t.splitn(3, '\0').collect();
+        let rec = parse_text(p[0], p[1], p[2], dir).unwrap();
+        assert_eq!((rec.registered().len(), rec.points.len()), (2, 6));
+    }
+    let t = std::str::from_utf8(&odm[0]).unwrap();
+    let (json, tracks) = t.split_once('\0').unwrap();
+    let rec = parse_opensfm(json, tracks, dir).unwrap();
+    assert_eq!((rec.registered().len(), rec.points.len()), (2, 6));
+}
