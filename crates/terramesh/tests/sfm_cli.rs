@@ -87,7 +87,12 @@ fn generate(out: &Path) -> PathBuf {
     c.seed = 5;
     c.splits = vec![SplitSpec::new("test", 1)];
     c.camera = CameraSpec::sensat().resized(256, 256);
-    c.trajectory = TrajectorySpec { per_row: 3, rows: 3, ..c.trajectory };
+    // TERRAMESH_SFM_TEST_GRID=PERxROWS flies a longer sweep (timings for the notes; the test uses 3 x 3).
+    let (per_row, rows) = std::env::var("TERRAMESH_SFM_TEST_GRID")
+        .ok()
+        .and_then(|g| g.split_once('x').and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?))))
+        .unwrap_or((3, 3));
+    c.trajectory = TrajectorySpec { per_row, rows, ..c.trajectory };
     c.sparse_counts = vec![1000];
     c.sfm = None;
     generate_dataset(&c, out, &NoProgress).unwrap();
