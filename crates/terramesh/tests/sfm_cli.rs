@@ -156,6 +156,7 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
 
     // A run killed once its features are extracted resumes from them.
     let work = root.join("work");
+    let t = Instant::now();
     let mut child = Command::new(env!("CARGO_BIN_EXE_terramesh"))
         .args(["sfm", s(&images), "--out", s(&work), "--threads", "2", "--fix-intrinsics", "--peak-threshold", "0.001"])
         .stdout(Stdio::null())
@@ -168,11 +169,12 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
     }
     child.kill().unwrap();
     child.wait().unwrap();
+    println!("first sfm run, killed once features.db appeared: {:.1} s", t.elapsed().as_secs_f64());
     assert!(work.join("features.db").is_file(), "features were not written");
     std::thread::sleep(Duration::from_millis(200));
 
     let t = Instant::now();
-    let run = terramesh(&["sfm", s(&images), "--out", s(&work), "--threads", "2", "--fix-intrinsics", "--peak-threshold", "0.001", "--map", "--", "--method", "init", "--width", "256", "--resolution", "0.2", "--min-track-length", "2"]);
+    let run = terramesh(&["sfm", s(&images), "--out", s(&work), "--threads", "2", "--fix-intrinsics", "--peak-threshold", "0.001", "--map", "--", "--method", "init", "--width", "256", "--resolution", "0.2"]);
     let wall = t.elapsed().as_secs_f64();
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "{err}");
@@ -205,7 +207,7 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
     }
     let sim = terramesh_ingest::align::umeyama(&src, &dst).unwrap();
     let moved = rec.transformed(sim.scale, sim.rotation, sim.translation);
-    let options = terramesh_ingest::KeyframeOptions { width: Some(256), min_track_length: 2, ..Default::default() };
+    let options = terramesh_ingest::KeyframeOptions { width: Some(256), ..Default::default() };
     let kf = terramesh_ingest::keyframes(&moved, &work.join("sparse/0"), Some(&images), &options).unwrap();
     let kp_seq = terramesh_ingest::write_sequence(&kf, &root.join("kp"), "test", "flight", 1000, 100.0).unwrap();
     // No ground-truth depth, as for the flight (0 = no data).
