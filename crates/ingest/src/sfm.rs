@@ -13,7 +13,7 @@ use crate::{IngestError, Result};
 pub const SFM_FOLDER_SCRIPT: &str = include_str!("../python/sfm_folder.py");
 
 /// Image file extensions taken from a folder (case-insensitive).
-pub const IMAGE_EXTENSIONS: [&str; 4] = ["jpg", "jpeg", "png", "tif"];
+pub const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
 
 /// How image pairs are chosen for matching.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -200,7 +200,7 @@ pub fn run_sfm(
     let images = list_images(image_dir)?;
     if images.len() < 2 {
         return Err(IngestError::Sfm {
-            message: format!("{}: {} image(s) (.jpg, .jpeg, .png, .tif); structure from motion needs at least 2", image_dir.display(), images.len()),
+            message: format!("{}: {} image(s) (.jpg, .jpeg, .png, .tif, .tiff); structure from motion needs at least 2", image_dir.display(), images.len()),
         });
     }
     if !(options.peak_threshold > 0.0 && options.peak_threshold < 1.0) {

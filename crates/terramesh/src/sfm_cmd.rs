@@ -14,7 +14,7 @@ use terramesh_ingest::sfm::{Matching, SfmEvent, SfmOptions, run_sfm};
 /// Options of `terramesh sfm`.
 #[derive(clap::Args)]
 pub struct SfmArgs {
-    /// Folder of the flight's images (.jpg, .jpeg, .png, .tif), taken in name order.
+    /// Folder of the flight's images (.jpg, .jpeg, .png, .tif, .tiff), taken in name order.
     #[arg(value_name = "IMAGES_DIR")]
     pub images: PathBuf,
     /// Work folder: `features.db`, `database.db`, `sparse/0` (the COLMAP model), `sfm.log`, and with
