@@ -7,7 +7,7 @@
 //! similarity that puts a reconstruction's camera centres onto their GPS positions.
 //!
 //! This crate reads and converts; it reconstructs nothing itself (structure from motion is COLMAP's,
-//! driven elsewhere), knows nothing of libtorch, and never panics on a malformed file: every bad input
+//! which [`sfm`] drives through pycolmap in a Python subprocess), knows nothing of libtorch, and never panics on a malformed file: every bad input
 //! is one [`IngestError`] naming the file and the rule it broke.
 
 pub mod align;
@@ -20,11 +20,12 @@ pub mod gps;
 pub mod keyframes;
 pub mod opensfm;
 mod reconstruction;
+pub mod sfm;
 pub mod utm;
 
 pub use camera_model::CameraModel;
 pub use error::{IngestError, Result};
-pub use keyframes::{Keyframe, KeyframeOptions, keyframes, write_sequence};
+pub use keyframes::{Keyframe, KeyframeOptions, Selection, keyframes, select_keyframes, write_sequence};
 pub use reconstruction::{ModelCamera, ModelImage, Point2D, Point3D, Reconstruction};
 pub use utm::UtmZone;
 pub use georef::{Georeference, georeference};
