@@ -39,5 +39,5 @@ mod raster;
 pub use error::{MapError, Result};
 pub use export::{DsmSidecar, ExportOptions, ExportReport, NoProgress, Progress, write_outputs};
 pub use fusion::{Fusion, FusionParams, View};
-pub use map::{InsertStats, Map, MapConfig, TILE_CELLS};
+pub use map::{GateSamples, InsertStats, Map, MapConfig, TILE_CELLS};
 pub use raster::DsmRaster;

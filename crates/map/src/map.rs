@@ -180,13 +180,14 @@ pub struct Map {
     frames: usize,
     scratch: FrameRaster,
     finalised: OnceLock<Finalised>,
+    pinned_factors: Option<BTreeMap<u32, f64>>,
 }
 
 impl Map {
     /// An empty map.
     pub fn new(config: MapConfig) -> Result<Self> {
         config.validate()?;
-        Ok(Self { config, tiles: HashMap::new(), merged: TriMesh::default(), frames: 0, scratch: FrameRaster::default(), finalised: OnceLock::new() })
+        Ok(Self { config, tiles: HashMap::new(), merged: TriMesh::default(), frames: 0, scratch: FrameRaster::default(), finalised: OnceLock::new(), pinned_factors: None })
     }
 
     /// Its configuration.
@@ -423,7 +424,7 @@ impl Map {
     /// The robust map's estimates (made once after each change).
     fn finalised(&self) -> &Finalised {
         self.finalised.get_or_init(|| {
-            let factors = self.frame_factors();
+            let factors = self.pinned_factors.clone().unwrap_or_else(|| self.gate_samples().factors(&self.config.params));
             let gate = self.config.params.gate_sigmas;
             let factor = |k: u32| factors.get(&k).copied().unwrap_or(1.0);
             let tiles = self
@@ -456,32 +457,54 @@ impl Map {
     /// judged on the cells where two or more other keyframes' views are kept, by the median of
     /// |its height - the cell's ungated weighted median| against the median standard deviation of its
     /// views there ([`frame_factor`]). Empty for [`Fusion::Kalman`] (its gate is per cell).
+    ///
+    /// A map holding only some tile blocks of a larger map gives the factors of the larger map once they
+    /// are pinned ([`Map::pin_frame_factors`]); they are computed from every block's [`Map::gate_samples`].
     pub fn frame_factors(&self) -> BTreeMap<u32, f64> {
         if let Some(f) = self.finalised.get() {
             return f.factors.clone();
         }
+        if let Some(f) = &self.pinned_factors {
+            return f.clone();
+        }
+        self.gate_samples().factors(&self.config.params)
+    }
+
+    /// The frame gate's evidence in this map: per keyframe key, the residual and standard deviation of
+    /// each of its views in a cell where three or more views are kept. Each cell's samples depend on that
+    /// cell alone, so the samples of disjoint tile blocks, [`GateSamples::merge`]d, are the samples of
+    /// the whole map, and [`GateSamples::factors`] of them its [`Map::frame_factors`]. Empty for
+    /// [`Fusion::Kalman`].
+    pub fn gate_samples(&self) -> GateSamples {
         let params = self.config.params;
-        let mut per_key: HashMap<u32, (Vec<f64>, Vec<f64>)> = HashMap::new();
+        let mut per_key: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
         for tile in self.tiles.values() {
             let Tile::Robust(views) = tile else { continue };
             for cell in views.iter().filter(|c| c.n >= 3) {
                 let consensus = cell.estimate(params.gate_sigmas, |_| 1.0).expect("three views").height;
                 for v in cell.as_slice() {
-                    let entry = per_key.entry(v.key).or_default();
-                    entry.0.push((f64::from(v.height) - consensus).abs());
-                    entry.1.push((1.0 / f64::from(v.weight)).sqrt());
+                    per_key.entry(v.key).or_default().push(((f64::from(v.height) - consensus).abs(), (1.0 / f64::from(v.weight)).sqrt()));
                 }
             }
         }
-        per_key
-            .into_iter()
-            .filter_map(|(key, (mut residuals, mut sigmas))| {
-                let mid = sigmas.len() / 2;
-                let median_sigma = *sigmas.select_nth_unstable_by(mid, f64::total_cmp).1;
-                let f = frame_factor(&mut residuals, median_sigma, &params);
-                (f != 1.0).then_some((key, f))
-            })
-            .collect()
+        let mut samples = GateSamples { per_key };
+        samples.canonicalise();
+        samples
+    }
+
+    /// Uses `factors` (the [`Map::frame_factors`] of the whole map, from the merged
+    /// [`Map::gate_samples`] of all its blocks) for this map's estimates instead of the factors of the
+    /// tiles it holds, so that a map holding some tile blocks estimates them as the whole map does. The
+    /// pin stays through inserts, merges and [`Map::retain_tiles`]; it is not part of [`Map::to_bytes`].
+    pub fn pin_frame_factors(&mut self, factors: BTreeMap<u32, f64>) {
+        self.finalised = OnceLock::new();
+        self.pinned_factors = Some(factors);
+    }
+
+    /// Sets the keyframe count the exports report (`dsm.json`'s `frames`): a map assembled from tile
+    /// blocks counts a keyframe once per block it touched, and is told the true count this way.
+    pub fn set_frames(&mut self, frames: usize) {
+        self.frames = frames;
     }
 
     /// The estimates of tile `at`, if allocated.
@@ -766,4 +789,106 @@ fn sample(image: &RgbTexture, uv: DVec2) -> [u8; 3] {
     let col = (uv.x.floor().max(0.0) as u32).min(image.width - 1);
     let row = (uv.y.floor().max(0.0) as u32).min(image.height - 1);
     image.pixel(row, col).unwrap_or([0; 3])
+}
+
+/// The frame gate's evidence of a map or of some of its tile blocks ([`Map::gate_samples`]): per
+/// keyframe key, the (residual, standard deviation) pairs of its views, in metres, sorted.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GateSamples {
+    per_key: BTreeMap<u32, Vec<(f64, f64)>>,
+}
+
+/// The first bytes of [`GateSamples::to_bytes`].
+const GATE_MAGIC: &[u8; 8] = b"TMGATES1";
+
+impl GateSamples {
+    fn canonicalise(&mut self) {
+        for v in self.per_key.values_mut() {
+            v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        }
+    }
+
+    /// Adds the samples of `other` (other tile blocks of the same map). Associative and commutative.
+    pub fn merge(&mut self, other: &GateSamples) {
+        for (&k, v) in &other.per_key {
+            self.per_key.entry(k).or_default().extend_from_slice(v);
+        }
+        self.canonicalise();
+    }
+
+    /// Keyframes with samples.
+    pub fn keys(&self) -> usize {
+        self.per_key.len()
+    }
+
+    /// The frame factors these samples decide (as [`Map::frame_factors`]: only the keyframes judged
+    /// wrong, with `params.frame_outlier_factor`).
+    pub fn factors(&self, params: &FusionParams) -> BTreeMap<u32, f64> {
+        self.per_key
+            .iter()
+            .filter_map(|(&key, pairs)| {
+                let mut residuals: Vec<f64> = pairs.iter().map(|p| p.0).collect();
+                let mut sigmas: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+                let mid = sigmas.len() / 2;
+                let median_sigma = *sigmas.select_nth_unstable_by(mid, f64::total_cmp).1;
+                let f = frame_factor(&mut residuals, median_sigma, params);
+                (f != 1.0).then_some((key, f))
+            })
+            .collect()
+    }
+
+    /// The samples as bytes, little-endian: `TMGATES1`, u64 keys, then per key (ascending) u32 key,
+    /// u64 count and per sample (sorted) f64 residual, f64 sigma.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = GATE_MAGIC.to_vec();
+        out.extend_from_slice(&(self.per_key.len() as u64).to_le_bytes());
+        for (&k, v) in &self.per_key {
+            out.extend_from_slice(&k.to_le_bytes());
+            out.extend_from_slice(&(v.len() as u64).to_le_bytes());
+            for &(r, s) in v {
+                out.extend_from_slice(&r.to_le_bytes());
+                out.extend_from_slice(&s.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Reads [`GateSamples::to_bytes`] back; refuses anything not canonical.
+    pub fn from_bytes(bytes: &[u8]) -> Result<GateSamples> {
+        let mut r = Reader { bytes, at: 0 };
+        if r.take(8)? != GATE_MAGIC {
+            return Err(MapError::bad_state(0, "does not start with TMGATES1"));
+        }
+        let keys = r.u64()?;
+        let mut per_key = BTreeMap::new();
+        let mut last: Option<u32> = None;
+        for _ in 0..keys {
+            let key = r.u32()?;
+            if last.is_some_and(|l| l >= key) {
+                return Err(MapError::bad_state(r.at, "keys out of order"));
+            }
+            last = Some(key);
+            let n = r.u64()?;
+            if n == 0 || n > (bytes.len() / 16) as u64 {
+                return Err(MapError::bad_state(r.at, format!("{n} samples for one key")));
+            }
+            let mut v = Vec::with_capacity(n as usize);
+            for _ in 0..n {
+                let a = f64::from_bits(r.u64()?);
+                let b = f64::from_bits(r.u64()?);
+                if !(a.is_finite() && b.is_finite() && a >= 0.0 && b > 0.0) {
+                    return Err(MapError::bad_state(r.at, format!("gate sample ({a}, {b}): need finite, residual >= 0, sigma > 0")));
+                }
+                if v.last().is_some_and(|&(pa, pb): &(f64, f64)| pa.total_cmp(&a).then(pb.total_cmp(&b)).is_gt()) {
+                    return Err(MapError::bad_state(r.at, "samples out of order"));
+                }
+                v.push((a, b));
+            }
+            per_key.insert(key, v);
+        }
+        if r.at != bytes.len() {
+            return Err(MapError::bad_state(r.at, "trailing bytes"));
+        }
+        Ok(GateSamples { per_key })
+    }
 }

@@ -4,7 +4,7 @@
 //! raised (wrong), with random colours, so cells overlap, views tie in weight and the frame gate fires.
 
 use proptest::prelude::*;
-use terramesh_map::{ExportOptions, Fusion, Map, MapConfig, NoProgress, write_outputs};
+use terramesh_map::{ExportOptions, Fusion, GateSamples, Map, MapConfig, NoProgress, write_outputs};
 use terramesh_mesh::glam::{DMat3, DVec3};
 use terramesh_mesh::io::RgbTexture;
 use terramesh_mesh::{Camera, GridMesh, Pose, TriMesh};
@@ -64,7 +64,7 @@ fn map_of(keyframes: &[Keyframe], keys: impl IntoIterator<Item = usize>) -> Map 
 /// Every exported file's bytes.
 fn exports(map: &Map) -> Vec<(String, Vec<u8>)> {
     let dir = tempfile::tempdir().unwrap();
-    write_outputs(map, dir.path(), &ExportOptions { preview: true, merged_mesh: false }, &NoProgress).unwrap();
+    write_outputs(map, dir.path(), &ExportOptions { preview: true, merged_mesh: false, cog: false }, &NoProgress).unwrap();
     let mut files: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().path()).collect();
     files.sort();
     files.into_iter().map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap())).collect()
@@ -112,6 +112,54 @@ proptest! {
         prop_assert!(merged.to_bytes().unwrap() == sequential.to_bytes().unwrap(), "states differ");
         prop_assert!(exports(&merged) == exports(&sequential), "exports differ");
     }
+
+    /// Tile blocks finished apart: every keyframe's map split by tile block, each block reduced on its
+    /// own, the gate decided from the merged per-block gate samples and pinned, gives the whole map's
+    /// estimates in every block and, assembled, its exports byte for byte.
+    #[test]
+    fn tile_blocks_finished_apart_are_the_whole_map(specs in keyframes_strategy(), block_of in prop::collection::vec(0..3usize, 4)) {
+        let keyframes: Vec<Keyframe> = specs.iter().map(|&(x, y, h, wrong, shade)| keyframe((2.0 * x).round() / 2.0, (2.0 * y).round() / 2.0, h, if wrong { 6.0 } else { 0.0 }, shade)).collect();
+        let n = keyframes.len();
+        let whole = map_of(&keyframes, 0..n);
+        let tiles = whole.tiles();
+        prop_assert!(tiles.len() >= 2, "{} tiles", tiles.len());
+        // Blocks: a random grouping of the tiles (tile index in `tiles` -> block).
+        let block = |at: (i64, i64)| block_of[tiles.iter().position(|&t| t == at).unwrap() % block_of.len()];
+        let mut samples = GateSamples::default();
+        let mut blocks = Vec::new();
+        for b in 0..3 {
+            let mut reduced: Option<Map> = None;
+            for k in (0..n).rev() {
+                let mut piece = map_of(&keyframes, [k]);
+                piece.retain_tiles(|at| tiles.contains(&at) && block(at) == b);
+                let piece = Map::from_bytes(&piece.to_bytes().unwrap()).unwrap();
+                match &mut reduced {
+                    Some(m) => m.merge(&piece).unwrap(),
+                    None => reduced = Some(piece),
+                }
+            }
+            let reduced = reduced.unwrap();
+            if reduced.tile_count() > 0 {
+                samples.merge(&GateSamples::from_bytes(&reduced.gate_samples().to_bytes()).unwrap());
+                blocks.push(reduced);
+            }
+        }
+        prop_assert!(samples == whole.gate_samples());
+        let factors = samples.factors(&whole.config().params);
+        prop_assert_eq!(&factors, &whole.frame_factors());
+        let mut assembled = Map::new(config()).unwrap();
+        for mut b in blocks {
+            b.pin_frame_factors(factors.clone());
+            for at in b.tiles() {
+                let (x, y) = (((at.0 * 64) as f64 + 10.25) * 0.5, ((at.1 * 64) as f64 + 20.25) * 0.5);
+                prop_assert_eq!(b.height_at(x, y).map(f64::to_bits), whole.height_at(x, y).map(f64::to_bits));
+            }
+            assembled.merge(&b).unwrap();
+        }
+        assembled.pin_frame_factors(factors);
+        assembled.set_frames(n);
+        prop_assert!(exports(&assembled) == exports(&whole), "exports differ");
+    }
 }
 
 #[test]
@@ -136,6 +184,27 @@ fn the_frame_gate_fires_on_a_wrong_keyframe_in_any_order() {
         }
     }
     assert!(n > 100 && worst < 0.5, "{n} cells, worst {worst} m");
+}
+
+#[test]
+fn gate_samples_round_trip_and_bad_bytes_are_refused() {
+    let keyframes: Vec<Keyframe> = (0..5).map(|k| keyframe(0.5 * k as f64, 0.0, 20.0, if k == 2 { 6.0 } else { 0.0 }, 9)).collect();
+    let map = map_of(&keyframes, 0..5);
+    let samples = map.gate_samples();
+    assert_eq!(samples.keys(), 5);
+    let bytes = samples.to_bytes();
+    assert_eq!(GateSamples::from_bytes(&bytes).unwrap(), samples);
+    assert_eq!(samples.factors(&map.config().params), map.frame_factors());
+    assert_eq!(GateSamples::from_bytes(b"nonsense").unwrap_err().to_string(), "not a map state: at byte 0: does not start with TMGATES1");
+    assert!(GateSamples::from_bytes(&bytes[..bytes.len() - 3]).is_err());
+    let mut longer = bytes.clone();
+    longer.push(0);
+    assert!(GateSamples::from_bytes(&longer).unwrap_err().to_string().ends_with("trailing bytes"));
+    // A pinned gate overrides the map's own: with nothing judged wrong the raised keyframe moves the DSM.
+    let mut pinned = map_of(&keyframes, 0..5);
+    pinned.pin_frame_factors(Default::default());
+    assert!(pinned.frame_factors().is_empty());
+    assert_ne!(exports(&pinned), exports(&map));
 }
 
 #[test]
