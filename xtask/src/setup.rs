@@ -23,6 +23,8 @@ pub const PILLOW_VERSION: &str = "13.0.0";
 pub const MATURIN_VERSION: &str = "1.16.0";
 /// pytest: runs the Python package's tests.
 pub const PYTEST_VERSION: &str = "9.2.0";
+/// ray: `terramesh.distributed` and its local multi-node cluster tests (cp311 manylinux wheels).
+pub const RAY_VERSION: &str = "2.52.1";
 
 pub const HELP: &str = "\
 cargo xtask setup [--force]
@@ -30,8 +32,8 @@ cargo xtask setup [--force]
 Creates the Python virtual environment with torch==2.13.0 (whose bundled libtorch tch links against),
 pycolmap==4.2.1 (COLMAP, for the dataset generator's sparse depths), tifffile==2026.3.3 (the
 independent GeoTIFF reader of the map tests), rasterio==1.4.4 (GDAL: EPSG codes, bounds, overviews
-and the UTM reference of the georeferencing tests), pillow==13.0.0 (the EXIF GPS fixtures), maturin==1.16.0
-and pytest==9.2.0 (the Python package's build and tests) in
+and the UTM reference of the georeferencing tests), pillow==13.0.0 (the EXIF GPS fixtures), maturin==1.16.0,
+pytest==9.2.0 (the Python package's build and tests) and ray==2.52.1 (terramesh.distributed) in
   $TERRAMESH_CACHE/venv-torch2.13.0-pycolmap4.2.1   (TERRAMESH_CACHE default: $XDG_CACHE_HOME/terramesh
                                                      or ~/.cache/terramesh)
 or uses $TERRAMESH_VENV when set, then links the workspace to it:
@@ -72,7 +74,7 @@ const MARKER: &str = ".terramesh-setup-ok";
 /// up (pip skips what is already there) instead of being trusted.
 fn marker_text() -> String {
     format!(
-        "torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} rasterio=={RASTERIO_VERSION} pillow=={PILLOW_VERSION} maturin=={MATURIN_VERSION} pytest=={PYTEST_VERSION}\n"
+        "torch=={TORCH_VERSION} pycolmap=={PYCOLMAP_VERSION} tifffile=={TIFFFILE_VERSION} rasterio=={RASTERIO_VERSION} pillow=={PILLOW_VERSION} maturin=={MATURIN_VERSION} pytest=={PYTEST_VERSION} ray=={RAY_VERSION}\n"
     )
 }
 
@@ -180,6 +182,7 @@ fn install(venv: &Path, python: &Path) -> Result<()> {
             &format!("pillow=={PILLOW_VERSION}"),
             &format!("maturin=={MATURIN_VERSION}"),
             &format!("pytest=={PYTEST_VERSION}"),
+            &format!("ray=={RAY_VERSION}"),
             "numpy",
         ]),
         "pip install",

@@ -117,6 +117,26 @@ impl OpenedSequence {
     }
 }
 
+/// The map resolution a [`Mapper`] with `options` takes when `keyframe` is the first one it fuses: the
+/// given one, else [`default_resolution`] of the keyframe's median sparse depth over fx; `None` when the
+/// keyframe would be skipped (fewer than 3 sparse depths). The first keyframe, in delivery order, with
+/// `Some` decides the map's resolution, so a distributed run decides it before fusing anything.
+pub fn resolution_for(options: &MapOptions, keyframe: &Keyframe) -> Option<f64> {
+    let meas = &keyframe.measurements;
+    if meas.len() < 3 {
+        return None;
+    }
+    Some(match options.resolution_m {
+        Some(r) => r,
+        None => {
+            let mut depths: Vec<f64> = meas.iter().map(|m| m.depth_m).collect();
+            let mid = depths.len() / 2;
+            let median = *depths.select_nth_unstable_by(mid, f64::total_cmp).1;
+            default_resolution(median / keyframe.camera.fx)
+        }
+    })
+}
+
 /// What [`Mapper::add`] did with a keyframe.
 #[derive(Clone, Debug, PartialEq)]
 pub enum KeyframeOutcome {
@@ -165,15 +185,7 @@ impl Mapper {
         let map = match &mut self.map {
             Some(m) => m,
             None => {
-                let resolution_m = match self.options.resolution_m {
-                    Some(r) => r,
-                    None => {
-                        let mut depths: Vec<f64> = meas.iter().map(|m| m.depth_m).collect();
-                        let mid = depths.len() / 2;
-                        let median = *depths.select_nth_unstable_by(mid, f64::total_cmp).1;
-                        default_resolution(median / camera.fx)
-                    }
-                };
+                let resolution_m = resolution_for(&self.options, keyframe).expect("three or more sparse depths");
                 let o = &self.options;
                 let config = MapConfig {
                     resolution_m,

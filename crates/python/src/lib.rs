@@ -21,7 +21,7 @@ use terramesh_map::{ExportOptions, Fusion, MapConfig};
 use terramesh_mesh::glam::{DMat4, DVec3};
 use terramesh_mesh::io::RgbTexture;
 use terramesh_mesh::{GridMesh, Pose, TriMesh};
-use terramesh_pipeline::{DataLossKind, DeviceChoice, InitOptions, Method, ModelSource, Reconstructor, SharedRefiner};
+use terramesh_pipeline::{DataLossKind, DeviceChoice, InitOptions, KeyframeOutcome, MapOptions, Mapper, Method, ModelSource, OpenedSequence, Reconstructor, SharedRefiner};
 
 pyo3::create_exception!(
     _native,
@@ -423,6 +423,71 @@ impl PyMap {
         Ok(Self { inner: py.detach(move || terramesh_map::Map::from_bytes(&data)).map_err(err)? })
     }
 
+    /// The frame gate's evidence in this map's tiles, as bytes (see `gate_factors`): the samples of
+    /// disjoint tile blocks together are the samples of the whole map.
+    fn gate_samples<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        let map = &self.inner;
+        let b = py.detach(move || map.gate_samples().to_bytes());
+        PyBytes::new(py, &b)
+    }
+
+    /// The frame factors (key -> factor, for the keyframes judged wrong) that the `gate_samples` of
+    /// every tile block of a map, `parts`, decide for the whole map (with this map's parameters).
+    fn gate_factors(&self, py: Python<'_>, parts: Vec<Vec<u8>>) -> PyResult<std::collections::BTreeMap<u32, f64>> {
+        let params = self.inner.config().params;
+        py.detach(move || {
+            let mut all = terramesh_map::GateSamples::default();
+            for p in &parts {
+                all.merge(&terramesh_map::GateSamples::from_bytes(p)?);
+            }
+            Ok::<_, terramesh_map::MapError>(all.factors(&params))
+        })
+        .map_err(err)
+    }
+
+    /// The frame factors this map uses (its own, or the pinned ones).
+    fn frame_factors(&self, py: Python<'_>) -> std::collections::BTreeMap<u32, f64> {
+        let map = &self.inner;
+        py.detach(move || map.frame_factors())
+    }
+
+    /// Estimates this map's tiles with the whole map's frame factors (from `gate_factors`), so a map
+    /// holding some tile blocks of a larger one writes them as the larger one would.
+    fn pin_frame_factors(&mut self, factors: std::collections::BTreeMap<u32, f64>) {
+        self.inner.pin_frame_factors(factors);
+    }
+
+    /// Keeps only the tiles (tx, ty) in `tiles` (each 64 x 64 cells).
+    fn retain_tiles(&mut self, tiles: Vec<(i64, i64)>) {
+        let keep: std::collections::HashSet<(i64, i64)> = tiles.into_iter().collect();
+        self.inner.retain_tiles(|at| keep.contains(&at));
+    }
+
+    /// The allocated tiles (tx, ty), sorted.
+    fn tiles(&self) -> Vec<(i64, i64)> {
+        self.inner.tiles()
+    }
+
+    /// Writes the DSM products as `write` does, the DSM and variance as cloud-optimised GeoTIFFs when `cog`,
+    /// without the terrain mesh's merged keyframes when `merged_mesh` is false.
+    #[pyo3(signature = (out_dir, *, cog=false, merged_mesh=true, preview=false))]
+    fn write_cog(&self, py: Python<'_>, out_dir: PathBuf, cog: bool, merged_mesh: bool, preview: bool) -> PyResult<Vec<PathBuf>> {
+        let map = &self.inner;
+        let options = ExportOptions { preview, merged_mesh: merged_mesh && map.config().keep_merged_mesh, cog };
+        py.detach(move || {
+            std::fs::create_dir_all(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
+            terramesh_map::write_outputs(map, &out_dir, &options, &terramesh_map::NoProgress).map(|r| r.files).map_err(|e| e.to_string())
+        })
+        .map_err(err)
+    }
+
+    /// The keyframe count the exports report (`dsm.json`'s frames); settable for a map assembled from
+    /// tile blocks, which counts a keyframe once per block.
+    #[setter]
+    fn set_frames(&mut self, frames: usize) {
+        self.inner.set_frames(frames);
+    }
+
     /// Keyframes fused.
     #[getter]
     fn frames(&self) -> usize {
@@ -439,6 +504,84 @@ impl PyMap {
     fn height_at(&self, py: Python<'_>, x: f64, y: f64) -> Option<f64> {
         let map = &self.inner;
         py.detach(move || map.height_at(x, y))
+    }
+}
+
+/// `terramesh map`'s keyframe pipeline (reconstruct, fuse) for keyframes given one at a time with their
+/// global key (delivery order over every sequence of the map, skipped keyframes included): the map of
+/// some keyframes, mergeable with the maps of the others. `method`: init, init-ls, init-original,
+/// init-huber, sd-tri, refine (needs `refiner`); `resolution`: metres, or None for the default of the
+/// first fused keyframe (see `resolution_for`).
+#[pyclass(name = "KeyframeMapper", module = "terramesh._native")]
+struct PyKeyframeMapper {
+    inner: Option<Mapper>,
+    options: MapOptions,
+    refiner: Option<SharedRefiner>,
+    seq: Option<(PathBuf, f64, usize, bool, OpenedSequence)>,
+}
+
+impl PyKeyframeMapper {
+    fn keyframe(&mut self, path: PathBuf, id: &str, depth_scale: f64, points: usize, noisy: bool) -> Result<terramesh_pipeline::Keyframe, terramesh_pipeline::PipelineError> {
+        let same = self.seq.as_ref().is_some_and(|(p, d, n, z, _)| *p == path && *d == depth_scale && *n == points && *z == noisy);
+        if !same {
+            let opened = OpenedSequence::open(&path, depth_scale, points, noisy)?;
+            self.seq = Some((path, depth_scale, points, noisy, opened));
+        }
+        self.seq.as_ref().expect("opened above").4.keyframe(id)
+    }
+}
+
+#[pymethods]
+impl PyKeyframeMapper {
+    #[new]
+    #[pyo3(signature = (method="init", *, resolution=None, fusion="robust", grid=32, epsg=None, keep_merged_mesh=true, refiner=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(method: &str, resolution: Option<f64>, fusion: &str, grid: usize, epsg: Option<u16>, keep_merged_mesh: bool, refiner: Option<&PyRefiner>) -> PyResult<Self> {
+        let method: Method = method.parse().map_err(|e: String| PyValueError::new_err(e))?;
+        let fusion = parse("fusion", Some(fusion), &[("robust", Fusion::Robust), ("kalman", Fusion::Kalman)])?.expect("given");
+        let options = MapOptions {
+            method,
+            init: InitOptions { grid, ..InitOptions::default() },
+            resolution_m: resolution,
+            fusion,
+            epsg,
+            crs_origin_m: [0.0, 0.0],
+            alignment_rms_m: None,
+            keep_merged_mesh,
+        };
+        let refiner = refiner.map(|r| r.inner.clone());
+        Ok(Self { inner: Some(Mapper::new(options.clone(), refiner.clone())), options, refiner, seq: None })
+    }
+
+    /// The resolution this mapper's map takes if keyframe `id` of `sequence` is the first one fused;
+    /// None when that keyframe would be skipped.
+    #[pyo3(signature = (sequence, id, depth_scale, points=1000, noisy=true))]
+    fn resolution_for(&mut self, py: Python<'_>, sequence: PathBuf, id: &str, depth_scale: f64, points: usize, noisy: bool) -> PyResult<Option<f64>> {
+        let kf = py.detach(|| self.keyframe(sequence, id, depth_scale, points, noisy)).map_err(err)?;
+        Ok(terramesh_pipeline::resolution_for(&self.options, &kf))
+    }
+
+    /// Reconstructs keyframe `id` of `sequence` and fuses it with `key`. Returns None when fused, or
+    /// the message saying why it was skipped.
+    #[pyo3(signature = (sequence, id, key, depth_scale, points=1000, noisy=true))]
+    #[allow(clippy::too_many_arguments)]
+    fn add(&mut self, py: Python<'_>, sequence: PathBuf, id: &str, key: u32, depth_scale: f64, points: usize, noisy: bool) -> PyResult<Option<String>> {
+        py.detach(|| {
+            let kf = self.keyframe(sequence, id, depth_scale, points, noisy)?;
+            let mapper = self.inner.as_mut().ok_or(terramesh_pipeline::PipelineError::NothingToMap { dir: PathBuf::from("(map taken)") })?;
+            mapper.add_keyed(key, &kf)
+        })
+        .map(|o| match o {
+            KeyframeOutcome::Fused(_) => None,
+            KeyframeOutcome::Skipped(m) => Some(m),
+        })
+        .map_err(err)
+    }
+
+    /// The map of the keyframes fused so far (None when none was); the mapper starts a new one after.
+    fn take_map(&mut self) -> Option<PyMap> {
+        let old = self.inner.replace(Mapper::new(self.options.clone(), self.refiner.clone()))?;
+        old.into_map().map(|inner| PyMap { inner })
     }
 }
 
@@ -530,6 +673,7 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyCamera>()?;
     m.add_class::<PyRefiner>()?;
     m.add_class::<PyMap>()?;
+    m.add_class::<PyKeyframeMapper>()?;
     m.add_class::<PySequence>()?;
     m.add_class::<PyDataset>()?;
     m.add_function(wrap_pyfunction!(initialize, m)?)?;

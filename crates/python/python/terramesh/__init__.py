@@ -16,6 +16,7 @@ type stubs), the GIL released in every heavy call, and every library error raise
 from ._native import (
     Camera,
     Dataset,
+    KeyframeMapper,
     Map,
     Refiner,
     Sequence,
@@ -26,10 +27,12 @@ from ._native import (
     render_depth,
     sd_tri,
 )
+from . import distributed  # noqa: E402  (imports ray only when called)
 
 __all__ = [
     "Camera",
     "Dataset",
+    "KeyframeMapper",
     "Map",
     "Refiner",
     "Sequence",

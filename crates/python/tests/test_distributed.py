@@ -1,0 +1,86 @@
+"""terramesh.distributed on Ray's own local multi-node cluster (a head and a worker node, one CPU each, on
+127.0.0.1 only, started and stopped here): the DSM of several sequences is byte-identical to the
+single-process map of the same keyframes, also when the worker node is killed mid-run."""
+
+import os
+
+import pytest
+
+# Before Ray is imported (it reads these once): loopback addresses only, no usage statistics.
+os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+
+ray = pytest.importorskip("ray")
+from ray.cluster_utils import Cluster  # noqa: E402
+
+import terramesh as tm  # noqa: E402
+from terramesh import distributed  # noqa: E402
+
+from conftest import cli  # noqa: E402
+
+POINTS = 300  # the fixture's --counts
+DSM_FILES = ("dsm.tif", "variance.tif", "dsm.json")
+LOCAL = {"node_ip_address": "127.0.0.1", "num_cpus": 1, "include_dashboard": False}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    # Nothing leaves this machine: every node on the loopback address (see the environment above).
+    os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"] = "0"
+    c = Cluster(initialize_head=True, head_node_args=dict(LOCAL, dashboard_host="127.0.0.1"))
+    c.add_node(**LOCAL)
+    c.wait_for_nodes()
+    ray.init(address=c.address, log_to_driver=False)
+    assert c.address.startswith("127.0.0.1:"), c.address
+    yield c
+    ray.shutdown()
+    c.shutdown()
+
+
+def single_process(data, seqs, out):
+    """The single-process map of `seqs` (keys in delivery order over them), through the same Rust Mapper."""
+    m = tm.KeyframeMapper("init")
+    key = 0
+    for s in seqs:
+        for kid in tm.Sequence(s, data.scale).ids():
+            m.add(s, kid, key, data.scale, POINTS, False)
+            key += 1
+    m.take_map().write(out)
+    return out
+
+
+def same_dsm(a, b):
+    for name in DSM_FILES:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_one_sequence_equals_terramesh_map(cluster, data, tmp_path):
+    seq = data.sequences[0]
+    ref = tmp_path / "cli"
+    cli("map", seq, "--out", ref, "--method", "init", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--no-merged-mesh")
+    summary = distributed.map_sequences([seq], tmp_path / "ray", block_tiles=1, points=POINTS, clean=True)
+    assert summary["fused"] == summary["keyframes"] == 4
+    assert summary["mosaic"] == "cog"
+    same_dsm(ref, tmp_path / "ray")
+
+
+def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):
+    seqs = data.sequences[:2]
+    ref = single_process(data, seqs, tmp_path / "single")
+    killed = []
+
+    def kill_worker(done, total):
+        # After the first keyframe: the worker node dies with its tasks; Ray retries them on the head.
+        if not killed:
+            worker = [n for n in cluster.list_all_nodes() if n is not cluster.head_node]
+            cluster.remove_node(worker[0], allow_graceful=False)
+            killed.append(done)
+
+    summary = distributed.map_sequences(seqs, tmp_path / "ray", block_tiles=1, points=POINTS, clean=True, progress=kill_worker)
+    assert killed == [1]
+    assert summary["fused"] == summary["keyframes"] == 8
+    same_dsm(ref, tmp_path / "ray")
+    # The tile COGs and the VRT mosaic cover the same cells.
+    vrt = distributed.map_sequences(seqs, tmp_path / "vrt", block_tiles=1, points=POINTS, clean=True, mosaic="vrt")
+    assert (tmp_path / "vrt" / "dsm.vrt").is_file() and vrt["tiles"] == summary["tiles"]
+    assert vrt["frame_factors"] == summary["frame_factors"]
