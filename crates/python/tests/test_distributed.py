@@ -39,7 +39,7 @@ def cluster():
 
 def single_process(data, seqs, out):
     """The single-process map of `seqs` (keys in delivery order over them), through the same Rust Mapper."""
-    m = tm.KeyframeMapper("init")
+    m = tm.KeyframeMapper("init", keep_merged_mesh=False)
     key = 0
     for s in seqs:
         for kid in tm.Sequence(s, data.scale).ids():

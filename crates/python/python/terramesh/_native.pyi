@@ -99,9 +99,34 @@ class Map:
     def from_bytes(data: bytes) -> Map: ...
     @property
     def frames(self) -> int: ...
+    @frames.setter
+    def frames(self, frames: int) -> None:
+        """The keyframe count the exports report (for a map assembled from tile blocks)."""
     @property
     def tile_count(self) -> int: ...
     def height_at(self, x: float, y: float) -> float | None: ...
+    def gate_samples(self) -> bytes:
+        """The frame gate's evidence in this map's tiles (disjoint blocks together: the whole map's)."""
+    def gate_factors(self, parts: list[bytes]) -> dict[int, float]:
+        """The frame factors that the gate samples of every tile block decide for the whole map."""
+    def frame_factors(self) -> dict[int, float]: ...
+    def pin_frame_factors(self, factors: dict[int, float]) -> None:
+        """Estimates this map's tiles with the whole map's frame factors."""
+    def retain_tiles(self, tiles: list[tuple[int, int]]) -> None: ...
+    def tiles(self) -> list[tuple[int, int]]: ...
+    def write_cog(self, out_dir: str | PathLike[str], *, cog: bool = False, merged_mesh: bool = True, preview: bool = False) -> list[Path]: ...
+
+class KeyframeMapper:
+    """`terramesh map`'s keyframe pipeline, keyframes given one at a time with their global key."""
+    def __init__(
+        self, method: str = "init", *, resolution: float | None = None, fusion: str = "robust", grid: int = 32,
+        epsg: int | None = None, keep_merged_mesh: bool = True, refiner: Refiner | None = None,
+    ) -> None: ...
+    def resolution_for(self, sequence: str | PathLike[str], id: str, depth_scale: float, points: int = 1000, noisy: bool = True) -> float | None:
+        """The resolution the map takes if this keyframe is the first fused; None if it would be skipped."""
+    def add(self, sequence: str | PathLike[str], id: str, key: int, depth_scale: float, points: int = 1000, noisy: bool = True) -> str | None:
+        """Reconstructs and fuses one keyframe; None when fused, else why it was skipped."""
+    def take_map(self) -> Map | None: ...
 
 class Sequence:
     """A sequence folder in the TerrainMesh layout."""

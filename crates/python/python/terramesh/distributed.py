@@ -97,9 +97,11 @@ def _mapper(opts: dict[str, Any]) -> _native.KeyframeMapper:
     )
 
 
-def _keyframe_task(opts: dict[str, Any], seq: str, kid: str, key: int, scale: float, partials: str) -> tuple[int, list[str], str]:
+def _keyframe_task(opts: dict[str, Any], seq: str, kid: str, key: int, scale: float, partials: str) -> tuple[int, list[str], str, int]:
     """Reconstructs and fuses one keyframe, writes one partial per tile block it touched; returns
-    (key, block names, node id)."""
+    (key, block names, node id, the worker's peak resident memory in KiB)."""
+    import resource
+
     import ray
 
     if opts["method"] == "refine":
@@ -111,7 +113,7 @@ def _keyframe_task(opts: dict[str, Any], seq: str, kid: str, key: int, scale: fl
     node = ray.get_runtime_context().get_node_id()
     part = m.take_map()
     if skipped is not None or part is None:
-        return key, [], node
+        return key, [], node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     whole = part.to_bytes()
     b = opts["block_tiles"]
     blocks: dict[str, list[tuple[int, int]]] = {}
@@ -121,7 +123,7 @@ def _keyframe_task(opts: dict[str, Any], seq: str, kid: str, key: int, scale: fl
         piece = _native.Map.from_bytes(whole)
         piece.retain_tiles(tiles)
         _write(_join(partials, "kf", f"{key:09d}", f"{name}.tmm"), piece.to_bytes())
-    return key, sorted(blocks), node
+    return key, sorted(blocks), node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _reduce_task(partials: str, block: str, keys: list[int]) -> str:
@@ -262,9 +264,11 @@ def map_sequences(
     nodes: dict[str, int] = {}
     fused = 0
     done = 0
+    peak_kib = 0
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
-        key, blocks, node = ray.get(ready[0])
+        key, blocks, node, rss_kib = ray.get(ready[0])
+        peak_kib = max(peak_kib, rss_kib)
         done += 1
         nodes[node] = nodes.get(node, 0) + 1
         fused += bool(blocks)
@@ -315,5 +319,6 @@ def map_sequences(
         "mosaic": kind,
         "frame_factors": factors,
         "nodes": nodes,
+        "worker_peak_rss_mib": peak_kib / 1024,
         "seconds": {"plan": t_plan - t0, "keyframes": t_kf - t_plan, "reduce": t_reduce - t_kf, "tiles": t_tiles - t_reduce, "mosaic": t_end - t_tiles, "total": t_end - t0},
     }
