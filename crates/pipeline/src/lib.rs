@@ -20,5 +20,5 @@ pub use model::{DeviceChoice, ModelSource, SharedRefiner, check_model_file, defa
 pub use reconstruct::{Reconstruction, Reconstructor};
 pub use sequence::{
     Keyframe, KeyframeOutcome, MapOptions, MapProgress, Mapped, Mapper, NoMapProgress, OpenedSequence, default_resolution,
-    map_sequence, resolution_for,
+    map_sequence, map_sequences, resolution_for,
 };

@@ -259,18 +259,28 @@ pub struct Mapped {
 
 /// Maps every keyframe of `seq` in order; fails when none could be fused.
 pub fn map_sequence(seq: &OpenedSequence, options: &MapOptions, refiner: Option<SharedRefiner>, progress: &dyn MapProgress) -> Result<Mapped> {
+    map_sequences(std::slice::from_ref(seq), options, refiner, progress)
+}
+
+/// Maps every keyframe of `seqs` into one map, sequence after sequence, each in order (keys 0, 1, 2 ...
+/// over all of them); fails when none could be fused. Skipped ids are named `SEQ/ID` when there are
+/// several sequences.
+pub fn map_sequences(seqs: &[OpenedSequence], options: &MapOptions, refiner: Option<SharedRefiner>, progress: &dyn MapProgress) -> Result<Mapped> {
     let mut mapper = Mapper::new(options.clone(), refiner);
     let mut skipped = Vec::new();
-    for id in seq.ids() {
-        let keyframe = seq.keyframe(id)?;
-        if let KeyframeOutcome::Skipped(message) = mapper.add(&keyframe)? {
-            progress.skipped(id, &message);
-            skipped.push(id.clone());
+    for seq in seqs {
+        for id in seq.ids() {
+            let keyframe = seq.keyframe(id)?;
+            if let KeyframeOutcome::Skipped(message) = mapper.add(&keyframe)? {
+                progress.skipped(id, &message);
+                skipped.push(if seqs.len() > 1 { format!("{}/{id}", seq.sequence().name()) } else { id.clone() });
+            }
+            progress.keyframe_done();
         }
-        progress.keyframe_done();
     }
     let update_s = mapper.update_seconds();
-    let map = mapper.into_map().ok_or_else(|| PipelineError::NothingToMap { dir: seq.sparse_dir() })?;
+    let dir = seqs.first().map(OpenedSequence::sparse_dir).unwrap_or_default();
+    let map = mapper.into_map().ok_or(PipelineError::NothingToMap { dir })?;
     Ok(Mapped { map, skipped, update_s })
 }
 

@@ -3,6 +3,7 @@
 single-process map of the same keyframes, also when the worker node is killed mid-run."""
 
 import os
+import sys
 
 import pytest
 
@@ -28,9 +29,10 @@ def cluster():
     # Nothing leaves this machine: every node on the loopback address (see the environment above).
     os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"] = "0"
     c = Cluster(initialize_head=True, head_node_args=dict(LOCAL, dashboard_host="127.0.0.1"))
+    # The driver attaches to the head's raylet (the only one yet), so the worker node can be killed.
+    ray.init(address=c.address, log_to_driver=False)
     c.add_node(**LOCAL)
     c.wait_for_nodes()
-    ray.init(address=c.address, log_to_driver=False)
     assert c.address.startswith("127.0.0.1:"), c.address
     yield c
     ray.shutdown()
@@ -64,15 +66,34 @@ def test_one_sequence_equals_terramesh_map(cluster, data, tmp_path):
     same_dsm(ref, tmp_path / "ray")
 
 
+def test_single_process_of_several_sequences_is_terramesh_map_of_them(data, tmp_path):
+    seqs = data.sequences[:2]
+    ref = tmp_path / "cli"
+    cli("map", *seqs, "--out", ref, "--method", "init", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--no-merged-mesh")
+    same_dsm(ref, single_process(data, seqs, tmp_path / "single"))
+
+
+def test_terramesh_map_ray_is_terramesh_map(cluster, data, tmp_path):
+    seqs = data.sequences[:2]
+    ref = tmp_path / "cli"
+    args = ("--method", "init", "--depth-scale", data.scale, "--points", POINTS, "--clean")
+    cli("map", *seqs, "--out", ref, *args, "--no-merged-mesh")
+    os.environ.setdefault("TERRAMESH_PYTHON", sys.executable)
+    cli("map", *seqs, "--out", tmp_path / "ray", *args, "--ray", cluster.address)
+    same_dsm(ref, tmp_path / "ray")
+
+
 def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):
     seqs = data.sequences[:2]
-    ref = single_process(data, seqs, tmp_path / "single")
+    ref = tmp_path / "cli"
+    cli("map", *seqs, "--out", ref, "--method", "init", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--no-merged-mesh")
     killed = []
 
     def kill_worker(done, total):
         # After the first keyframe: the worker node dies with its tasks; Ray retries them on the head.
         if not killed:
-            worker = [n for n in cluster.list_all_nodes() if n is not cluster.head_node]
+            worker = list(cluster.worker_nodes)
+            assert len(worker) == 1
             cluster.remove_node(worker[0], allow_graceful=False)
             killed.append(done)
 
@@ -80,7 +101,7 @@ def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):
     assert killed == [1]
     assert summary["fused"] == summary["keyframes"] == 8
     same_dsm(ref, tmp_path / "ray")
-    # The tile COGs and the VRT mosaic cover the same cells.
+    # The worker node is gone; the tile COGs and the VRT mosaic of the next run cover the same cells.
     vrt = distributed.map_sequences(seqs, tmp_path / "vrt", block_tiles=1, points=POINTS, clean=True, mosaic="vrt")
     assert (tmp_path / "vrt" / "dsm.vrt").is_file() and vrt["tiles"] == summary["tiles"]
     assert vrt["frame_factors"] == summary["frame_factors"]

@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use terramesh_synth::dsm::Dsm;
 use terramesh_map::{DsmRaster, ExportOptions, Fusion, write_outputs};
-use terramesh_pipeline::{MapOptions, MapProgress, Mapped, OpenedSequence, map_sequence};
+use terramesh_pipeline::{MapOptions, MapProgress, Mapped, OpenedSequence, map_sequences};
 
 use crate::methods::{InitArgs, Method, ModelArgs, load_refiner};
 
@@ -17,10 +17,15 @@ pub use terramesh_pipeline::default_resolution;
 /// Options of `terramesh map`.
 #[derive(clap::Args)]
 pub struct MapArgs {
-    /// Sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Pcds_N/` ...); or give
-    /// --colmap / --opensfm.
+    /// Sequence folders in the TerrainMesh layout (`Cams/`, `Images/`, `Pcds_N/` ...); several are mapped
+    /// into one map, their keyframes in the order given; or give --colmap / --opensfm.
     #[arg(value_name = "SEQ_DIR", required_unless_present_any = ["colmap", "opensfm"])]
-    pub seq: Option<PathBuf>,
+    pub seq: Vec<PathBuf>,
+    /// Map on the Ray cluster at ADDRESS (e.g. `127.0.0.1:6379`, `ray://head:10001`, `auto`) with the
+    /// Python package's `terramesh.distributed.map_sequences` (run by $TERRAMESH_PYTHON, else python3):
+    /// the same DSM, robust fusion only, no merged mesh and no report.json.
+    #[arg(long, value_name = "ADDRESS")]
+    pub ray: Option<String>,
     /// Output folder, replaced as a whole once every product is written: a failure leaves no partial
     /// DIR (a killed run may leave a hidden `.DIR.partial-PID` folder beside it, never DIR itself; the
     /// next run for DIR removes it).
@@ -196,20 +201,76 @@ fn recover_from_killed_runs(parent: &Path, name: &str, out: &Path) {
     }
 }
 
+/// `--ray`: the Python entry point with the same options; its output goes where `--out` says.
+fn run_on_ray(a: &MapArgs, address: &str) -> Result<()> {
+    if a.ingest.colmap.is_some() || a.ingest.opensfm.is_some() {
+        bail!("--ray maps sequence folders; convert --colmap / --opensfm with `terramesh ingest` first");
+    }
+    if a.fusion != FusionArg::Robust {
+        bail!("--ray maps with the robust fusion only (the kalman filter is sequential)");
+    }
+    let method = a.method.map(|m| terramesh_pipeline::Method::from(m).to_string()).unwrap_or_else(|| "init".into());
+    let init = a.init.options();
+    let options = serde_json::json!({
+        "sequences": a.seq, "out": a.out, "address": address, "method": method, "resolution": a.resolution,
+        "depth_scale": a.depth_scale, "points": a.points, "clean": a.clean, "grid": init.grid, "epsg": a.epsg,
+        "cog": a.ingest.cog,
+    });
+    let python = std::env::var_os("TERRAMESH_PYTHON").unwrap_or_else(|| "python3".into());
+    let script = "import json, sys\nfrom terramesh import distributed\no = json.loads(sys.argv[1])\n\
+        s = distributed.map_sequences(o.pop('sequences'), o.pop('out'), **o)\n\
+        print(f\"map: {s['fused']} keyframes on Ray ({s['mosaic']} mosaic, {s['tiles']} tiles) in {s['seconds']['total']:.2f} s\", file=sys.stderr)\n";
+    let status = std::process::Command::new(&python)
+        .args(["-c", script, &options.to_string()])
+        .status()
+        .with_context(|| format!("cannot run {} (set TERRAMESH_PYTHON to the Python with the terramesh package)", Path::new(&python).display()))?;
+    if !status.success() {
+        bail!("terramesh.distributed.map_sequences failed ({status})");
+    }
+    Ok(())
+}
+
 /// Runs `terramesh map`.
 pub fn run(a: MapArgs) -> Result<()> {
-    let input = crate::ingest_cmd::prepare(a.seq.as_deref(), &a.ingest, &a.out, a.points)?;
-    let scale = match a.depth_scale.or(input.depth_scale) {
-        Some(s) => s,
-        None => {
-            let root = input.seq_dir.parent().and_then(Path::parent).unwrap_or(Path::new("."));
-            crate::evaluate::manifest_depth_scale(root)?
-        }
-    };
-    crate::check_scale(scale)?;
+    if let Some(address) = &a.ray {
+        return run_on_ray(&a, address);
+    }
+    let input = crate::ingest_cmd::prepare(a.seq.first().map(PathBuf::as_path), &a.ingest, &a.out, a.points)?;
     let noisy = !a.clean;
-    let seq = OpenedSequence::open(&input.seq_dir, scale, a.points, noisy)?;
-    let ids = seq.ids();
+    let mut seqs = Vec::new();
+    for (i, dir) in a.seq.iter().enumerate() {
+        let extra;
+        let this = if i == 0 {
+            &input
+        } else {
+            extra = crate::ingest_cmd::prepare(Some(dir), &a.ingest, &a.out, a.points)?;
+            if extra.epsg() != input.epsg() || extra.crs_origin_m() != input.crs_origin_m() {
+                bail!("{}: its georeference differs from {}'s: map sequences of one frame together", dir.display(), a.seq[0].display());
+            }
+            &extra
+        };
+        let scale = match a.depth_scale.or(this.depth_scale) {
+            Some(s) => s,
+            None => {
+                let root = this.seq_dir.parent().and_then(Path::parent).unwrap_or(Path::new("."));
+                crate::evaluate::manifest_depth_scale(root)?
+            }
+        };
+        crate::check_scale(scale)?;
+        seqs.push(OpenedSequence::open(&this.seq_dir, scale, a.points, noisy)?);
+    }
+    if seqs.is_empty() {
+        let scale = match a.depth_scale.or(input.depth_scale) {
+            Some(s) => s,
+            None => {
+                let root = input.seq_dir.parent().and_then(Path::parent).unwrap_or(Path::new("."));
+                crate::evaluate::manifest_depth_scale(root)?
+            }
+        };
+        crate::check_scale(scale)?;
+        seqs.push(OpenedSequence::open(&input.seq_dir, scale, a.points, noisy)?);
+    }
+    let n_ids: usize = seqs.iter().map(|s| s.ids().len()).sum();
     let method = a.method.unwrap_or_else(|| crate::methods::default_method(true, &a.model));
     let refiner = load_refiner(&[method], &a.model)?;
 
@@ -226,7 +287,7 @@ pub fn run(a: MapArgs) -> Result<()> {
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
     let mut guard = TempDir(Some(tmp.clone()));
 
-    let bar = ProgressBar::new(ids.len() as u64).with_style(
+    let bar = ProgressBar::new(n_ids as u64).with_style(
         ProgressStyle::with_template("{msg:>6} [{bar:40}] {pos}/{len} keyframes, {per_sec}, {elapsed} (eta {eta})")?.progress_chars("=> "),
     );
     bar.set_message("map");
@@ -246,13 +307,13 @@ pub fn run(a: MapArgs) -> Result<()> {
         keep_merged_mesh: !a.no_merged_mesh,
     };
     let bar = Bar(bar);
-    let mapped = map_sequence(&seq, &options, refiner, &bar);
+    let mapped = map_sequences(&seqs, &options, refiner, &bar);
     bar.0.finish_and_clear();
     let Mapped { map, skipped, update_s } = mapped?;
-    let seq = seq.sequence();
+    let seq = seqs[0].sequence();
     let fused_s = started.elapsed().as_secs_f64();
     let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh, cog: a.ingest.cog }, &terramesh_map::NoProgress)?;
-    let dsm_error = if seq.dir().join("dsm.json").is_file() {
+    let dsm_error = if seqs.len() == 1 && seq.dir().join("dsm.json").is_file() {
         let truth = Dsm::read(seq.dir(), "dsm")?;
         Some(dsm_error(&map.dsm()?, &truth))
     } else {
@@ -260,7 +321,7 @@ pub fn run(a: MapArgs) -> Result<()> {
     };
     let fused = map.frames();
     let report = Report {
-        sequence: seq.dir().display().to_string(),
+        sequence: seqs.iter().map(|s| s.sequence().dir().display().to_string()).collect::<Vec<_>>().join(", "),
         method: method.to_string(),
         fusion: map.config().fusion.to_string(),
         resolution_m: map.config().resolution_m,
@@ -270,7 +331,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         frames_skipped: skipped,
         tiles: map.tile_count(),
         seconds: fused_s,
-        frames_per_second: ids.len() as f64 / fused_s,
+        frames_per_second: n_ids as f64 / fused_s,
         map_update_ms_mean: 1e3 * update_s / fused.max(1) as f64,
         dsm_error,
         georeference: input.georef.clone(),
