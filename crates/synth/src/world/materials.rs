@@ -452,7 +452,7 @@ pub(super) fn roof(b: &Building, p: DVec3, n: DVec3) -> [f64; 3] {
             let row = (across / 1.6).rem_euclid(1.0);
             let panel = (along / 1.75).rem_euclid(1.0);
             if edge_m > 1.2 && row < 0.68 {
-                if row < 0.03 || row > 0.65 || panel < 0.02 {
+                if !(0.03..=0.65).contains(&row) || panel < 0.02 {
                     srgb(178, 180, 182)
                 } else {
                     let cell = (across / 0.16).rem_euclid(1.0) < 0.08 || (along / 0.16).rem_euclid(1.0) < 0.08;
