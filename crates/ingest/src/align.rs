@@ -2,125 +2,14 @@
 //! the similarity dst = s R src + t that maps camera centres onto their GPS positions (UTM metres),
 //! found by least squares (Umeyama 1991; the rotation by Horn's unit quaternion, which gives Umeyama's
 //! proper rotation) inside a robust loop, so that a few bad fixes do not bend it: least median of
-//! squares over seeded random triples, then re-fits on the inliers until the inlier set settles.
+//! squares over seeded random triples, then re-fits on the inliers until the inlier set settles. The
+//! least-squares fit itself is `terramesh_mesh::similarity`'s, shared with the generator.
 
 use rand::{Rng, SeedableRng};
-use terramesh_mesh::glam::{DMat3, DQuat, DVec3};
+use terramesh_mesh::glam::DVec3;
+pub use terramesh_mesh::similarity::{Similarity, umeyama};
 
 use crate::{IngestError, Result};
-
-/// p_dst = scale * rotation * p_src + translation.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
-pub struct Similarity {
-    /// Uniform scale (> 0).
-    pub scale: f64,
-    /// Proper rotation.
-    pub rotation: DMat3,
-    /// Translation.
-    pub translation: DVec3,
-}
-
-impl Similarity {
-    /// Maps a point of the source frame into the destination frame.
-    pub fn apply(&self, p: DVec3) -> DVec3 {
-        self.scale * (self.rotation * p) + self.translation
-    }
-}
-
-/// The least-squares similarity of paired points, or `None` when it is not unique (fewer than three
-/// pairs, coincident or collinear sources).
-pub fn umeyama(src: &[DVec3], dst: &[DVec3]) -> Option<Similarity> {
-    if src.len() != dst.len() || src.len() < 3 {
-        return None;
-    }
-    let n = src.len() as f64;
-    let mu_s = src.iter().copied().sum::<DVec3>() / n;
-    let mu_d = dst.iter().copied().sum::<DVec3>() / n;
-    let mut m = [[0.0f64; 3]; 3];
-    let mut var_s = 0.0;
-    for (a, b) in src.iter().zip(dst) {
-        let (a, b) = ((*a - mu_s).to_array(), (*b - mu_d).to_array());
-        var_s += a.iter().map(|v| v * v).sum::<f64>();
-        for i in 0..3 {
-            for j in 0..3 {
-                m[i][j] += a[i] * b[j];
-            }
-        }
-    }
-    if !(var_s > 1e-24 * (1.0 + mu_s.length_squared())) {
-        return None;
-    }
-    let [[sxx, sxy, sxz], [syx, syy, syz], [szx, szy, szz]] = m;
-    // Horn's symmetric matrix; its top eigenvector is the rotation quaternion (w, x, y, z).
-    let k = [
-        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-    ];
-    let (values, vectors) = jacobi4(k);
-    let mut order = [0usize, 1, 2, 3];
-    order.sort_by(|&a, &b| values[b].total_cmp(&values[a]));
-    let top = values.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-    // Collinear sources leave the rotation about their line free: a double top eigenvalue.
-    if !(values[order[0]] - values[order[1]] > 1e-9 * top) {
-        return None;
-    }
-    let q = vectors[order[0]];
-    let rotation = DMat3::from_quat(DQuat::from_xyzw(q[1], q[2], q[3], q[0]).normalize());
-    let cross: f64 = src.iter().zip(dst).map(|(a, b)| (*b - mu_d).dot(rotation * (*a - mu_s))).sum();
-    let scale = cross / var_s;
-    if !(scale > 0.0 && scale.is_finite()) {
-        return None;
-    }
-    Some(Similarity { scale, rotation, translation: mu_d - scale * (rotation * mu_s) })
-}
-
-/// Eigen-decomposition of a symmetric 4 x 4 matrix by cyclic Jacobi rotations; `vectors[k]` belongs to
-/// `values[k]`.
-fn jacobi4(mut a: [[f64; 4]; 4]) -> ([f64; 4], [[f64; 4]; 4]) {
-    let mut v = [[0.0f64; 4]; 4];
-    for (i, row) in v.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for _ in 0..100 {
-        let off: f64 = (0..4).flat_map(|i| (i + 1..4).map(move |j| (i, j))).map(|(i, j)| a[i][j] * a[i][j]).sum();
-        let diag: f64 = (0..4).map(|i| a[i][i] * a[i][i]).sum();
-        if off <= 1e-30 * diag.max(1e-300) {
-            break;
-        }
-        for p in 0..4 {
-            for q in p + 1..4 {
-                if a[p][q] == 0.0 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for row in a.iter_mut() {
-                    let (x, y) = (row[p], row[q]);
-                    row[p] = c * x - s * y;
-                    row[q] = s * x + c * y;
-                }
-                for k in 0..4 {
-                    let (x, y) = (a[p][k], a[q][k]);
-                    a[p][k] = c * x - s * y;
-                    a[q][k] = s * x + c * y;
-                }
-                for row in v.iter_mut() {
-                    let (x, y) = (row[p], row[q]);
-                    row[p] = c * x - s * y;
-                    row[q] = s * x + c * y;
-                }
-            }
-        }
-    }
-    let values = [a[0][0], a[1][1], a[2][2], a[3][3]];
-    let vectors = [0, 1, 2, 3].map(|k| [v[0][k], v[1][k], v[2][k], v[3][k]]);
-    (values, vectors)
-}
 
 /// Settings of the robust alignment.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
@@ -215,6 +104,7 @@ pub fn align_robust(src: &[DVec3], dst: &[DVec3], options: &RobustOptions) -> Re
 mod tests {
     use super::*;
     use rand_distr::{Distribution, Normal};
+    use terramesh_mesh::glam::{DMat3, DQuat};
 
     fn truth() -> Similarity {
         Similarity {

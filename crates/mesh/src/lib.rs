@@ -11,6 +11,7 @@ mod error;
 mod grid;
 pub mod io;
 mod pose;
+pub mod similarity;
 mod sparse;
 mod trimesh;
 

@@ -10,7 +10,6 @@
 //! A user who only reads a dataset or trains the refiner needs `terramesh-data`, not this crate. It
 //! knows nothing of libtorch; its only external program is the Python SfM script it ships.
 
-pub mod align;
 pub mod capture;
 pub mod dsm;
 mod error;

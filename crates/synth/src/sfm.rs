@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use terramesh_mesh::glam::{DMat3, DVec2, DVec3};
 use terramesh_mesh::{Camera, Pose};
 
-use crate::align::{Similarity, rigid, umeyama};
+use terramesh_mesh::similarity::{Similarity, rigid, umeyama};
 use terramesh_data::image_io::DepthImage;
 use crate::sparse::Measurement;
 use crate::{SynthError, Result};

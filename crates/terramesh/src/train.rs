@@ -80,6 +80,11 @@ pub struct TrainArgs {
     /// Use at most this many validation keyframes.
     #[arg(long)]
     max_val_frames: Option<usize>,
+    /// The split that picks the best checkpoint and drives the learning-rate schedule. Default: the
+    /// cross-domain `val-xd` (a world kind and appearance families training never sees, the stand-in for
+    /// real images) when the dataset has one, else `val`.
+    #[arg(long, value_name = "SPLIT")]
+    val_split: Option<String>,
     /// Continue the run in --out where it stopped.
     #[arg(long)]
     resume: bool,
@@ -280,14 +285,15 @@ pub fn run(a: TrainArgs) -> Result<()> {
         a.data.display()
     );
     let train_set = load_split_with(&a.data, scale, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
-    let val_set = load_split(&a.data, scale, "val", &config, config.max_val_frames, &bars)?;
-    eprintln!("{} training and {} validation keyframes", train_set.len(), val_set.len());
+    let val_split = validation_split(&a.data, a.val_split.as_deref());
+    let val_set = load_split(&a.data, scale, &val_split, &config, config.max_val_frames, &bars)?;
+    eprintln!("{} training and {} validation keyframes (checkpoints chosen on `{val_split}`)", train_set.len(), val_set.len());
     let run = RunDir(a.out.clone());
     let options = RunOptions {
         resume: a.resume,
         stop_after_steps: None,
         git_commit: git_commit(),
-        data_name: dataset_description(&a.data),
+        data_name: format!("{}, validated on {val_split}", dataset_description(&a.data)),
     };
     let outcome = train(&config, &train_set, &val_set, &run, device, &options, &bars)?;
     let best = outcome.records.iter().rfind(|r| r.best).context("no epoch finished")?;
@@ -311,6 +317,16 @@ pub fn run(a: TrainArgs) -> Result<()> {
 /// How a checkpoint names its training data: the dataset folder's name, plus the generator version and
 /// seed from its manifest.json when it has one (not the absolute path, which only means something on the
 /// machine that trained it).
+/// The split that chooses checkpoints: `given`, else the cross-domain `val-xd` where the dataset has
+/// one, else `val`.
+fn validation_split(root: &Path, given: Option<&str>) -> String {
+    match given {
+        Some(s) => s.to_string(),
+        None if root.join("val-xd").is_dir() => "val-xd".to_string(),
+        None => "val".to_string(),
+    }
+}
+
 fn dataset_description(root: &Path) -> String {
     let name = root
         .canonicalize()
@@ -341,5 +357,15 @@ mod dataset_tests {
         assert_eq!(dataset_description(&root), "train-cpu");
         std::fs::write(root.join("manifest.json"), br#"{"generator_version": 3, "config": {"seed": 0}}"#).unwrap();
         assert_eq!(dataset_description(&root), "train-cpu (terramesh-gen-dataset, generator version 3, seed 0)");
+    }
+
+    #[test]
+    fn checkpoints_are_chosen_on_the_cross_domain_split_when_there_is_one() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("val")).unwrap();
+        assert_eq!(validation_split(dir.path(), None), "val");
+        std::fs::create_dir_all(dir.path().join("val-xd")).unwrap();
+        assert_eq!(validation_split(dir.path(), None), "val-xd");
+        assert_eq!(validation_split(dir.path(), Some("val")), "val");
     }
 }

@@ -1,14 +1,15 @@
-//! Least-squares similarity alignment of point sets (Umeyama 1991), used to bring a structure-from-
-//! motion reconstruction, which comes out in an arbitrary similarity frame, onto the reference poses.
+//! Least-squares similarity alignment of point sets (Umeyama 1991): what brings a structure-from-motion
+//! reconstruction, which comes out in an arbitrary similarity frame, onto reference poses (the
+//! generator's) or onto GPS (a real flight's).
 //!
 //! The rotation is found with Horn's unit-quaternion method (the eigenvector of the largest eigenvalue
 //! of a symmetric 4 x 4 matrix built from the cross-covariance), which gives the same proper rotation
 //! as Umeyama's SVD solution with the reflection correction; the scale is Umeyama's.
 
-use terramesh_mesh::glam::{DMat3, DQuat, DVec3};
+use glam::{DMat3, DQuat, DVec3};
 
 /// p_dst = scale * rotation * p_src + translation.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Similarity {
     /// Uniform scale (> 0).
     pub scale: f64,
