@@ -1264,7 +1264,14 @@ impl SparseWriter<'_> {
                     let structure = crate::realism::structure_mask(&gt, &camera, &pose);
                     let surfaces = crate::render::surface_map(self.world, &camera, &pose)?;
                     let glass: Vec<bool> = surfaces.iter().map(|s| s.is_some_and(|s| self.world.is_glass(s))).collect();
-                    let scene = crate::realism::KeyframeScene { depth: &gt, image: &image, structure: &structure, glass: &glass };
+                    let edges = crate::realism::edge_distance(&gt)?;
+                    let scene = crate::realism::KeyframeScene {
+                        depth: &gt,
+                        image: &image,
+                        structure: &structure,
+                        edge_distance_px: &edges,
+                        glass: &glass,
+                    };
                     if let Some(d) = &sfm.densify {
                         record.densified = d.apply(&mut a.measurements, &scene, derive_seed(self.frame_seed(k), 8))?;
                     }

@@ -141,6 +141,8 @@ pub struct KeyframeScene<'a> {
     pub image: &'a RgbImage,
     /// Structure pixels (see [`structure_mask`]).
     pub structure: &'a [bool],
+    /// Distance of every pixel to the nearest depth edge, pixels (see [`edge_distance`]).
+    pub edge_distance_px: &'a [f64],
     /// Glass pixels (glass roofs, windows): few and bad SfM points.
     pub glass: &'a [bool],
 }
@@ -194,7 +196,7 @@ impl Densify {
             return Ok(0);
         }
         let response = corner_response(scene.image);
-        let edges = edge_distance(scene.depth)?;
+        let edges = scene.edge_distance_px;
         let mut used = vec![false; w * h];
         let mut on_structure = 0usize;
         for m in existing.iter() {
@@ -355,7 +357,7 @@ impl StructuredNoise {
     pub fn apply(&self, measurements: &mut [Measurement], scene: &KeyframeScene<'_>, seed: u64) -> Result<()> {
         let depth = scene.depth;
         let (w, h) = (depth.width as usize, depth.height as usize);
-        let distance = edge_distance(depth)?;
+        let distance = scene.edge_distance_px;
         let pixel = |m: &Measurement| {
             let (c, r) = (m.uv.x.floor(), m.uv.y.floor());
             (c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h).then(|| r as usize * w + c as usize)
@@ -741,7 +743,8 @@ mod tests {
         let (depth, image, camera, pose) = scene();
         let structure = structure_mask(&depth, &camera, &pose);
         let glass = vec![false; structure.len()];
-        let ks = KeyframeScene { depth: &depth, image: &image, structure: &structure, glass: &glass };
+        let edges = edge_distance(&depth).unwrap();
+        let ks = KeyframeScene { depth: &depth, image: &image, structure: &structure, edge_distance_px: &edges, glass: &glass };
         let d = Densify { target: 1000, structure_bias: 1.2, glass_weight: 0.2, edge_affinity: 0.0 };
         let mut ms = vec![Measurement { uv: DVec2::new(10.5, 10.5), depth_m: 60.0, reprojection_error_px: 0.3 }];
         let added = d.apply(&mut ms, &ks, 5).unwrap();
@@ -778,7 +781,8 @@ mod tests {
         let (depth, image, camera, pose) = scene();
         let structure = structure_mask(&depth, &camera, &pose);
         let glass = vec![false; structure.len()];
-        let ks = KeyframeScene { depth: &depth, image: &image, structure: &structure, glass: &glass };
+        let edges = edge_distance(&depth).unwrap();
+        let ks = KeyframeScene { depth: &depth, image: &image, structure: &structure, edge_distance_px: &edges, glass: &glass };
         let noise = StructuredNoise::sensat();
         let mut acc = ProfileAccumulator::default();
         for seed in 0..12 {
