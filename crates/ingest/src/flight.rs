@@ -11,7 +11,7 @@ use terramesh_data::layout::{Sequence, frame_id};
 use terramesh_mesh::glam::{DMat3, DQuat, DVec3};
 
 use crate::align::RobustOptions;
-use crate::georef::{Georeference, georeference};
+use crate::georef::{Georeference, UtmFrame, georeference_in};
 use crate::gps::{GpsFix, read_gps};
 use crate::keyframes::{KeyframeOptions, depth_scale_for, keyframes, write_sequence};
 use crate::{IngestError, Reconstruction, Result};
@@ -66,11 +66,15 @@ pub struct FlightOptions {
     pub robust: RobustOptions,
     /// N of the `Pcds_N` folder the sparse depths go to.
     pub points: usize,
+    /// The UTM frame to put the flight in (another flight's, to fuse both into one map); `None`: the
+    /// zone of the flight's mean fix and a round origin near it. A flight that cannot be georeferenced
+    /// is then an error instead of a local frame.
+    pub frame: Option<UtmFrame>,
 }
 
 impl Default for FlightOptions {
     fn default() -> Self {
-        Self { keyframes: KeyframeOptions::default(), crs: CrsChoice::Auto, robust: RobustOptions::default(), points: 1000 }
+        Self { keyframes: KeyframeOptions::default(), crs: CrsChoice::Auto, robust: RobustOptions::default(), points: 1000, frame: None }
     }
 }
 
@@ -162,7 +166,7 @@ pub fn ingest_flight(source: &Source, images_dir: Option<&Path>, root: &Path, na
     };
     // A flight along one line leaves the roll about it free: no alignment, said in the note.
     let aligned = match (options.crs, fixes.len() >= 3) {
-        (CrsChoice::Auto, true) => match georeference(&rec, &fixes, &options.robust) {
+        (CrsChoice::Auto, true) => match georeference_in(&rec, &fixes, &options.robust, options.frame) {
             Ok(a) => Ok(a),
             Err(IngestError::Alignment { reason }) => Err(Some(reason)),
             Err(e) => return Err(e),
@@ -196,6 +200,14 @@ pub fn ingest_flight(source: &Source, images_dir: Option<&Path>, root: &Path, na
         (moved, sidecar)
     } else {
         let failed = aligned.err().flatten();
+        if options.frame.is_some() {
+            let why = match (&failed, options.crs) {
+                (Some(reason), _) => format!("its GPS alignment failed ({reason})"),
+                (None, CrsChoice::Local) => "--crs local asks for its own frame".to_string(),
+                (None, CrsChoice::Auto) => format!("{} of its {registered} registered images have EXIF GPS (3 needed)", fixes.len()),
+            };
+            return Err(IngestError::Alignment { reason: format!("{}: cannot be put into the other flights' UTM frame: {why}", source.path().display()) });
+        }
         let note = match (options.crs, images_dir) {
             (CrsChoice::Local, _) => "local frame asked for (--crs local)".to_string(),
             _ if failed.is_some() => format!("GPS alignment failed ({}): mapped in the reconstruction's local frame", failed.unwrap_or_default()),

@@ -33,9 +33,27 @@ pub struct Georeference {
     pub images: usize,
 }
 
+/// A local UTM frame shared by several flights: the zone their fixes are projected into and the
+/// origin of the world frame in it, so that the flights' keyframes fuse into one map.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct UtmFrame {
+    /// The zone (a flight beyond its boundary is projected into it all the same: transverse Mercator
+    /// stays conformal there, its scale error about 0.1 % at the boundary on the equator and less
+    /// at higher latitudes, growing slowly beyond it).
+    pub zone: UtmZone,
+    /// UTM (easting, northing) of the world origin, metres.
+    pub origin_m: [f64; 2],
+}
+
 /// Aligns `rec` to the GPS fixes of its images (by image name) and returns it in the local UTM frame.
 /// Needs fixes for at least three registered images whose centres are not on one line.
 pub fn georeference(rec: &Reconstruction, fixes: &BTreeMap<String, GpsFix>, options: &RobustOptions) -> Result<(Reconstruction, Georeference)> {
+    georeference_in(rec, fixes, options, None)
+}
+
+/// [`georeference`] into a given frame (another flight's, for one map of both) instead of the zone
+/// of the mean fix and the round origin near it.
+pub fn georeference_in(rec: &Reconstruction, fixes: &BTreeMap<String, GpsFix>, options: &RobustOptions, frame: Option<UtmFrame>) -> Result<(Reconstruction, Georeference)> {
     let registered = rec.registered();
     let pairs: Vec<(DVec3, GpsFix)> = registered
         .iter()
@@ -52,14 +70,20 @@ pub fn georeference(rec: &Reconstruction, fixes: &BTreeMap<String, GpsFix>, opti
     // Mean longitude on the circle, so a flight across the antimeridian does not average to 0.
     let (s, c) = pairs.iter().fold((0.0, 0.0), |(s, c), p| (s + p.1.lon_deg.to_radians().sin(), c + p.1.lon_deg.to_radians().cos()));
     let lon = s.atan2(c).to_degrees();
-    let zone = UtmZone::of(lat, lon)?;
+    let zone = match frame {
+        Some(f) => f.zone,
+        None => UtmZone::of(lat, lon)?,
+    };
     let mut utm = Vec::with_capacity(pairs.len());
     for (_, f) in &pairs {
         let (e, nn) = to_utm(f.lat_deg, f.lon_deg, zone)?;
         utm.push(DVec3::new(e, nn, f.alt_m));
     }
     let mean = utm.iter().copied().sum::<DVec3>() / n;
-    let origin_m = [(mean.x / ORIGIN_GRID_M).floor() * ORIGIN_GRID_M, (mean.y / ORIGIN_GRID_M).floor() * ORIGIN_GRID_M];
+    let origin_m = match frame {
+        Some(f) => f.origin_m,
+        None => [(mean.x / ORIGIN_GRID_M).floor() * ORIGIN_GRID_M, (mean.y / ORIGIN_GRID_M).floor() * ORIGIN_GRID_M],
+    };
     let dst: Vec<DVec3> = utm.iter().map(|p| DVec3::new(p.x - origin_m[0], p.y - origin_m[1], p.z)).collect();
     let src: Vec<DVec3> = pairs.iter().map(|p| p.0).collect();
     let alignment = align_robust(&src, &dst, options)?;

@@ -28,6 +28,6 @@ pub use error::{IngestError, Result};
 pub use keyframes::{Keyframe, KeyframeOptions, Selection, keyframes, select_keyframes, write_sequence};
 pub use reconstruction::{ModelCamera, ModelImage, Point2D, Point3D, Reconstruction};
 pub use utm::UtmZone;
-pub use georef::{Georeference, georeference};
+pub use georef::{Georeference, UtmFrame, georeference, georeference_in};
 pub use gps::{GpsFix, read_gps};
 pub use flight::{CrsChoice, FlightOptions, FlightReport, GeorefSidecar, Source, ingest_flight};

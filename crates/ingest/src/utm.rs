@@ -52,6 +52,16 @@ impl UtmZone {
         if self.north { 32600 + self.number as u16 } else { 32700 + self.number as u16 }
     }
 
+    /// The zone of a UTM / WGS 84 EPSG code (326zz north, 327zz south), `None` for any other code.
+    pub fn from_epsg(code: u16) -> Option<Self> {
+        let (north, number) = match code {
+            32601..=32660 => (true, code - 32600),
+            32701..=32760 => (false, code - 32700),
+            _ => return None,
+        };
+        Some(Self { number: number as u8, north })
+    }
+
     /// The zone's central meridian, degrees.
     pub fn central_meridian_deg(&self) -> f64 {
         6.0 * self.number as f64 - 183.0
@@ -168,6 +178,16 @@ mod tests {
         assert_eq!(UtmZone::of(0.0, 179.99).unwrap().number, 60);
         assert_eq!(UtmZone::of(0.0, -180.0).unwrap().number, 1);
         assert!(UtmZone::of(85.0, 0.0).unwrap_err().to_string().contains("UPS"));
+        // The codes read back as their zones, and only UTM / WGS 84 codes do.
+        for number in 1..=60u8 {
+            for north in [true, false] {
+                let z = UtmZone { number, north };
+                assert_eq!(UtmZone::from_epsg(z.epsg()), Some(z));
+            }
+        }
+        for code in [4326, 32600, 32661, 32700, 32761, 25832] {
+            assert_eq!(UtmZone::from_epsg(code), None, "{code}");
+        }
     }
 
     #[test]

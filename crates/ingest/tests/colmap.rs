@@ -388,6 +388,27 @@ fn a_flight_with_exif_gps_is_put_into_its_utm_zone() {
             assert!((a.depth_m - 5.0 * b.depth_m).abs() < 0.01, "{} vs 5 x {}", a.depth_m, b.depth_m);
         }
     }
+    // Put into another flight's frame (an origin 1 km west and south, as a second flight's would
+    // be), the same cameras land on the same UTM positions, less that origin.
+    let shared = terramesh_ingest::UtmFrame { zone, origin_m: [690_000.0, 5_333_000.0] };
+    let other = FlightOptions { frame: Some(shared), ..options };
+    let r = ingest_flight(&Source::Colmap(dir.join("SIMPLE_RADIAL/bin")), Some(imgs.path()), root.path(), "munich-2", &other).unwrap();
+    assert_eq!((r.georef.epsg, r.georef.crs_origin_m), (Some(32632), [690_000.0, 5_333_000.0]));
+    let seq2 = terramesh_data::Sequence::open(&r.sequence_dir, r.depth_scale).unwrap();
+    for i in 0..frames.len() {
+        let (a, b) = (seq.read_cams(&format!("{i:04}")).unwrap(), seq2.read_cams(&format!("{i:04}")).unwrap());
+        let d = b.world_from_camera.translation - a.world_from_camera.translation;
+        assert!((d - DVec3::new(1000.0, 1000.0, 0.0)).length() < 1e-6, "{i}: moved by {d}");
+        assert!(b.world_from_camera.rotation.abs_diff_eq(a.world_from_camera.rotation, 1e-9));
+    }
+    // A flight that cannot be georeferenced cannot join: one error, nothing written.
+    let plain = tempfile::tempdir().unwrap();
+    for id in rec.registered() {
+        image::RgbImage::new(640, 480).save_with_format(plain.path().join(&rec.images[&id].name), image::ImageFormat::Jpeg).unwrap();
+    }
+    let e = ingest_flight(&Source::Colmap(dir.join("SIMPLE_RADIAL/bin")), Some(plain.path()), root.path(), "no-gps", &other).unwrap_err().to_string();
+    assert!(e.contains("cannot be put into the other flights' UTM frame: 0 of its 4 registered images have EXIF GPS (3 needed)"), "{e}");
+    assert!(!root.path().join("flights/no-gps").exists());
 }
 
 #[test]

@@ -299,7 +299,8 @@ impl GenConfig {
                 let sensat = CameraSpec { altitude_range_m: Some([50.0, 80.0]), ..CameraSpec::sensat() }.resized(256, 256);
                 let whu = CameraSpec { depth_scale: 100.0, ..CameraSpec::whu() }.resized(256, 256);
                 Self {
-                    splits: vec![split("train", 10), split("val", 2), split("test", 4), xd("val-xd", 2), xd("test-xd", 4)],
+                    // 27 x 30 = 810 training keyframes: three times the 264 the v3 model learned from.
+                    splits: vec![split("train", 27), split("val", 2), split("test", 4), xd("val-xd", 2), xd("test-xd", 4)],
                     // Three kinds against two cameras: every kind is flown with both; campus is held out.
                     scene_kinds: vec![SceneKind::Urban, SceneKind::Suburban, SceneKind::Rural],
                     camera: sensat,

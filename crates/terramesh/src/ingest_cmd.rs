@@ -11,16 +11,18 @@ use terramesh_ingest::{CrsChoice, FlightOptions, GeorefSidecar, KeyframeOptions,
 #[derive(clap::Args, Clone, Debug)]
 pub struct IngestArgs {
     /// A COLMAP sparse model folder (`cameras`, `images`, `points3D` as .bin or .txt) to map instead of
-    /// a sequence; needs --images.
+    /// a sequence; needs --images. Repeat it to fuse several models (flights, or the parts of one)
+    /// into one map: each is georeferenced by its images' GPS into the first one's UTM frame.
     #[arg(long, value_name = "MODEL_DIR", conflicts_with = "opensfm")]
-    pub colmap: Option<PathBuf>,
+    pub colmap: Vec<PathBuf>,
     /// An OpenSfM / OpenDroneMap project (`opensfm/reconstruction.json` + `tracks.csv`, images in
-    /// `images/` unless --images says otherwise) to map instead of a sequence.
+    /// `images/` unless --images says otherwise) to map instead of a sequence; repeatable as --colmap.
     #[arg(long, value_name = "DIR")]
-    pub opensfm: Option<PathBuf>,
-    /// The folder of the reconstruction's images (names as the model gives them).
+    pub opensfm: Vec<PathBuf>,
+    /// The folder of the reconstruction's images (names as the model gives them): one for every
+    /// model, or one per model in the order of the models.
     #[arg(long, value_name = "IMAGES_DIR")]
-    pub images: Option<PathBuf>,
+    pub images: Vec<PathBuf>,
     /// World frame: `auto` (UTM of the images' EXIF GPS when three or more have it, the rasters then
     /// carry the zone's EPSG code; else a levelled local frame) or `local` (never use GPS).
     #[arg(long, default_value = "auto")]
@@ -96,29 +98,49 @@ impl Prepared {
     }
 }
 
-/// Checks the sequence folder, or converts the reconstruction named by `args` into one beside `out`.
-pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize) -> Result<Prepared> {
-    let source = match (&args.colmap, &args.opensfm) {
-        (Some(d), _) => Some(Source::Colmap(d.clone())),
-        (None, Some(d)) => Some(Source::OpenSfm(d.clone())),
-        (None, None) => None,
-    };
-    let Some(source) = source else {
-        let Some(seq) = seq else { bail!("give a sequence folder, --colmap MODEL_DIR or --opensfm DIR") };
-        terramesh_data::layout::check_sequence_dir(seq)?;
-        let georef = if args.crs == CrsArg::Local { None } else { GeorefSidecar::read(seq)?.filter(|g| g.epsg.is_some()) };
-        return Ok(Prepared { seq_dir: seq.to_path_buf(), depth_scale: None, georef, _cleanup: None });
-    };
-    if seq.is_some() {
-        bail!("give either a sequence folder or --colmap / --opensfm, not both");
+/// Checks the sequence folders, or converts the reconstructions named by `args` into sequences beside
+/// `out`: the first in its own UTM frame (or local without GPS), every further one into the first's
+/// frame, so that all of them fuse into one map.
+pub fn prepare(seqs: &[PathBuf], args: &IngestArgs, out: &Path, points: usize) -> Result<Vec<Prepared>> {
+    let sources: Vec<Source> = args.colmap.iter().map(|d| Source::Colmap(d.clone())).chain(args.opensfm.iter().map(|d| Source::OpenSfm(d.clone()))).collect();
+    if sources.is_empty() {
+        if seqs.is_empty() {
+            bail!("give a sequence folder, --colmap MODEL_DIR or --opensfm DIR");
+        }
+        let mut prepared: Vec<Prepared> = Vec::new();
+        for seq in seqs {
+            terramesh_data::layout::check_sequence_dir(seq)?;
+            let georef = if args.crs == CrsArg::Local { None } else { GeorefSidecar::read(seq)?.filter(|g| g.epsg.is_some()) };
+            let this = Prepared { seq_dir: seq.clone(), depth_scale: None, georef, _cleanup: None };
+            if let Some(first) = prepared.first()
+                && (this.epsg() != first.epsg() || this.crs_origin_m() != first.crs_origin_m())
+            {
+                bail!("{}: its georeference differs from {}'s: map sequences of one frame together", seq.display(), seqs[0].display());
+            }
+            prepared.push(this);
+        }
+        return Ok(prepared);
     }
-    let images = match (&args.images, &source) {
-        (Some(d), _) => d.clone(),
-        (None, Source::OpenSfm(d)) => d.join("images"),
-        (None, Source::Colmap(_)) => bail!("--colmap needs --images IMAGES_DIR (the folder the model's image names are relative to)"),
-    };
-    if !images.is_dir() {
-        bail!("{}: no such images folder", images.display());
+    if !seqs.is_empty() {
+        bail!("give either sequence folders or --colmap / --opensfm, not both");
+    }
+    if args.images.len() > 1 && args.images.len() != sources.len() {
+        bail!("{} --images folders for {} models: give one for all, or one per model in their order", args.images.len(), sources.len());
+    }
+    let mut images = Vec::with_capacity(sources.len());
+    for (i, source) in sources.iter().enumerate() {
+        let dir = match (args.images.get(i).or(args.images.first()), source) {
+            (Some(d), _) => d.clone(),
+            (None, Source::OpenSfm(d)) => d.join("images"),
+            (None, Source::Colmap(_)) => bail!("--colmap needs --images IMAGES_DIR (the folder the model's image names are relative to)"),
+        };
+        if !dir.is_dir() {
+            bail!("{}: no such images folder", dir.display());
+        }
+        images.push(dir);
+    }
+    if sources.len() > 1 && args.crs == CrsArg::Local {
+        bail!("several models fuse only in a georeferenced frame: --crs local gives each its own, so map them one at a time");
     }
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent)?;
@@ -136,8 +158,8 @@ pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize)
     }
     let root = parent.join(format!(".{name}.ingest-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    let cleanup = Cleanup(root.clone());
-    let options = FlightOptions {
+    let mut cleanup = Some(Cleanup(root.clone()));
+    let mut options = FlightOptions {
         keyframes: KeyframeOptions {
             width: Some(args.width),
             min_track_length: args.min_track_length,
@@ -151,19 +173,31 @@ pub fn prepare(seq: Option<&Path>, args: &IngestArgs, out: &Path, points: usize)
         points,
         ..FlightOptions::default()
     };
-    let report = ingest_flight(&source, Some(&images), &root, "flight", &options)?;
-    let g = &report.georef;
-    match (g.epsg, &g.note) {
-        (Some(epsg), _) => eprintln!(
-            "georeferenced to EPSG:{epsg}: {} of {} images with GPS, alignment RMS {:.2} m (max {:.2} m), {} fixes rejected",
-            g.images_with_gps,
-            g.images,
-            g.alignment_rms_m.unwrap_or(f64::NAN),
-            g.alignment_max_m.unwrap_or(f64::NAN),
-            g.rejected_fixes.len()
-        ),
-        (None, Some(note)) => eprintln!("{note}"),
-        (None, None) => {}
+    let mut prepared = Vec::with_capacity(sources.len());
+    for (i, (source, images)) in sources.iter().zip(&images).enumerate() {
+        // Each model its own dataset root (each root has one manifest with its depth scale).
+        let report = ingest_flight(source, Some(images), &root.join(i.to_string()), "flight", &options)?;
+        let g = &report.georef;
+        let which = if sources.len() > 1 { format!("{}: ", source.path().display()) } else { String::new() };
+        match (g.epsg, &g.note) {
+            (Some(epsg), _) => eprintln!(
+                "{which}georeferenced to EPSG:{epsg}: {} of {} images with GPS, alignment RMS {:.2} m (max {:.2} m), {} fixes rejected",
+                g.images_with_gps,
+                g.images,
+                g.alignment_rms_m.unwrap_or(f64::NAN),
+                g.alignment_max_m.unwrap_or(f64::NAN),
+                g.rejected_fixes.len()
+            ),
+            (None, Some(note)) => eprintln!("{which}{note}"),
+            (None, None) => {}
+        }
+        if i == 0 && sources.len() > 1 {
+            let Some(zone) = g.epsg.and_then(terramesh_ingest::UtmZone::from_epsg) else {
+                bail!("{}: several models fuse only in a georeferenced frame, and this one has none ({})", source.path().display(), g.note.as_deref().unwrap_or("no GPS"));
+            };
+            options.frame = Some(terramesh_ingest::UtmFrame { zone, origin_m: g.crs_origin_m });
+        }
+        prepared.push(Prepared { seq_dir: report.sequence_dir, depth_scale: Some(report.depth_scale), georef: Some(report.georef), _cleanup: cleanup.take() });
     }
-    Ok(Prepared { seq_dir: report.sequence_dir, depth_scale: Some(report.depth_scale), georef: Some(report.georef), _cleanup: Some(cleanup) })
+    Ok(prepared)
 }

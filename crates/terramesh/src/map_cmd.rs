@@ -155,6 +155,9 @@ struct Report {
     dsm_error: Option<DsmError>,
     /// How the world frame was put on the Earth (a real flight's GPS alignment), when it was.
     georeference: Option<terramesh_ingest::GeorefSidecar>,
+    /// Every input's georeference, in input order, when several were fused (the first is `georeference`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    flights: Vec<terramesh_ingest::GeorefSidecar>,
     files: Vec<String>,
 }
 
@@ -203,7 +206,7 @@ fn recover_from_killed_runs(parent: &Path, name: &str, out: &Path) {
 
 /// `--ray`: the Python entry point with the same options; its output goes where `--out` says.
 fn run_on_ray(a: &MapArgs, address: &str) -> Result<()> {
-    if a.ingest.colmap.is_some() || a.ingest.opensfm.is_some() {
+    if !a.ingest.colmap.is_empty() || !a.ingest.opensfm.is_empty() {
         bail!("--ray maps sequence folders; convert --colmap / --opensfm with `terramesh ingest` first");
     }
     if a.fusion != FusionArg::Robust {
@@ -235,20 +238,11 @@ pub fn run(a: MapArgs) -> Result<()> {
     if let Some(address) = &a.ray {
         return run_on_ray(&a, address);
     }
-    let input = crate::ingest_cmd::prepare(a.seq.first().map(PathBuf::as_path), &a.ingest, &a.out, a.points)?;
+    let inputs = crate::ingest_cmd::prepare(&a.seq, &a.ingest, &a.out, a.points)?;
+    let input = &inputs[0];
     let noisy = !a.clean;
-    let mut seqs = Vec::new();
-    for (i, dir) in a.seq.iter().enumerate() {
-        let extra;
-        let this = if i == 0 {
-            &input
-        } else {
-            extra = crate::ingest_cmd::prepare(Some(dir), &a.ingest, &a.out, a.points)?;
-            if extra.epsg() != input.epsg() || extra.crs_origin_m() != input.crs_origin_m() {
-                bail!("{}: its georeference differs from {}'s: map sequences of one frame together", dir.display(), a.seq[0].display());
-            }
-            &extra
-        };
+    let mut seqs = Vec::with_capacity(inputs.len());
+    for this in &inputs {
         let scale = match a.depth_scale.or(this.depth_scale) {
             Some(s) => s,
             None => {
@@ -258,17 +252,6 @@ pub fn run(a: MapArgs) -> Result<()> {
         };
         crate::check_scale(scale)?;
         seqs.push(OpenedSequence::open(&this.seq_dir, scale, a.points, noisy)?);
-    }
-    if seqs.is_empty() {
-        let scale = match a.depth_scale.or(input.depth_scale) {
-            Some(s) => s,
-            None => {
-                let root = input.seq_dir.parent().and_then(Path::parent).unwrap_or(Path::new("."));
-                crate::evaluate::manifest_depth_scale(root)?
-            }
-        };
-        crate::check_scale(scale)?;
-        seqs.push(OpenedSequence::open(&input.seq_dir, scale, a.points, noisy)?);
     }
     let n_ids: usize = seqs.iter().map(|s| s.ids().len()).sum();
     let method = a.method.unwrap_or_else(|| crate::methods::default_method(true, &a.model));
@@ -335,6 +318,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         map_update_ms_mean: 1e3 * update_s / fused.max(1) as f64,
         dsm_error,
         georeference: input.georef.clone(),
+        flights: if inputs.len() > 1 { inputs.iter().filter_map(|p| p.georef.clone()).collect() } else { Vec::new() },
         files: export.files.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect(),
     };
     terramesh_mesh::io::write_atomic(&tmp.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;

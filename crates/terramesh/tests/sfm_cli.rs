@@ -229,8 +229,46 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
     println!("--keyframes auto: {} of {} images", selected.len(), rec.registered().len());
     assert_eq!(report["frames"], selected.len());
 
+    // The flight as two models (its first and its last two thirds of images: the first two and the
+    // last two rows of the 3 x 3 sweep, one row shared), each reconstructed on its own in its own
+    // arbitrary frame and fused by GPS into one map.
+    let n = ids.len();
+    let halves = [(0, 2 * n / 3), (n / 3, n)];
+    let mut models = Vec::new();
+    for (h, (from, to)) in halves.iter().enumerate() {
+        let part = root.join(format!("part{h}"));
+        std::fs::create_dir_all(&part).unwrap();
+        for id in &ids[*from..*to] {
+            let name = format!("IMG_{id}.JPG");
+            std::fs::copy(images.join(&name), part.join(&name)).unwrap();
+        }
+        let w = root.join(format!("work{h}"));
+        let run = terramesh(&["sfm", s(&part), "--out", s(&w), "--threads", "2", "--fix-intrinsics", "--peak-threshold", "0.001"]);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        models.push((w.join("sparse/0"), part));
+    }
+    let both = root.join("both");
+    let run = terramesh(&[
+        "map", "--colmap", s(&models[0].0), "--colmap", s(&models[1].0), "--images", s(&models[0].1), "--images", s(&models[1].1),
+        "--method", "init", "--width", "256", "--resolution", "0.2", "--out", s(&both),
+    ]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{err}");
+    assert_eq!(err.matches("georeferenced to EPSG:32632").count(), 2, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(both.join("report.json")).unwrap()).unwrap();
+    let registered: usize = models.iter().map(|(m, _)| terramesh_ingest::colmap::read_model(m).unwrap().registered().len()).sum();
+    assert_eq!(report["frames"], registered);
+    assert_eq!(report["flights"].as_array().unwrap().len(), 2);
+    assert_eq!(report["flights"][0]["crs_origin_m"], report["flights"][1]["crs_origin_m"]);
+    // One --images for two models is fine (all in one folder); two for three is not.
+    let run = terramesh(&["map", "--colmap", s(&models[0].0), "--colmap", s(&models[1].0), "--colmap", s(&models[1].0), "--images", s(&images), "--images", s(&images), "--out", s(&root.join("bad"))]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success() && err.contains("2 --images folders for 3 models") && err.trim().lines().count() == 1, "{err}");
+    assert!(!root.join("bad").exists());
+
     let maps = serde_json::json!([
         ["gps", map.join("dsm.tif"), ORIGIN[0], ORIGIN[1], ORIGIN[2]],
+        ["two_models", both.join("dsm.tif"), ORIGIN[0], ORIGIN[1], ORIGIN[2]],
         ["known_poses", kp.join("dsm.tif"), 0.0, 0.0, 0.0],
         ["known_poses_clean_depth", known.join("dsm.tif"), 0.0, 0.0, 0.0],
     ]);
@@ -249,4 +287,14 @@ fn a_generated_flight_with_gps_goes_through_sfm_and_map_into_its_utm_zone() {
     let (sfm, known) = (gps["mae_m"].as_f64().unwrap(), known["mae_m"].as_f64().unwrap());
     assert!(sfm <= 1.25 * known, "DSM error of the GPS-aligned SfM map {sfm:.3} m is not within 25 % of the known-pose map's {known:.3} m");
     assert!(gps["median_m"].as_f64().unwrap().abs() < 0.5, "height bias: {score}");
+    // The two models fused in one frame: the same place, about the same error (a misplaced second
+    // model would double the surfaces and the error).
+    let two = &score["two_models"];
+    assert_eq!(two["epsg"], 32632);
+    let b: Vec<f64> = two["bounds"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    for [e, n] in &track {
+        assert!(b[0] <= *e && *e <= b[2] && b[1] <= *n && *n <= b[3], "GPS track point ({e}, {n}) outside the two-model DSM bounds {b:?}");
+    }
+    let two = two["mae_m"].as_f64().unwrap();
+    assert!(two <= 1.25 * known, "DSM error of the two-model map {two:.3} m is not within 25 % of the known-pose map's {known:.3} m");
 }

@@ -25,7 +25,7 @@ enum PresetArg {
     Sensat,
     /// `sensat` with 2 sequences (train: campus, test: urban) of 3 x 3 keyframes.
     SensatTiny,
-    /// CPU training: 22 sequences (10 / 2 / 4 and 2 / 4 cross-domain) of 6 x 5 keyframes at 256 x 256,
+    /// CPU training: 39 sequences (27 / 2 / 4 and 2 / 4 cross-domain) of 6 x 5 keyframes at 256 x 256,
     /// SensatUrban-like and WHU-like cameras mixed in every split, depth scale 100, the drone capture model.
     TrainCpu,
 }
