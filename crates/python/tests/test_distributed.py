@@ -105,3 +105,43 @@ def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):
     vrt = distributed.map_sequences(seqs, tmp_path / "vrt", block_tiles=1, points=POINTS, clean=True, mosaic="vrt")
     assert (tmp_path / "vrt" / "dsm.vrt").is_file() and vrt["tiles"] == summary["tiles"]
     assert vrt["frame_factors"] == summary["frame_factors"]
+
+
+def test_batches_of_keyframes_and_a_driver_that_died_give_the_same_dsm(cluster, data, tmp_path):
+    seqs = data.sequences[:2]
+    ref = tmp_path / "cli"
+    cli("map", *seqs, "--out", ref, "--method", "init", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--no-merged-mesh")
+    # Three keyframes per task (the last batch holds the remaining two).
+    s = distributed.map_sequences(seqs, tmp_path / "b3", block_tiles=1, points=POINTS, clean=True, batch=3)
+    assert (s["batch"], s["batches"], s["batches_reused"], s["fused"]) == (3, 3, 0, 8)
+    same_dsm(ref, tmp_path / "b3")
+
+    class DriverDied(Exception):
+        pass
+
+    def die(done, total):
+        raise DriverDied(f"{done} of {total}")
+
+    out = tmp_path / "resumed"
+    with pytest.raises(DriverDied):
+        distributed.map_sequences(seqs, out, block_tiles=1, points=POINTS, clean=True, batch=2, progress=die)
+    assert not (out / "dsm.tif").exists()
+    # Run again into the same partials: finished batches are reused, the rest redone, the same DSM.
+    s = distributed.map_sequences(seqs, out, block_tiles=1, points=POINTS, clean=True, batch=2)
+    assert s["batches"] == 4 and s["batches_reused"] >= 1, s
+    assert s["fused"] == 8
+    same_dsm(ref, out)
+    # A sequence whose files were rewritten since (the same bytes, by a rename, as every writer of the
+    # layout does) is redone; the other's batches are reused.
+    cams = seqs[1] / "Cams" / "0000.txt"
+    tmp = cams.with_name(".0000.txt.tmp")
+    tmp.write_bytes(cams.read_bytes())
+    os.replace(tmp, cams)
+    s = distributed.map_sequences(seqs, out, block_tiles=1, points=POINTS, clean=True, batch=2)
+    assert s["batches_reused"] == 2, s
+    same_dsm(ref, out)
+    # Other options (here the mesh grid) are other work: nothing is reused.
+    s = distributed.map_sequences(seqs, out, block_tiles=1, points=POINTS, clean=True, batch=2, grid=24)
+    assert s["batches_reused"] == 0
+    with pytest.raises(ValueError, match="batch must be >= 1"):
+        distributed.map_sequences(seqs, tmp_path / "bad", batch=0)

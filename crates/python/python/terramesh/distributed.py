@@ -6,10 +6,14 @@
 1. plan (driver, cheap): every keyframe of every sequence gets its global key (delivery order over the
    sequences as given, skipped keyframes included) and, unless ``resolution`` is given, the map resolution
    is the one the first keyframe with enough sparse depths decides (``KeyframeMapper.resolution_for``);
-2. keyframe tasks (``num_cpus=1``, libtorch at one thread): reconstruct and fuse one keyframe, split its
-   map by tile block (``block_tiles`` x ``block_tiles`` tiles of 64 x 64 cells) and write one partial per
-   block it touched to ``partials/kf/KEY/BX_BY.tmm``; the task returns only the block names, so the
-   blocks each keyframe touches are planned by the keyframes themselves;
+2. keyframe tasks (``num_cpus=1``, libtorch at one thread), each a batch of ``batch`` consecutive
+   keyframes (a task costs a scheduling round trip and a refiner load, more than a small keyframe):
+   reconstruct and fuse the batch's keyframes into one map, split it by tile block (``block_tiles`` x
+   ``block_tiles`` tiles of 64 x 64 cells) and write one partial per block it touched to
+   ``partials/kf/KEY/BX_BY.tmm`` (KEY: the batch's first keyframe), then ``done.json`` naming them; the
+   task returns only the block names, so the blocks each batch touches are planned by the keyframes
+   themselves. A driver that died is run again with the same ``partials``: batches whose ``done.json``
+   matches are not redone;
 3. block reduce tasks: merge a block's partials (``Map.merge``: order-free) into ``partials/block/BX_BY.tmm``
    and its frame-gate evidence into ``BX_BY.gate``;
 4. the frame gate (driver, cheap): the factors the gate evidence of all blocks decides, which are the
@@ -19,6 +23,10 @@
    blocks are merged in the driver and ``out`` receives ``dsm.tif``, ``variance.tif``, ``dsm.json`` ...
    byte-identical to single-process ``terramesh map SEQ... --no-merged-mesh``; with ``mosaic="vrt"``
    ``out/dsm.vrt`` and ``out/variance.vrt`` reference the tiles and nothing is gathered in one process.
+
+Partials are kept after the run: mapping the same keyframes with the same options into the same
+``partials`` again (after a crash of the driver, say) reuses every finished batch; a sequence whose files
+changed since is redone. Delete the folder, or pass another ``partials``, to start from nothing.
 
 Partials live on disk or object storage (``partials``: a local folder or any fsspec URL such as
 ``s3://bucket/run``), never in Ray's object store; each file is written whole (a temporary name, then a
@@ -88,18 +96,53 @@ def _depth_scale(seq: Path) -> float:
     return float(scale)
 
 
+_REFINERS: dict[str | None, Any] = {}
+
+
 def _mapper(opts: dict[str, Any]) -> _native.KeyframeMapper:
     refiner = None
     if opts["method"] == "refine":
-        refiner = _native.Refiner(opts.get("model"), device="cpu")
+        # One load per worker process, not per task.
+        model = opts.get("model")
+        if model not in _REFINERS:
+            _REFINERS[model] = _native.Refiner(model, device="cpu")
+        refiner = _REFINERS[model]
     return _native.KeyframeMapper(
         opts["method"], resolution=opts["resolution"], fusion="robust", grid=opts["grid"], epsg=opts["epsg"], keep_merged_mesh=False, refiner=refiner
     )
 
 
-def _keyframe_task(opts: dict[str, Any], seq: str, kid: str, key: int, scale: float, partials: str) -> tuple[int, list[str], str, int]:
-    """Reconstructs and fuses one keyframe, writes one partial per tile block it touched; returns
-    (key, block names, node id, the worker's peak resident memory in KiB)."""
+def _stamp(seq: str) -> int:
+    """When a sequence's files last changed: the newest modification time of its folder and the folders
+    in it (every file is written by a rename, which touches the folder that holds it)."""
+    p = Path(seq)
+    return max([p.stat().st_mtime_ns] + [c.stat().st_mtime_ns for c in p.iterdir() if c.is_dir()])
+
+
+def _batch_record(opts: dict[str, Any], batch: list[tuple[str, str, int, float]]) -> dict[str, Any]:
+    """What a batch's ``done.json`` must hold to be reused: its keyframes, the state of their sequences'
+    files, and every option they depend on."""
+    keep = {k: v for k, v in opts.items() if k not in ("model", "stamps")}
+    keep["model"] = str(opts.get("model"))
+    stamps = {seq: opts["stamps"][seq] for seq, _, _, _ in batch}
+    return {"keyframes": [[seq, kid, key, scale] for seq, kid, key, scale in batch], "options": keep, "stamps": stamps}
+
+
+def _done_blocks(partials: str, opts: dict[str, Any], batch: list[tuple[str, str, int, float]]) -> list[str] | None:
+    """The blocks of a batch an earlier run finished with the same keyframes and options, else None."""
+    try:
+        done = json.loads(_read(_join(partials, "kf", f"{batch[0][2]:09d}", "done.json")))
+    except (OSError, ValueError):
+        return None
+    if {k: done.get(k) for k in ("keyframes", "options", "stamps")} != _batch_record(opts, batch):
+        return None
+    return list(done["blocks"])
+
+
+def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]], partials: str) -> tuple[int, int, list[str], str, int]:
+    """Reconstructs and fuses a batch of keyframes into one map, writes one partial per tile block it
+    touched and then ``done.json``; returns (first key, keyframes fused, block names, node id, the
+    worker's peak resident memory in KiB)."""
     import resource
 
     import ray
@@ -109,25 +152,30 @@ def _keyframe_task(opts: dict[str, Any], seq: str, kid: str, key: int, scale: fl
 
         torch.set_num_threads(1)
     m = _mapper(opts)
-    skipped = m.add(seq, kid, key, scale, opts["points"], opts["noisy"])
+    for seq, kid, key, scale in batch:
+        m.add(seq, kid, key, scale, opts["points"], opts["noisy"])
     node = ray.get_runtime_context().get_node_id()
+    first = batch[0][2]
     part = m.take_map()
-    if skipped is not None or part is None:
-        return key, [], node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    whole = part.to_bytes()
-    b = opts["block_tiles"]
+    fused = part.frames if part is not None else 0
     blocks: dict[str, list[tuple[int, int]]] = {}
-    for tx, ty in part.tiles():
-        blocks.setdefault(f"{tx // b}_{ty // b}", []).append((tx, ty))
-    for name, tiles in sorted(blocks.items()):
-        piece = _native.Map.from_bytes(whole)
-        piece.retain_tiles(tiles)
-        _write(_join(partials, "kf", f"{key:09d}", f"{name}.tmm"), piece.to_bytes())
-    return key, sorted(blocks), node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if fused:
+        whole = part.to_bytes()
+        b = opts["block_tiles"]
+        for tx, ty in part.tiles():
+            blocks.setdefault(f"{tx // b}_{ty // b}", []).append((tx, ty))
+        for name, tiles in sorted(blocks.items()):
+            piece = _native.Map.from_bytes(whole)
+            piece.retain_tiles(tiles)
+            _write(_join(partials, "kf", f"{first:09d}", f"{name}.tmm"), piece.to_bytes())
+    record = dict(_batch_record(opts, batch), blocks=sorted(blocks), fused=fused)
+    _write(_join(partials, "kf", f"{first:09d}", "done.json"), json.dumps(record).encode())
+    return first, fused, sorted(blocks), node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _reduce_task(partials: str, block: str, keys: list[int]) -> str:
-    """Merges the partials of `block` (from the keyframes `keys`) into its state and gate evidence."""
+    """Merges the partials of `block` (from the batches whose first keys are `keys`) into its state and
+    gate evidence."""
     acc = None
     for key in keys:
         piece = _native.Map.from_bytes(_read(_join(partials, "kf", f"{key:09d}", f"{block}.tmm")))
@@ -203,6 +251,7 @@ def map_sequences(
     mosaic: str | None = None,
     small_tiles: int = 256,
     cog: bool = False,
+    batch: int | None = None,
     max_retries: int = 4,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
@@ -212,9 +261,11 @@ def map_sequences(
     sparse depths). ``address``: the Ray cluster (None: the one this process is connected to, or a new
     local one). ``partials``: where partials live (default ``out/.partials``; any fsspec URL). ``mosaic``:
     "cog" (one DSM, byte-identical to ``terramesh map``; the default up to ``small_tiles`` tiles) or "vrt".
-    ``cog``: the single mosaic's and the tiles' GeoTIFFs cloud-optimised. ``progress(done, total)`` is
-    called in this process after each keyframe task. Returns a summary (keyframes, fused, blocks, tiles,
-    frame factors, seconds per phase, the nodes that ran keyframe tasks).
+    ``cog``: the single mosaic's and the tiles' GeoTIFFs cloud-optimised. ``batch``: keyframes per task
+    (default: enough for about four tasks per CPU of the cluster, at most 64). ``progress(done, total)``
+    is called in this process after each keyframe task with the keyframes done so far. Returns a summary
+    (keyframes, fused, batches and how many were reused from an earlier run, blocks, tiles, frame
+    factors, seconds per phase, the nodes that ran keyframe tasks).
     """
     import ray
 
@@ -226,6 +277,8 @@ def map_sequences(
         raise _native.TerraMeshError(f"--out {out} is a file; it must name a folder (replaced as a whole)")
     if block_tiles < 1:
         raise ValueError(f"block_tiles must be >= 1, got {block_tiles}")
+    if batch is not None and batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
     if mosaic not in (None, "cog", "vrt"):
         raise ValueError(f"mosaic must be 'cog' or 'vrt', got {mosaic!r}")
     if method == "refine" and model is None:
@@ -241,6 +294,7 @@ def map_sequences(
         for kid in _native.Sequence(seq, scale).ids():
             jobs.append((str(seq), kid, len(jobs), scale))
     opts = {"method": method, "resolution": resolution, "grid": grid, "epsg": epsg, "model": model, "points": points, "noisy": not clean, "block_tiles": block_tiles}
+    opts["stamps"] = {str(seq): _stamp(str(seq)) for seq in seqs}
     if resolution is None:
         probe = _native.KeyframeMapper(method, grid=grid) if method != "refine" else _native.KeyframeMapper("init", grid=grid)
         for seq, kid, _, scale in jobs:
@@ -258,22 +312,39 @@ def map_sequences(
     finish_task = ray.remote(num_cpus=1, max_retries=max_retries)(_finish_task)
     t_plan = time.perf_counter()
 
-    # 2. Keyframes as tasks.
-    pending = [keyframe_task.remote(opts, seq, kid, key, scale, partials) for seq, kid, key, scale in jobs]
+    # 2. Keyframes as tasks, in batches; batches an earlier run of the same plan finished are reused.
+    if batch is None:
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        batch = min(64, max(1, -(-len(jobs) // (4 * cpus))))
+    batches = [jobs[i : i + batch] for i in range(0, len(jobs), batch)]
     touched: dict[str, list[int]] = {}
     nodes: dict[str, int] = {}
     fused = 0
     done = 0
     peak_kib = 0
+    sizes = {b[0][2]: len(b) for b in batches}
+    pending = []
+    reused = 0
+    for b in batches:
+        blocks = _done_blocks(partials, opts, b)
+        if blocks is None:
+            pending.append(keyframe_task.remote(opts, b, partials))
+            continue
+        reused += 1
+        done += len(b)
+        record = json.loads(_read(_join(partials, "kf", f"{b[0][2]:09d}", "done.json")))
+        fused += int(record.get("fused", 0))
+        for name in blocks:
+            touched.setdefault(name, []).append(b[0][2])
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
-        key, blocks, node, rss_kib = ray.get(ready[0])
+        first, n_fused, blocks, node, rss_kib = ray.get(ready[0])
         peak_kib = max(peak_kib, rss_kib)
-        done += 1
-        nodes[node] = nodes.get(node, 0) + 1
-        fused += bool(blocks)
+        done += sizes[first]
+        nodes[node] = nodes.get(node, 0) + sizes[first]
+        fused += n_fused
         for b in blocks:
-            touched.setdefault(b, []).append(key)
+            touched.setdefault(b, []).append(first)
         if progress is not None:
             progress(done, len(jobs))
     if not touched:
@@ -313,6 +384,9 @@ def map_sequences(
     return {
         "keyframes": len(jobs),
         "fused": fused,
+        "batch": batch,
+        "batches": len(batches),
+        "batches_reused": reused,
         "resolution_m": opts["resolution"],
         "blocks": blocks,
         "tiles": n_tiles,
