@@ -1,8 +1,9 @@
 //! The model TerraMesh ships: it loads (half-precision storage into an f32 model) and refines held-out
 //! test keyframes of both camera models to a lower mean l2 than their initial meshes.
 //!
-//! The fixtures under `test_data/keyframes` are the first keyframe of each test sequence of the
-//! `train-cpu` dataset (never seen in training), in the dataset layout, depth scale 100.
+//! The fixtures under `test_data/keyframes` are keyframes 0000 and 0006 of each sequence of the
+//! cross-domain test split (`test-xd`) of the generator-v4 `train-cpu` dataset: a world kind and
+//! appearance families the model never saw in training; in the dataset layout, depth scale 100.
 
 use std::collections::HashMap;
 use std::path::Path;
