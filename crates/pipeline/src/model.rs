@@ -38,7 +38,7 @@ impl DeviceChoice {
 
 /// A refiner checkpoint to load: a path (`NAME.safetensors` beside `NAME.json`, or their stem), else
 /// `$TERRAMESH_MODEL`, else the model bundled with TerraMesh.
-#[derive(Clone, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct ModelSource {
     /// The checkpoint given by the caller.
     pub path: Option<PathBuf>,
@@ -46,9 +46,17 @@ pub struct ModelSource {
     pub device: DeviceChoice,
     /// The do-no-harm gate on its output (see `terramesh_refine::GateMode`).
     pub gate: terramesh_refine::GateMode,
+    /// The gate's tolerance t (`terramesh_refine::GateConfig::tolerance`, noise units); `None`: the default.
+    pub gate_tolerance: Option<f64>,
 }
 
 impl ModelSource {
+    /// The gate these settings give.
+    pub fn gate_config(&self) -> terramesh_refine::GateConfig {
+        let default = terramesh_refine::GateConfig::default();
+        terramesh_refine::GateConfig { mode: self.gate, tolerance: self.gate_tolerance.unwrap_or(default.tolerance), ..default }
+    }
+
     /// The checkpoint path this resolves to.
     pub fn path(&self) -> PathBuf {
         self.path
@@ -69,7 +77,7 @@ impl ModelSource {
         let path = self.path();
         let device = self.device.device()?;
         let refiner = Refiner::load(&path, device)
-            .and_then(|r| r.with_gate(terramesh_refine::GateConfig { mode: self.gate, ..Default::default() }))
+            .and_then(|r| r.with_gate(self.gate_config()))
             .map_err(|error| PipelineError::LoadModel { path, error })?;
         Ok(SharedRefiner::new(refiner))
     }
@@ -178,5 +186,19 @@ mod tests {
         let r = source.load_for(&[Method::Refine]).unwrap().unwrap();
         assert_eq!(r.device(), Device::Cpu);
         assert_eq!(r.config(), r.lock().config());
+        assert_eq!(*r.lock().gate(), terramesh_refine::GateConfig::default());
+    }
+
+    #[test]
+    fn the_gate_tolerance_reaches_the_model_and_a_bad_one_is_refused() {
+        let source = |t| ModelSource { path: Some(terramesh_refine::bundled_model()), device: DeviceChoice::Cpu, gate_tolerance: t, ..Default::default() };
+        assert_eq!(source(None).gate_config().tolerance, terramesh_refine::GateConfig::default().tolerance);
+        let r = source(Some(0.2)).load().unwrap();
+        assert_eq!(r.lock().gate().tolerance, 0.2);
+        assert_eq!(r.lock().gate().mode, terramesh_refine::GateMode::PerVertex);
+        for bad in [0.0, -1.0, f64::NAN] {
+            let e = source(Some(bad)).load().unwrap_err();
+            assert!(format!("{e:#}").contains("tolerance"), "{e:#}");
+        }
     }
 }

@@ -275,11 +275,11 @@ struct PyRefiner {
 #[pymethods]
 impl PyRefiner {
     #[new]
-    #[pyo3(signature = (path=None, device="auto", gate="per-vertex"))]
-    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str, gate: &str) -> PyResult<Self> {
+    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None))]
+    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str, gate: &str, gate_tolerance: Option<f64>) -> PyResult<Self> {
         let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
         let gate = gate.parse::<terramesh_refine::GateMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let source = ModelSource { path, device, gate };
+        let source = ModelSource { path, device, gate, gate_tolerance };
         Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
     }
 

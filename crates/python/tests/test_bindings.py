@@ -107,6 +107,13 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
     v1 = refiner.refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
     v_cli, f_cli = read_obj(out)
     assert np.array_equal(v1, v_cli) and np.array_equal(f, f_cli)
+    # The gate's tolerance is the CLI's --gate-tolerance.
+    tight = tmp_path / "tight.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--gate-tolerance", 0.01, "--out", tight)
+    v2 = tm.Refiner(device="cpu", gate_tolerance=0.01).refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert np.array_equal(v2, read_obj(tight)[0])
+    with pytest.raises(tm.TerraMeshError, match="tolerance"):
+        tm.Refiner(device="cpu", gate_tolerance=-1.0)
 
 
 def map_cli(data, seq_dir, out, fusion="robust", method="init"):

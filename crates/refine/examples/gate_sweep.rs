@@ -48,7 +48,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("{} keyframes", frames.len());
     let base = GateConfig::default();
     let mut settings = vec![("default".to_string(), base)];
-    for t in [0.1, 0.25, 1.0] {
+    for t in [0.1, 0.25, 0.5, 1.0, 2.0] {
         settings.push((format!("tolerance {t}"), GateConfig { tolerance: t, ..base }));
     }
     for r in [1.0, 3.0] {

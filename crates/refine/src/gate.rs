@@ -20,11 +20,15 @@
 //! when the model moves vertices along rays). Vertices with fewer than `min_points` sparse depths around
 //! them take the keyframe's global weight, the same rule over all its sparse depths; in `Global` mode every
 //! vertex takes it. The tolerance is in units of the noise (a mean cost increase of 0.5 is a mesh about
-//! one sigma further from the points). The default t = 0.1 was chosen on 26 held-out generated keyframes
-//! (the `train-cpu` test fixtures and both `sensat-tiny` splits, the bundled model): t = 0.5 / 0.25 / 0.1
-//! left 38 / 25 / 12 %, 11 / 11 / 0 % and 33 / 22 / 11 % of them more than 5 % worse than their initial
-//! mesh (ungated: 50, 22 and 33 %), while still keeping 33-48 % of the offsets
-//! (`examples/gate_sweep.rs`).
+//! one sigma further from the points). The default t = 0.5 was chosen for the bundled transfer model on
+//! held-out generated cross-domain keyframes (campus worlds under appearance families training never saw):
+//! the 256 px val-xd split (56 keyframes) and a 512 px one (`--preset sensat`, 24 keyframes), checked on
+//! both `sensat-tiny` splits (512 px). On all of them t = 0.1 / 0.25 / 0.5 / 1 harm no keyframe (none more
+//! than 5 % worse than its initial mesh; ungated, one `sensat-tiny` test keyframe of 9 is) and keep
+//! 37-55 / 64-76 / 86-90 / 97-98 % of the offsets; t = 2 keeps all and harms that keyframe. t = 0.5 is the
+//! loosest setting that still rejects a vertex the sparse depths put two noise units against, so that on a
+//! real image, where the model has never been checked, the gate still vetoes what the keyframe's own
+//! evidence contradicts (`examples/gate_sweep.rs`; the numbers are in docs/MODEL.md).
 
 use serde::{Deserialize, Serialize};
 use terramesh_init::DepthMeasurement;
@@ -103,7 +107,7 @@ impl Default for GateConfig {
             mode: GateMode::PerVertex,
             radius_cells: 2.0,
             min_points: 4,
-            tolerance: 0.1,
+            tolerance: 0.5,
             huber_k: 1.345,
             cap: 4.0,
             tail_slope: 0.1,

@@ -166,6 +166,13 @@ pub struct ModelArgs {
     /// gates every refiner column alike: `off` gives the paper's Table I).
     #[arg(long, default_value = "per-vertex", value_name = "MODE")]
     pub gate: terramesh_refine::GateMode,
+    /// The gate's tolerance t, in noise units of the keyframe's sparse depths: a vertex keeps its whole
+    /// offset while the refined mesh's mean robust cost against the sparse depths around it is at most t
+    /// above the initial mesh's, none from 2 t (a cost increase of 0.5 is a mesh about one sigma further
+    /// from the points). Smaller trusts the model less [default: 0.5, chosen on generated cross-domain
+    /// keyframes at 256 and 512 px; docs/MODEL.md].
+    #[arg(long, value_name = "T")]
+    pub gate_tolerance: Option<f64>,
 }
 
 /// `--device` values.
@@ -198,7 +205,7 @@ impl DeviceArg {
 impl ModelArgs {
     /// The pipeline's model source.
     pub fn source(&self) -> ModelSource {
-        ModelSource { path: self.model.clone(), device: self.device.choice(), gate: self.gate }
+        ModelSource { path: self.model.clone(), device: self.device.choice(), gate: self.gate, gate_tolerance: self.gate_tolerance }
     }
 
     /// The checkpoint path this resolves to.

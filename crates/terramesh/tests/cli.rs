@@ -238,6 +238,30 @@ fn reconstruct_with_an_image_refines_with_the_bundled_model() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("--image") && stderr.lines().count() == 1, "{stderr}");
     assert!(!f.path("x.ply").exists());
+    // The gate's tolerance reaches the model: a tight one leaves another mesh than the default, `off`
+    // another again; one that is not positive is refused in one line before anything is written.
+    let image = seq.join("Images/0000.png");
+    let gated = |extra: &[&str], name: &str| {
+        let out = f.path(name);
+        let mut args = vec!["reconstruct", "--sparse", s(&sparse), "--depth-scale", "100", "--camera", s(&cams), "--image", s(&image)];
+        args.extend(["--device", "cpu", "--out", s(&out)]);
+        args.extend_from_slice(extra);
+        (terramesh(&args), out)
+    };
+    let (o, default) = gated(&[], "t-default.ply");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, tight) = gated(&["--gate-tolerance", "0.01"], "t-tight.ply");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, off) = gated(&["--gate", "off"], "t-off.ply");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let read = |p: &Path| std::fs::read(p).unwrap();
+    assert_ne!(read(&default), read(&tight), "--gate-tolerance changed nothing");
+    assert_ne!(read(&default), read(&off));
+    let (o, bad) = gated(&["--gate-tolerance", "0"], "t-bad.ply");
+    assert_eq!(o.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("tolerance") && stderr.lines().count() == 1, "{stderr}");
+    assert!(!bad.exists());
 }
 
 /// Every error names its cause once: no library message repeats the error it wraps, and the CLI's

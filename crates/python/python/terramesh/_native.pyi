@@ -62,13 +62,15 @@ def l3(v: F64, f: U32, camera: Camera, depth: F64, samples: int = 10000, seed: i
 
 class Refiner:
     """The learned refiner; path=None loads $TERRAMESH_MODEL or the bundled model. Its output passes the
-    do-no-harm gate (gate="per-vertex", "global" or "off"), as every terramesh command's does."""
+    do-no-harm gate (gate="per-vertex", "global" or "off"; gate_tolerance: its tolerance in noise units,
+    None for the default 0.5), as every terramesh command's does."""
 
     def __init__(
         self,
         path: str | PathLike[str] | None = None,
         device: Literal["auto", "cpu", "cuda"] = "auto",
         gate: Literal["per-vertex", "global", "off"] = "per-vertex",
+        gate_tolerance: float | None = None,
     ) -> None: ...
     @property
     def grid(self) -> int:
