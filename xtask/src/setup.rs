@@ -38,7 +38,7 @@ pytest==9.2.0 (the Python package's build and tests) and ray==2.52.1 (terramesh.
                                                      or ~/.cache/terramesh)
 or uses $TERRAMESH_VENV when set, then links the workspace to it:
   .terramesh/libtorch -> <venv>/.../site-packages/torch   (read by .cargo/config.toml as LIBTORCH)
-  .terramesh/python   -> <venv>/bin/python               (exported as TERRAMESH_PYTHON by xtask)
+  .terramesh/python   a script that execs <venv>/bin/python (exported as TERRAMESH_PYTHON by xtask)
 then builds the `terramesh` wheel (crates/python, maturin, into target/wheels) and installs it into the
 environment, so `import terramesh` works there (the build is incremental: seconds when nothing changed).
 The download is ~4.7 GB once per machine; a clean clone reuses the cached environment, and a second run
@@ -250,15 +250,61 @@ fn locate_torch(python: &Path, venv: &Path) -> Result<PathBuf> {
 fn link_workspace(libtorch: &Path, python: &Path) -> Result<()> {
     let dir = workspace_root().join(".terramesh");
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    for (name, target) in [("libtorch", libtorch), ("python", python)] {
-        let link = dir.join(name);
-        if std::fs::read_link(&link).is_ok_and(|t| t == target) {
-            continue;
-        }
-        let tmp = dir.join(format!(".{name}.tmp"));
+    let link = dir.join("libtorch");
+    if !std::fs::read_link(&link).is_ok_and(|t| t == libtorch) {
+        let tmp = dir.join(".libtorch.tmp");
         let _ = std::fs::remove_file(&tmp);
-        std::os::unix::fs::symlink(target, &tmp).with_context(|| format!("cannot link {}", tmp.display()))?;
+        std::os::unix::fs::symlink(libtorch, &tmp).with_context(|| format!("cannot link {}", tmp.display()))?;
         std::fs::rename(&tmp, &link).with_context(|| format!("cannot replace {}", link.display()))?;
     }
+    write_python_wrapper(&dir.join("python"), python)
+}
+
+/// `.terramesh/python` is a two-line script that execs the environment's interpreter, not a symlink to
+/// it: run through a symlink in another folder, Python looks for `pyvenv.cfg` beside the link, misses the
+/// environment and imports the system's packages (no torch, no pycolmap).
+fn write_python_wrapper(path: &Path, python: &Path) -> Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    let quoted = format!("'{}'", python.display().to_string().replace('\'', "'\\''"));
+    let text = format!("#!/bin/sh\nexec {quoted} \"$@\"\n");
+    let is_file = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_file());
+    if is_file && std::fs::read_to_string(path).is_ok_and(|t| t == text) {
+        return Ok(());
+    }
+    let tmp = path.with_file_name(".python.tmp");
+    std::fs::write(&tmp, &text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755)).with_context(|| format!("cannot make {} executable", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The wrapper runs its target with every argument intact, whatever the target's path holds, and
+    /// replaces an older symlink.
+    #[test]
+    fn the_python_wrapper_passes_its_arguments_to_the_interpreter() {
+        let dir = std::env::temp_dir().join(format!("xtask-wrapper-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let odd = dir.join("it's a dir");
+        std::fs::create_dir_all(&odd).unwrap();
+        let target = odd.join("fake python");
+        std::fs::write(&target, "#!/bin/sh\nprintf '%s|' \"$@\"\n").unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&target, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let wrapper = dir.join("python");
+        std::os::unix::fs::symlink(&target, &wrapper).unwrap();
+        write_python_wrapper(&wrapper, &target).unwrap();
+        assert!(std::fs::symlink_metadata(&wrapper).unwrap().file_type().is_file(), "the symlink is replaced by a script");
+        let out = Command::new(&wrapper).args(["-c", "a b", "it's"]).output().unwrap();
+        assert!(out.status.success());
+        assert_eq!(String::from_utf8_lossy(&out.stdout), "-c|a b|it's|");
+        // A second call leaves the file as it is.
+        let before = std::fs::metadata(&wrapper).unwrap().modified().unwrap();
+        write_python_wrapper(&wrapper, &target).unwrap();
+        assert_eq!(std::fs::metadata(&wrapper).unwrap().modified().unwrap(), before);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
