@@ -9,6 +9,7 @@
 
 mod adam;
 pub mod augment;
+pub mod bundled;
 pub mod checkpoint;
 pub mod checks;
 pub mod config;
@@ -39,8 +40,6 @@ pub fn set_threads_from_cores() -> usize {
     n
 }
 
-/// The model shipped with TerraMesh (`crates/refine/models/refiner.{safetensors,json}`; see
-/// docs/MODEL.md), as a checkpoint stem.
-pub fn bundled_model() -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("refiner")
-}
+/// The model shipped with TerraMesh (`crates/refine/models/refiner.{safetensors,json}`, compiled in; see
+/// docs/MODEL.md and [`bundled`]), as a checkpoint stem.
+pub use bundled::bundled_model;
