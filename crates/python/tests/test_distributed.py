@@ -83,6 +83,24 @@ def test_terramesh_map_ray_is_terramesh_map(cluster, data, tmp_path):
     same_dsm(ref, tmp_path / "ray")
 
 
+def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_path):
+    # --gate and --gate-tolerance reach the workers' refiner: each gives the DSM it gives without --ray.
+    seq = data.sequences[:1]
+    args = ("--method", "refine", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--device", "cpu")
+    os.environ.setdefault("TERRAMESH_PYTHON", sys.executable)
+    for name, gate in (("off", ("--gate", "off")), ("tight", ("--gate-tolerance", "0.01"))):
+        cli("map", *seq, "--out", tmp_path / f"cli-{name}", *args, *gate, "--no-merged-mesh")
+        cli("map", *seq, "--out", tmp_path / f"ray-{name}", *args, *gate, "--ray", cluster.address)
+        same_dsm(tmp_path / f"cli-{name}", tmp_path / f"ray-{name}")
+    assert (tmp_path / "ray-off" / "dsm.tif").read_bytes() != (tmp_path / "ray-tight" / "dsm.tif").read_bytes()
+    # A bad tolerance is one error line before any work, and no output.
+    bad = cli("map", *seq, "--out", tmp_path / "bad", *args, "--gate-tolerance", "0", "--ray", cluster.address, ok=False)
+    assert bad.returncode != 0 and "tolerance" in bad.stderr, bad.stderr
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="gate"):
+        distributed.map_sequences(seq, tmp_path / "bad", method="refine", gate="sometimes")
+
+
 def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):
     seqs = data.sequences[:2]
     ref = tmp_path / "cli"

@@ -212,12 +212,23 @@ fn run_on_ray(a: &MapArgs, address: &str) -> Result<()> {
     if a.fusion != FusionArg::Robust {
         bail!("--ray maps with the robust fusion only (the kalman filter is sequential)");
     }
-    let method = a.method.map(|m| terramesh_pipeline::Method::from(m).to_string()).unwrap_or_else(|| "init".into());
+    if a.model.device == crate::methods::DeviceArg::Cuda {
+        bail!("--ray refines on the workers' CPUs; leave out --device cuda");
+    }
+    // The same default as without --ray: the refiner where a model is at hand (every sequence has images).
+    let method = a.method.unwrap_or_else(|| crate::methods::default_method(true, &a.model));
+    let method = terramesh_pipeline::Method::from(method).to_string();
+    if method == "refine" {
+        a.model.source().gate_config().validate()?;
+        if let Some(model) = &a.model.model {
+            terramesh_pipeline::check_model_file(model)?;
+        }
+    }
     let init = a.init.options();
     let options = serde_json::json!({
         "sequences": a.seq, "out": a.out, "address": address, "method": method, "resolution": a.resolution,
         "depth_scale": a.depth_scale, "points": a.points, "clean": a.clean, "grid": init.grid, "epsg": a.epsg,
-        "cog": a.ingest.cog,
+        "cog": a.ingest.cog, "model": a.model.model, "gate": a.model.gate.name(), "gate_tolerance": a.model.gate_tolerance,
     });
     let python = std::env::var_os("TERRAMESH_PYTHON").unwrap_or_else(|| "python3".into());
     let script = "import json, sys\nfrom terramesh import distributed\no = json.loads(sys.argv[1])\n\

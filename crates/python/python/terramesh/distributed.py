@@ -36,6 +36,7 @@ rename), so a worker that dies loses only its own unfinished task, which Ray ret
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 import uuid
@@ -96,17 +97,18 @@ def _depth_scale(seq: Path) -> float:
     return float(scale)
 
 
-_REFINERS: dict[str | None, Any] = {}
+_REFINERS: dict[tuple[str | None, str, float | None], Any] = {}
+_GATES = ("off", "none", "global", "per-vertex", "vertex")
 
 
 def _mapper(opts: dict[str, Any]) -> _native.KeyframeMapper:
     refiner = None
     if opts["method"] == "refine":
-        # One load per worker process, not per task.
-        model = opts.get("model")
-        if model not in _REFINERS:
-            _REFINERS[model] = _native.Refiner(model, device="cpu")
-        refiner = _REFINERS[model]
+        # One load per worker process and refiner setting, not per task.
+        key = (opts.get("model"), opts.get("gate", "per-vertex"), opts.get("gate_tolerance"))
+        if key not in _REFINERS:
+            _REFINERS[key] = _native.Refiner(key[0], device="cpu", gate=key[1], gate_tolerance=key[2])
+        refiner = _REFINERS[key]
     return _native.KeyframeMapper(
         opts["method"], resolution=opts["resolution"], fusion="robust", grid=opts["grid"], epsg=opts["epsg"], keep_merged_mesh=False, refiner=refiner
     )
@@ -245,6 +247,8 @@ def map_sequences(
     grid: int = 32,
     epsg: int | None = None,
     model: str | None = None,
+    gate: str = "per-vertex",
+    gate_tolerance: float | None = None,
     address: str | None = None,
     partials: str | None = None,
     block_tiles: int = 4,
@@ -258,7 +262,8 @@ def map_sequences(
     """Maps `sequences` (folders in the TerrainMesh layout, in delivery order) into one robust map on Ray.
 
     The options mean what ``terramesh map``'s flags of the same names mean (``clean``: the noiseless
-    sparse depths). ``address``: the Ray cluster (None: the one this process is connected to, or a new
+    sparse depths; ``model``, ``gate``, ``gate_tolerance``: the refiner's, as for ``Refiner``, used with
+    ``method="refine"``, which runs on the workers' CPUs). ``address``: the Ray cluster (None: the one this process is connected to, or a new
     local one). ``partials``: where partials live (default ``out/.partials``; any fsspec URL). ``mosaic``:
     "cog" (one DSM, byte-identical to ``terramesh map``; the default up to ``small_tiles`` tiles) or "vrt".
     ``cog``: the single mosaic's and the tiles' GeoTIFFs cloud-optimised. ``batch``: keyframes per task
@@ -281,6 +286,10 @@ def map_sequences(
         raise ValueError(f"batch must be >= 1, got {batch}")
     if mosaic not in (None, "cog", "vrt"):
         raise ValueError(f"mosaic must be 'cog' or 'vrt', got {mosaic!r}")
+    if gate.lower() not in _GATES:
+        raise ValueError(f"gate must be one of off, global, per-vertex, got {gate!r}")
+    if gate_tolerance is not None and not (math.isfinite(gate_tolerance) and gate_tolerance > 0):
+        raise ValueError(f"gate_tolerance must be a positive number, got {gate_tolerance!r}")
     if method == "refine" and model is None:
         model = os.environ.get("TERRAMESH_MODEL")
     partials = partials or str(out / ".partials")
@@ -293,7 +302,7 @@ def map_sequences(
         scale = depth_scale if depth_scale is not None else _depth_scale(seq)
         for kid in _native.Sequence(seq, scale).ids():
             jobs.append((str(seq), kid, len(jobs), scale))
-    opts = {"method": method, "resolution": resolution, "grid": grid, "epsg": epsg, "model": model, "points": points, "noisy": not clean, "block_tiles": block_tiles}
+    opts = {"method": method, "resolution": resolution, "grid": grid, "epsg": epsg, "model": model, "gate": gate.lower(), "gate_tolerance": gate_tolerance, "points": points, "noisy": not clean, "block_tiles": block_tiles}
     opts["stamps"] = {str(seq): _stamp(str(seq)) for seq in seqs}
     if resolution is None:
         probe = _native.KeyframeMapper(method, grid=grid) if method != "refine" else _native.KeyframeMapper("init", grid=grid)
