@@ -23,7 +23,8 @@ pub struct MapArgs {
     pub seq: Vec<PathBuf>,
     /// Map on the Ray cluster at ADDRESS (e.g. `127.0.0.1:6379`, `ray://head:10001`, `auto`) with the
     /// Python package's `terramesh.distributed.map_sequences` (run by $TERRAMESH_PYTHON, else python3):
-    /// the same DSM, robust fusion only, no merged mesh and no report.json.
+    /// the same DSM, robust fusion only, no merged mesh and no report.json; the model and gate options
+    /// reach the workers, which refine on their CPUs.
     #[arg(long, value_name = "ADDRESS")]
     pub ray: Option<String>,
     /// Output folder, replaced as a whole once every product is written: a failure leaves no partial
