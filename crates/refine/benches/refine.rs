@@ -1,7 +1,8 @@
 //! Refiner timings on one 512 x 512 keyframe (1024 vertices, 1000 sparse points) on the CPU with the
 //! machine's cores: input preparation (render + EDT + resampling), the forward pass of the `cpu` model
 //! (128 px backbone input), of the `transfer` model (256 px, extra inputs) and of the paper's (512 px),
-//! and the whole keyframe (initialise + prepare + refine). Weights are random: time does not depend on them.
+//! the forward with the backbone frozen for inference (`forward/*`, as loaded models run) and not
+//! (`forward_unfrozen/*`), and the whole keyframe (initialise + prepare + refine). Weights are random: time does not depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -35,9 +36,12 @@ fn bench(c: &mut Criterion) {
         ("transfer_model", ModelConfig::transfer()),
         ("paper_model", ModelConfig::paper()),
     ] {
-        let refiner = Refiner::new(config, Device::Cpu, 0).unwrap();
+        let mut refiner = Refiner::new(config, Device::Cpu, 0).unwrap();
         let prepared = refiner.prepare(&input).unwrap();
         group.bench_function(format!("prepare/{name}"), |b| b.iter(|| refiner.prepare(&input).unwrap()));
+        // The trainable backbone (batch norms, NCHW), then frozen as every loaded model is.
+        group.bench_function(format!("forward_unfrozen/{name}"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
+        refiner.freeze();
         group.bench_function(format!("forward/{name}"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
         group.bench_function(format!("whole_keyframe/{name}"), |b| {
             b.iter(|| {

@@ -6,29 +6,58 @@ use tch::{Device, Kind, Tensor};
 use terramesh_mesh::GridMesh;
 
 use crate::config::{ModelConfig, Offsets};
-use crate::resnet::{ResNet18, STAGE_CHANNELS};
+use crate::resnet::{FrozenResNet18, ResNet18, STAGE_CHANNELS};
 use crate::tensors::Batch;
 use crate::Result;
 
-/// The undirected grid edges as two directed index lists (both directions), on the model's device.
+/// The undirected grid edges as two directed index lists (both directions), on the model's device,
+/// and the same as a padded neighbour table.
 #[derive(Debug)]
 pub struct GraphEdges {
     /// Source vertex of each directed edge, `[2 * edges]`, int64.
     pub src: Tensor,
     /// Target vertex, `[2 * edges]`, int64.
     pub dst: Tensor,
+    /// Each vertex's neighbours, `[vertices * degree]` int64 (`degree` slots per vertex, in order),
+    /// the unused slots holding `vertices` (a zero row appended to the gathered tensor).
+    neighbours: Tensor,
+    vertices: i64,
+    degree: i64,
 }
 
 impl GraphEdges {
     /// The edges of the `n x n` grid.
     pub fn grid(n: usize, device: Device) -> Result<Self> {
         let grid = GridMesh::new(n, 64, 64)?;
+        let vertices = n * n;
         let (mut src, mut dst) = (Vec::new(), Vec::new());
+        let mut lists: Vec<Vec<i64>> = vec![Vec::new(); vertices];
         for &[a, b] in grid.edges() {
             src.extend([a as i64, b as i64]);
             dst.extend([b as i64, a as i64]);
+            lists[b as usize].push(a as i64);
+            lists[a as usize].push(b as i64);
         }
-        Ok(Self { src: Tensor::from_slice(&src).to_device(device), dst: Tensor::from_slice(&dst).to_device(device) })
+        let degree = lists.iter().map(Vec::len).max().unwrap_or(0).max(1);
+        let neighbours: Vec<i64> =
+            lists.iter().flat_map(|l| l.iter().copied().chain(std::iter::repeat(vertices as i64)).take(degree)).collect();
+        Ok(Self {
+            src: Tensor::from_slice(&src).to_device(device),
+            dst: Tensor::from_slice(&dst).to_device(device),
+            neighbours: Tensor::from_slice(&neighbours).to_device(device),
+            vertices: vertices as i64,
+            degree: degree as i64,
+        })
+    }
+
+    /// For `[batch, vertices, c]`, each vertex's sum over its neighbours, `[batch, vertices, c]`: one
+    /// gather from the padded table and a sum (a scatter-add over the edge list is several times slower
+    /// on the CPU).
+    pub fn neighbour_sum(&self, x: &Tensor) -> Tensor {
+        let size = x.size();
+        let (b, c) = (size[0], size[2]);
+        let padded = Tensor::cat(&[x, &x.zeros_like().narrow(1, 0, 1)], 1);
+        padded.index_select(1, &self.neighbours).view([b, self.vertices, self.degree, c]).sum_dim_intlist(2, false, None)
     }
 }
 
@@ -54,10 +83,7 @@ impl GraphConv {
 
     /// `[batch, vertices, c_in]` to `[batch, vertices, c_out]`.
     pub fn forward(&self, x: &Tensor, edges: &GraphEdges) -> Tensor {
-        let own = x.apply(&self.w0);
-        let messages = x.apply(&self.w1);
-        let gathered = messages.index_select(1, &edges.src);
-        own + messages.zeros_like().index_add(1, &edges.dst, &gathered)
+        x.apply(&self.w0) + edges.neighbour_sum(&x.apply(&self.w1))
     }
 }
 
@@ -68,16 +94,79 @@ impl GraphConv {
 /// edges of every map, so the normalised coordinate is 2 u / W - 1 whatever the map's resolution.
 /// Vertices outside the image (the grid's margin) read the border.
 pub fn vert_align(maps: &[Tensor; 4], vertices_norm: &Tensor, intrinsics_norm: &Tensor) -> Tensor {
+    let grid = vertex_grid(vertices_norm, intrinsics_norm);
+    Tensor::cat(&maps.iter().map(|m| sample(m, &grid)).collect::<Vec<_>>(), 2)
+}
+
+/// The projected vertices as `grid_sampler`'s normalised coordinates, `[batch, 1, vertices, 2]`.
+fn vertex_grid(vertices_norm: &Tensor, intrinsics_norm: &Tensor) -> Tensor {
     let x = vertices_norm.select(2, 0);
     let y = vertices_norm.select(2, 1);
     let z = vertices_norm.select(2, 2).clamp_min(1e-3);
     let k = |i: i64| intrinsics_norm.select(1, i).unsqueeze(1);
     let u = (k(0) * &x / &z + k(2)) * 2.0 - 1.0;
     let v = (k(1) * &y / &z + k(3)) * 2.0 - 1.0;
-    let grid = Tensor::stack(&[u, v], -1).unsqueeze(1);
-    let sampled: Vec<Tensor> =
-        maps.iter().map(|m| m.grid_sampler_2d(&grid, 0, 1, false).squeeze_dim(2).transpose(1, 2)).collect();
-    Tensor::cat(&sampled, 2)
+    Tensor::stack(&[u, v], -1).unsqueeze(1)
+}
+
+/// One map `[batch, C, H, W]` sampled bilinearly (border padding) at `grid`: `[batch, vertices, C]`.
+fn sample(map: &Tensor, grid: &Tensor) -> Tensor {
+    map.grid_sampler_2d(grid, 0, 1, false).squeeze_dim(2).transpose(1, 2)
+}
+
+/// The inference form of a trained network's image path ([`RefinerNet::freeze`]). Bilinear sampling is
+/// linear in the map, so each stage's reduce layer (960 -> hidden, applied to the sampled features)
+/// equals the sum over the four maps of that layer's slice applied to the map as a 1 x 1 convolution,
+/// then sampled: the maps are projected once for all stages to `stages * hidden` channels and each stage
+/// samples its `hidden` of them, a quarter to a fifteenth of the channels `vert_align` samples.
+#[derive(Debug)]
+struct Frozen {
+    backbone: FrozenResNet18,
+    /// Per feature map, every stage's slice of its reduce weights, `[stages * hidden, C_l, 1, 1]`.
+    project: Vec<Tensor>,
+    /// Per stage, the reduce layer's bias, `[hidden]`.
+    bias: Vec<Tensor>,
+    hidden: i64,
+}
+
+impl Frozen {
+    fn new(backbone: &ResNet18, stages: &[Stage], hidden: i64) -> Self {
+        let _guard = tch::no_grad_guard();
+        let mut first = 0;
+        let project = STAGE_CHANNELS
+            .iter()
+            .map(|&c| {
+                let slices: Vec<Tensor> = stages.iter().map(|s| s.reduce.ws.detach().narrow(1, first, c)).collect();
+                first += c;
+                Tensor::cat(&slices, 0).view([-1, c, 1, 1]).contiguous()
+            })
+            .collect();
+        let bias = stages
+            .iter()
+            .map(|s| s.reduce.bs.as_ref().map(|b| b.detach().copy()).unwrap_or_else(|| s.reduce.ws.zeros_like().select(1, 0)))
+            .collect();
+        Self { backbone: FrozenResNet18::new(backbone), project, bias, hidden }
+    }
+
+    /// The backbone's maps projected for every stage: per map `[batch, stages * hidden, H_l, W_l]`.
+    fn projected(&self, images: &Tensor) -> Vec<Tensor> {
+        let maps = self.backbone.forward(images);
+        maps.iter().zip(&self.project).map(|(m, w)| m.conv2d(w, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)).collect()
+    }
+
+    /// Stage `stage`'s reduce layer on the sampled features, before its ReLU: `[batch, vertices, hidden]`.
+    fn reduced(&self, stage: usize, projected: &[Tensor], vertices_norm: &Tensor, intrinsics_norm: &Tensor) -> Tensor {
+        let grid = vertex_grid(vertices_norm, intrinsics_norm);
+        let first = stage as i64 * self.hidden;
+        projected.iter().fold(self.bias[stage].shallow_clone(), |acc, p| acc + sample(&p.narrow(1, first, self.hidden), &grid))
+    }
+}
+
+/// The image features the stages sample: the backbone's maps (training), or the frozen form's
+/// projections of them.
+enum ImageFeatures<'a> {
+    Maps([Tensor; 4]),
+    Projected(&'a Frozen, Vec<Tensor>),
 }
 
 /// One refinement stage: align, reduce, graph convolutions, offset head.
@@ -109,12 +198,12 @@ impl Stage {
         }
     }
 
-    /// Returns (the moved vertices `[batch, vertices, 3]`, features `[batch, vertices, hidden]`).
+    /// From the reduce layer's output on the sampled features (before its ReLU), returns (the moved
+    /// vertices `[batch, vertices, 3]`, features `[batch, vertices, hidden]`).
     fn forward(
         &self,
-        maps: &[Tensor; 4],
+        reduced: Tensor,
         vertices_norm: &Tensor,
-        intrinsics_norm: &Tensor,
         previous: Option<&Tensor>,
         vertex_features: Option<&Tensor>,
         edges: &GraphEdges,
@@ -126,7 +215,7 @@ impl Stage {
             Some(f) => Tensor::cat(&[vertices_norm - shift, f.to_kind(Kind::Float)], 2),
             None => vertices_norm - shift,
         };
-        let reduced = vert_align(maps, vertices_norm, intrinsics_norm).apply(&self.reduce).relu();
+        let reduced = reduced.relu();
         let mut x = match previous {
             Some(p) => Tensor::cat(&[&reduced, p, &coords], 2),
             None => Tensor::cat(&[&reduced, &coords], 2),
@@ -153,6 +242,8 @@ impl Stage {
 pub struct RefinerNet {
     config: ModelConfig,
     backbone: ResNet18,
+    /// The image path's inference form ([`RefinerNet::freeze`]), used by `forward(_, false)` when set.
+    frozen: Option<Frozen>,
     stages: Vec<Stage>,
     edges: GraphEdges,
 }
@@ -164,7 +255,20 @@ impl RefinerNet {
         let backbone = ResNet18::new(&(root / "backbone"), config.image_channels());
         let stages = (0..config.stages).map(|i| Stage::new(&(root / format!("stage{i}")), &config, i == 0)).collect();
         let edges = GraphEdges::grid(config.grid, root.device())?;
-        Ok(Self { config, backbone, stages, edges })
+        Ok(Self { config, backbone, frozen: None, stages, edges })
+    }
+
+    /// Freezes the backbone's current weights for inference: `forward(_, false)` then runs them with
+    /// the batch norms folded into the convolutions, channels-last (the same output up to float
+    /// rounding, faster). Weights changed afterwards are not seen until `freeze` is called again;
+    /// `forward(_, true)` always runs the trainable backbone.
+    pub fn freeze(&mut self) {
+        self.frozen = Some(Frozen::new(&self.backbone, &self.stages, self.config.hidden));
+    }
+
+    /// Whether [`RefinerNet::freeze`] was called.
+    pub fn is_frozen(&self) -> bool {
+        self.frozen.is_some()
     }
 
     /// The configuration.
@@ -196,16 +300,23 @@ impl RefinerNet {
             }
             _ => {}
         }
-        let maps = self.backbone.forward(&batch.images.to_kind(Kind::Float), train);
+        let images = batch.images.to_kind(Kind::Float);
+        let image = match self.frozen.as_ref().filter(|_| !train) {
+            Some(f) => ImageFeatures::Projected(f, f.projected(&images)),
+            None => ImageFeatures::Maps(self.backbone.forward(&images, train)),
+        };
         let mut vertices = batch.vertices_norm.shallow_clone();
         let mut previous: Option<Tensor> = None;
         let mut out = Vec::with_capacity(self.stages.len());
-        for stage in &self.stages {
+        for (i, stage) in self.stages.iter().enumerate() {
+            let reduced = match &image {
+                ImageFeatures::Maps(maps) => vert_align(maps, &vertices, &batch.intrinsics_norm).apply(&stage.reduce),
+                ImageFeatures::Projected(f, projected) => f.reduced(i, projected, &vertices, &batch.intrinsics_norm),
+            };
             // A new tensor each stage (tch's `+=` is in place and would clobber what autograd saved).
             let (moved, features) = stage.forward(
-                &maps,
+                reduced,
                 &vertices,
-                &batch.intrinsics_norm,
                 previous.as_ref(),
                 batch.vertex_features.as_ref(),
                 &self.edges,

@@ -69,7 +69,16 @@ impl Refiner {
         let mut refiner = Self::new(meta.model, device, 0)?;
         checkpoint::load_into(&refiner.vs, checkpoint::read_tensors(&weights)?, &weights)?;
         refiner.training = meta.training;
+        refiner.freeze();
         Ok(refiner)
+    }
+
+    /// Freezes the weights for inference ([`RefinerNet::freeze`]: batch norms folded into the
+    /// convolutions, channels-last; the same meshes up to float rounding, a faster forward). A loaded
+    /// refiner is frozen already; weights changed afterwards through [`Refiner::var_store`] are not
+    /// seen until this is called again.
+    pub fn freeze(&mut self) {
+        self.net.freeze();
     }
 
     /// Writes the checkpoint `path` (both files, atomically; the JSON last) with weights in `precision`.
@@ -118,7 +127,7 @@ impl Refiner {
         &self.net
     }
 
-    /// The variables (for training).
+    /// The variables (for training; a frozen refiner's forward reads copies, see [`Refiner::freeze`]).
     pub fn var_store(&self) -> &VarStore {
         &self.vs
     }

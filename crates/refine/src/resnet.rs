@@ -12,6 +12,7 @@ fn conv(p: nn::Path<'_>, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i6
 /// torchvision's `BasicBlock`.
 #[derive(Debug)]
 struct BasicBlock {
+    stride: i64,
     conv1: nn::Conv2D,
     bn1: nn::BatchNorm,
     conv2: nn::Conv2D,
@@ -26,6 +27,7 @@ impl BasicBlock {
             (conv(&d / "0", c_in, c_out, 1, stride, 0), nn::batch_norm2d(&d / "1", c_out, Default::default()))
         });
         Self {
+            stride,
             conv1: conv(p / "conv1", c_in, c_out, 3, stride, 1),
             bn1: nn::batch_norm2d(p / "bn1", c_out, Default::default()),
             conv2: conv(p / "conv2", c_out, c_out, 3, 1, 1),
@@ -91,5 +93,137 @@ impl ModuleT for ResNet18 {
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let [_, _, _, l4] = self.forward(xs, train);
         l4
+    }
+}
+
+/// The batch norms' epsilon (tch's default, which every batch norm here uses).
+const BN_EPS: f64 = 1e-5;
+
+/// A tensor of the same shape and values with channels-last strides (NHWC in memory), the layout
+/// oneDNN's CPU convolutions run fastest on; libtorch keeps it through convolutions and pointwise ops.
+fn channels_last(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// A convolution with the inference-mode batch norm after it folded in: w' = w γ / sqrt(σ² + ε),
+/// b' = β - μ γ / sqrt(σ² + ε), the weights channels-last.
+#[derive(Debug)]
+struct Folded {
+    w: Tensor,
+    b: Tensor,
+    stride: i64,
+    padding: i64,
+}
+
+impl Folded {
+    fn new(conv: &nn::Conv2D, bn: &nn::BatchNorm, stride: i64, padding: i64) -> Self {
+        let _guard = tch::no_grad_guard();
+        let gamma = bn.ws.as_ref().map(|w| w.detach().copy()).unwrap_or_else(|| bn.running_var.ones_like());
+        let beta = bn.bs.as_ref().map(|b| b.detach().copy()).unwrap_or_else(|| bn.running_mean.zeros_like());
+        let scale = gamma / (&bn.running_var + BN_EPS).sqrt();
+        let w = conv.ws.detach() * scale.view([-1, 1, 1, 1]);
+        let b = beta - &bn.running_mean * &scale;
+        Self { w: channels_last(&w), b, stride, padding }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x.conv2d(&self.w, Some(&self.b), [self.stride, self.stride], [self.padding, self.padding], [1, 1], 1)
+    }
+}
+
+#[derive(Debug)]
+struct FrozenBlock {
+    conv1: Folded,
+    conv2: Folded,
+    downsample: Option<Folded>,
+}
+
+/// [`ResNet18`] for inference only: every batch norm folded into its convolution and the weights laid
+/// out channels-last; the same feature maps as `ResNet18::forward(_, false)` up to float rounding, about
+/// a fifth faster on the CPU (docs/BENCHMARKS.md). It copies the weights: a later change to them (training)
+/// needs a new one.
+#[derive(Debug)]
+pub struct FrozenResNet18 {
+    conv1: Folded,
+    layers: Vec<Vec<FrozenBlock>>,
+}
+
+impl FrozenResNet18 {
+    /// Freezes `net`'s current weights and batch-norm statistics.
+    pub fn new(net: &ResNet18) -> Self {
+        let layers = net
+            .layers
+            .iter()
+            .map(|blocks| {
+                blocks
+                    .iter()
+                    .map(|b| FrozenBlock {
+                        conv1: Folded::new(&b.conv1, &b.bn1, b.stride, 1),
+                        conv2: Folded::new(&b.conv2, &b.bn2, 1, 1),
+                        downsample: b.downsample.as_ref().map(|(c, n)| Folded::new(c, n, b.stride, 0)),
+                    })
+                    .collect()
+            })
+            .collect();
+        Self { conv1: Folded::new(&net.conv1, &net.bn1, 2, 3), layers }
+    }
+
+    /// As [`ResNet18::forward`] in inference mode (call under `tch::no_grad`); the maps come back
+    /// channels-last.
+    pub fn forward(&self, images: &Tensor) -> [Tensor; 4] {
+        let mut x = self.conv1.forward(&channels_last(images)).relu_().max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
+        let mut out: Vec<Tensor> = Vec::with_capacity(4);
+        for blocks in &self.layers {
+            for b in blocks {
+                let mut y = b.conv2.forward(&b.conv1.forward(&x).relu_());
+                match &b.downsample {
+                    Some(d) => y += d.forward(&x),
+                    None => y += &x,
+                }
+                x = y.relu_();
+            }
+            out.push(x.shallow_clone());
+        }
+        let [a, b, c, d]: [Tensor; 4] = out.try_into().expect("four stages");
+        [a, b, c, d]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    #[test]
+    fn the_frozen_backbone_gives_the_inference_mode_maps() {
+        let _guard = tch::no_grad_guard();
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = ResNet18::new(&vs.root(), 5);
+        // Batch-norm statistics and affine parameters far from the identity a fresh net has.
+        for (name, mut t) in vs.variables() {
+            let r = t.rand_like();
+            if name.ends_with("running_var") || name.ends_with("bn1.weight") || name.ends_with("bn2.weight") || name.ends_with(".1.weight") {
+                t.copy_(&(r * 1.5 + 0.25));
+            } else if name.ends_with("running_mean") || name.ends_with(".bias") {
+                t.copy_(&(r - 0.5));
+            }
+        }
+        let x = Tensor::randn([2, 5, 64, 96], (Kind::Float, Device::Cpu));
+        let want = net.forward(&x, false);
+        let got = FrozenResNet18::new(&net).forward(&x);
+        for (w, g) in want.iter().zip(&got) {
+            assert_eq!(w.size(), g.size());
+            let scale = w.abs().max().double_value(&[]);
+            let err = (w - g).abs().max().double_value(&[]);
+            assert!(scale > 0.1 && err <= 1e-4 * scale, "max error {err} at scale {scale}");
+        }
+        // Frozen means a copy: changing the net afterwards leaves the frozen maps alone.
+        let frozen = FrozenResNet18::new(&net);
+        let before = frozen.forward(&x)[3].copy();
+        for (_, mut t) in vs.variables() {
+            t.copy_(&t.zeros_like());
+        }
+        assert_eq!(frozen.forward(&x)[3], before);
     }
 }

@@ -109,7 +109,7 @@ fn every_parameter_of(model: terramesh_refine::ModelConfig) {
 #[test]
 fn checkpoint_round_trip_reproduces_outputs() {
     let model = small_model();
-    let refiner = Refiner::new(model, Device::Cpu, 4).unwrap();
+    let mut refiner = Refiner::new(model, Device::Cpu, 4).unwrap();
     // Perturb every variable so the heads are not zero.
     tch::no_grad(|| {
         for (_, mut t) in refiner.var_store().variables() {
@@ -120,6 +120,8 @@ fn checkpoint_round_trip_reproduces_outputs() {
     });
     let samples = train_samples(&model, 2);
     let refs: Vec<_> = samples.iter().map(|s| &s.prepared).collect();
+    // Frozen, as a loaded refiner is, so the two run the same arithmetic.
+    refiner.freeze();
     let before = refiner.forward_prepared(&refs).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m");
