@@ -5,6 +5,7 @@ single-process map of the same keyframes, also when the worker node is killed mi
 import os
 import sys
 
+import numpy as np
 import pytest
 
 # Before Ray is imported (it reads these once): loopback addresses only, no usage statistics.
@@ -83,16 +84,30 @@ def test_terramesh_map_ray_is_terramesh_map(cluster, data, tmp_path):
     same_dsm(ref, tmp_path / "ray")
 
 
+def dsm(out):
+    import tifffile
+
+    return tifffile.imread(out / "dsm.tif").astype(np.float64)
+
+
+def dsm_gap(a, b):
+    """The largest height difference of two DSMs over the cells both cover (they must cover the same)."""
+    x, y = dsm(a), dsm(b)
+    assert x.shape == y.shape and np.array_equal(np.isnan(x), np.isnan(y))
+    return float(np.nanmax(np.abs(x - y)))
+
+
 def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_path):
-    # --gate and --gate-tolerance reach the workers' refiner: each gives the DSM it gives without --ray.
+    # --gate and --gate-tolerance reach the workers' refiner: each gives the DSM it gives without --ray,
+    # up to float rounding (the workers run libtorch on one thread, the CLI on every core).
     seq = data.sequences[:1]
     args = ("--method", "refine", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--device", "cpu")
     os.environ.setdefault("TERRAMESH_PYTHON", sys.executable)
     for name, gate in (("off", ("--gate", "off")), ("tight", ("--gate-tolerance", "0.01"))):
         cli("map", *seq, "--out", tmp_path / f"cli-{name}", *args, *gate, "--no-merged-mesh")
         cli("map", *seq, "--out", tmp_path / f"ray-{name}", *args, *gate, "--ray", cluster.address)
-        same_dsm(tmp_path / f"cli-{name}", tmp_path / f"ray-{name}")
-    assert (tmp_path / "ray-off" / "dsm.tif").read_bytes() != (tmp_path / "ray-tight" / "dsm.tif").read_bytes()
+        assert dsm_gap(tmp_path / f"cli-{name}", tmp_path / f"ray-{name}") < 1e-3, name
+    assert dsm_gap(tmp_path / "ray-off", tmp_path / "ray-tight") > 1e-2
     # A bad tolerance is one error line before any work, and no output.
     bad = cli("map", *seq, "--out", tmp_path / "bad", *args, "--gate-tolerance", "0", "--ray", cluster.address, ok=False)
     assert bad.returncode != 0 and "tolerance" in bad.stderr, bad.stderr
