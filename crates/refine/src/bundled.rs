@@ -8,6 +8,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use crate::checkpoint::checkpoint_paths;
+
 /// The bundled checkpoint's weights and metadata.
 pub const WEIGHTS: &[u8] = include_bytes!("../models/refiner.safetensors");
 /// The bundled checkpoint's JSON metadata.
@@ -66,13 +68,9 @@ fn key() -> String {
     format!("{h:016x}")
 }
 
-fn paths(stem: &Path) -> (PathBuf, PathBuf) {
-    crate::checkpoint::checkpoint_paths(stem)
-}
-
 /// Whether `stem` names files equal to the bundled ones (the metadata byte for byte, the weights by length).
 fn holds_bundled(stem: &Path) -> bool {
-    let (weights, meta) = paths(stem);
+    let (weights, meta) = checkpoint_paths(stem);
     std::fs::metadata(&weights).is_ok_and(|m| m.len() == WEIGHTS.len() as u64)
         && std::fs::read(&meta).is_ok_and(|m| m == META)
 }
@@ -85,7 +83,7 @@ pub fn materialise_in(root: &Path) -> std::io::Result<PathBuf> {
         return Ok(stem);
     }
     std::fs::create_dir_all(&dir)?;
-    let (weights, meta) = paths(&stem);
+    let (weights, meta) = checkpoint_paths(&stem);
     // Weights first, metadata last: a reader that finds the metadata finds whole weights.
     for (path, bytes) in [(weights, WEIGHTS), (meta, META)] {
         let tmp = dir.join(format!(".{}.{}.tmp", path.file_name().unwrap().to_string_lossy(), std::process::id()));
@@ -112,7 +110,7 @@ mod tests {
     fn outside_the_source_tree_the_model_is_written_once_and_loads() {
         let root = tempfile::tempdir().unwrap();
         let stem = materialise_in(root.path()).unwrap();
-        let (weights, meta) = paths(&stem);
+        let (weights, meta) = checkpoint_paths(&stem);
         assert_eq!(std::fs::read(&weights).unwrap(), WEIGHTS);
         assert_eq!(std::fs::read(&meta).unwrap(), META);
         let written = std::fs::metadata(&weights).unwrap().modified().unwrap();

@@ -10,14 +10,9 @@ use crate::resnet::{FrozenResNet18, ResNet18, STAGE_CHANNELS};
 use crate::tensors::Batch;
 use crate::Result;
 
-/// The undirected grid edges as two directed index lists (both directions), on the model's device,
-/// and the same as a padded neighbour table.
+/// The grid's undirected edges as a padded neighbour table, on the model's device.
 #[derive(Debug)]
 pub struct GraphEdges {
-    /// Source vertex of each directed edge, `[2 * edges]`, int64.
-    pub src: Tensor,
-    /// Target vertex, `[2 * edges]`, int64.
-    pub dst: Tensor,
     /// Each vertex's neighbours, `[vertices * degree]` int64 (`degree` slots per vertex, in order),
     /// the unused slots holding `vertices` (a zero row appended to the gathered tensor).
     neighbours: Tensor,
@@ -30,24 +25,15 @@ impl GraphEdges {
     pub fn grid(n: usize, device: Device) -> Result<Self> {
         let grid = GridMesh::new(n, 64, 64)?;
         let vertices = n * n;
-        let (mut src, mut dst) = (Vec::new(), Vec::new());
         let mut lists: Vec<Vec<i64>> = vec![Vec::new(); vertices];
         for &[a, b] in grid.edges() {
-            src.extend([a as i64, b as i64]);
-            dst.extend([b as i64, a as i64]);
             lists[b as usize].push(a as i64);
             lists[a as usize].push(b as i64);
         }
         let degree = lists.iter().map(Vec::len).max().unwrap_or(0).max(1);
         let neighbours: Vec<i64> =
             lists.iter().flat_map(|l| l.iter().copied().chain(std::iter::repeat(vertices as i64)).take(degree)).collect();
-        Ok(Self {
-            src: Tensor::from_slice(&src).to_device(device),
-            dst: Tensor::from_slice(&dst).to_device(device),
-            neighbours: Tensor::from_slice(&neighbours).to_device(device),
-            vertices: vertices as i64,
-            degree: degree as i64,
-        })
+        Ok(Self { neighbours: Tensor::from_slice(&neighbours).to_device(device), vertices: vertices as i64, degree: degree as i64 })
     }
 
     /// For `[batch, vertices, c]`, each vertex's sum over its neighbours, `[batch, vertices, c]`: one
@@ -56,7 +42,7 @@ impl GraphEdges {
     pub fn neighbour_sum(&self, x: &Tensor) -> Tensor {
         let size = x.size();
         let (b, c) = (size[0], size[2]);
-        let padded = Tensor::cat(&[x, &x.zeros_like().narrow(1, 0, 1)], 1);
+        let padded = Tensor::cat(&[x, &Tensor::zeros([b, 1, c], (x.kind(), x.device()))], 1);
         padded.index_select(1, &self.neighbours).view([b, self.vertices, self.degree, c]).sum_dim_intlist(2, false, None)
     }
 }
