@@ -290,7 +290,22 @@ pub struct SparseAugment {
     pub noise_scale_min: f64,
     /// See `noise_scale_min`.
     pub noise_scale_max: f64,
+    /// Probability of a structure dropout: the sparse depths on one raised surface (a roof, found in
+    /// the ground truth as a connected patch of nearly equal depth above the frame's median) are removed,
+    /// as real SfM loses glass and untextured roofs. The model can then only lift that roof from the
+    /// image and the depths around it. 0 (older states): never.
+    #[serde(default)]
+    pub structure_dropout_p: f64,
 }
+
+/// The least height above the frame's median depth of a structure dropout's seed, relative to that
+/// depth (2 m at 65 m, 15 m at 500 m).
+const STRUCTURE_MIN_RISE: f64 = 0.03;
+/// Neighbouring pixels belong to the same surface when their depths differ by less than this share.
+const STRUCTURE_STEP: f64 = 0.01;
+/// A patch smaller than this share of the image is not a roof; a larger one than the next is ground.
+const STRUCTURE_MIN_AREA: f64 = 0.004;
+const STRUCTURE_MAX_AREA: f64 = 0.2;
 
 impl SparseAugment {
     /// Nothing changes.
@@ -302,11 +317,12 @@ impl SparseAugment {
             region_max_side: 0.3,
             noise_scale_min: 1.0,
             noise_scale_max: 1.0,
+            structure_dropout_p: 0.0,
         }
     }
 
-    /// The transfer preset: 300 to 2000 points, a dropped region in 30 % of the keyframes, the error
-    /// level from half to one and a half times the generator's.
+    /// The transfer preset: 300 to 2000 points, a dropped region in 30 % of the keyframes, a dropped
+    /// roof in 30 %, the error level from half to one and a half times the generator's.
     pub fn transfer() -> Self {
         Self {
             points_min: 300,
@@ -315,6 +331,7 @@ impl SparseAugment {
             region_max_side: 0.35,
             noise_scale_min: 0.5,
             noise_scale_max: 1.5,
+            structure_dropout_p: 0.3,
         }
     }
 
@@ -327,6 +344,9 @@ impl SparseAugment {
             || !(self.region_max_side.is_finite() && self.region_max_side > 0.0 && self.region_max_side <= 1.0)
         {
             return Err(RefineError::bad("region dropout", self.region_dropout_p, "probability and side must lie in [0, 1]"));
+        }
+        if !(self.structure_dropout_p.is_finite() && (0.0..=1.0).contains(&self.structure_dropout_p)) {
+            return Err(RefineError::bad("structure_dropout_p", self.structure_dropout_p, "must lie in [0, 1]"));
         }
         if !(self.noise_scale_min.is_finite() && self.noise_scale_min >= 0.0 && self.noise_scale_min <= self.noise_scale_max && self.noise_scale_max <= 10.0) {
             return Err(RefineError::bad("noise_scale_min", self.noise_scale_min, "need 0 <= min <= max <= 10"));
@@ -349,6 +369,10 @@ impl SparseAugment {
             self.noise_scale_min
         };
         let width = sample.depth.width as usize;
+        // Drawn after the other parameters and only when enabled: older configurations draw what they did.
+        let roof = (self.structure_dropout_p > 0.0 && rng.random::<f64>() < self.structure_dropout_p)
+            .then(|| structure_patch(&sample.depth, &sample.sparse, rng))
+            .flatten();
         let mut points: Vec<SparsePoint> = sample
             .sparse
             .points
@@ -356,6 +380,7 @@ impl SparseAugment {
             .filter(|p| {
                 let uv = p.uv();
                 dropout.is_none_or(|(x0, y0, x1, y1)| !(uv.x >= x0 && uv.x < x1 && uv.y >= y0 && uv.y < y1))
+                    && roof.as_ref().is_none_or(|r| !r[p.row as usize * width + p.col as usize])
             })
             .map(|p| {
                 let gt = sample.depth.depth_m[p.row as usize * width + p.col as usize];
@@ -375,6 +400,62 @@ impl SparseAugment {
         }
         sample.sparse.points = points;
     }
+}
+
+/// The raised surface under a randomly chosen sparse depth, as a pixel mask: the 4-connected patch of
+/// ground-truth depths that each differ from a neighbour by less than [`STRUCTURE_STEP`], grown from a
+/// sparse depth whose true depth lies at least [`STRUCTURE_MIN_RISE`] above the frame's median. `None`
+/// when no sparse depth is that high or the patch is too small (clutter) or too large (terrain).
+pub fn structure_patch(depth: &DepthImage, sparse: &SparseDepthImage, rng: &mut ChaCha8Rng) -> Option<Vec<bool>> {
+    let (w, h) = (depth.width as usize, depth.height as usize);
+    let depth = &depth.depth_m;
+    let mut valid: Vec<f64> = depth.iter().copied().filter(|d| *d > 0.0).collect();
+    if valid.len() < w * h / 2 {
+        return None;
+    }
+    let mid = valid.len() / 2;
+    let median = *valid.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let high: Vec<usize> = sparse
+        .points
+        .iter()
+        .map(|p| p.row as usize * w + p.col as usize)
+        .filter(|&i| depth[i] > 0.0 && depth[i] < median * (1.0 - STRUCTURE_MIN_RISE))
+        .collect();
+    if high.is_empty() {
+        return None;
+    }
+    let seed = high[rng.random_range(0..high.len())];
+    let max_area = (STRUCTURE_MAX_AREA * (w * h) as f64) as usize;
+    let mut mask = vec![false; w * h];
+    let mut stack = vec![seed];
+    mask[seed] = true;
+    let mut area = 0usize;
+    while let Some(i) = stack.pop() {
+        area += 1;
+        if area > max_area {
+            return None;
+        }
+        let (r, c) = (i / w, i % w);
+        let d = depth[i];
+        let neighbours = [(r > 0).then(|| i - w), (r + 1 < h).then(|| i + w), (c > 0).then(|| i - 1), (c + 1 < w).then(|| i + 1)];
+        for j in neighbours.into_iter().flatten() {
+            if !mask[j] && depth[j] > 0.0 && (depth[j] - d).abs() < STRUCTURE_STEP * d {
+                mask[j] = true;
+                stack.push(j);
+            }
+        }
+    }
+    (area as f64 >= STRUCTURE_MIN_AREA * (w * h) as f64).then_some(mask)
+}
+
+/// `sparse` without its depths on one raised surface ([`structure_patch`], up to eight draws from
+/// `seed`); `None` when none is found. What `terramesh bench --drop-roofs` scores.
+pub fn without_a_roof(depth: &DepthImage, sparse: &SparseDepthImage, seed: u64) -> Option<SparseDepthImage> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let roof = (0..8).find_map(|_| structure_patch(depth, sparse, &mut rng))?;
+    let w = depth.width as usize;
+    let points = sparse.points.iter().filter(|p| !roof[p.row as usize * w + p.col as usize]).copied().collect();
+    Some(SparseDepthImage { points, ..sparse.clone() })
 }
 
 /// Everything drawn per training keyframe.
@@ -679,6 +760,39 @@ mod tests {
         drop.apply(&mut s, &mut ChaCha8Rng::seed_from_u64(5));
         assert!(s.sparse.points.len() < n0);
         assert!(SparseAugment { points_min: 5, ..SparseAugment::transfer() }.validate().is_err());
+    }
+
+    /// A flat roof 20 m above flat ground: the structure dropout removes exactly the sparse depths on the
+    /// roof, and finds nothing to remove on bare ground.
+    #[test]
+    fn structure_dropout_removes_the_points_on_one_roof() {
+        let mut s = sample(64, 64);
+        let on_roof = |row: u32, col: u32| (20..40).contains(&row) && (10..34).contains(&col);
+        for r in 0..64 {
+            for c in 0..64 {
+                s.depth.depth_m[(r * 64 + c) as usize] = if on_roof(r, c) { 40.0 } else { 60.0 + 0.01 * c as f64 };
+            }
+        }
+        for p in &mut s.sparse.points {
+            p.depth_m = s.depth.depth_m[(p.row * 64 + p.col) as usize];
+        }
+        let roof_points = s.sparse.points.iter().filter(|p| on_roof(p.row, p.col)).count();
+        assert!(roof_points > 5);
+        let aug = SparseAugment { structure_dropout_p: 1.0, ..SparseAugment::none() };
+        aug.validate().unwrap();
+        for seed in 0..5 {
+            let mut t = s.clone();
+            aug.apply(&mut t, &mut ChaCha8Rng::seed_from_u64(seed));
+            assert_eq!(t.sparse.points.len(), s.sparse.points.len() - roof_points, "seed {seed}");
+            assert!(t.sparse.points.iter().all(|p| !on_roof(p.row, p.col)));
+        }
+        // No raised surface: nothing dropped.
+        let mut flat = s.clone();
+        flat.depth.depth_m.iter_mut().enumerate().for_each(|(i, d)| *d = 60.0 + 0.01 * (i % 64) as f64);
+        let n = flat.sparse.points.len();
+        aug.apply(&mut flat, &mut ChaCha8Rng::seed_from_u64(1));
+        assert_eq!(flat.sparse.points.len(), n);
+        assert!(SparseAugment { structure_dropout_p: 1.5, ..SparseAugment::none() }.validate().is_err());
     }
 
     #[test]

@@ -48,6 +48,9 @@ pub struct TrainingInfo {
     pub sparse_points: usize,
     /// Noisy (SfM) sparse depth.
     pub noisy: bool,
+    /// The checkpoint whose weights this training started from (fine-tuning), with its own record.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fine_tuned_from: Option<Box<TrainingInfo>>,
 }
 
 /// The JSON half of a checkpoint.

@@ -22,7 +22,7 @@ use terramesh_mesh::glam::DVec3;
 use terramesh_mesh::{Camera, CsrMatrix, GridMesh, TriMesh};
 
 use crate::augment::AugmentConfig;
-use crate::checkpoint::{self, Precision, TrainingInfo};
+use crate::checkpoint::{self, CheckpointMeta, Precision, TrainingInfo};
 use crate::config::ModelConfig;
 use crate::tensors::{self, Batch, PreparedInput, RefineInput};
 use crate::{Adam, RefineError, Refiner, Result};
@@ -67,6 +67,10 @@ pub struct TrainConfig {
     /// Augmentation of the training keyframes (absent in older training states: none).
     #[serde(default)]
     pub augment: AugmentConfig,
+    /// Start from this checkpoint's weights (fine-tuning; the optimiser starts afresh) instead of weights
+    /// drawn from `seed`. Its model config must equal `model`. A resumed run continues from its own state.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
 
 impl TrainConfig {
@@ -90,6 +94,7 @@ impl TrainConfig {
             max_val_frames: None,
             relative_loss: true,
             augment: AugmentConfig::default(),
+            init_from: None,
         }
     }
 
@@ -649,6 +654,10 @@ pub fn train(
     }
     std::fs::create_dir_all(&run.0).map_err(|e| RefineError::io(&run.0, e))?;
     let refiner = Refiner::new(config.model, device, config.seed)?;
+    let parent = match &config.init_from {
+        Some(path) => Some(load_initial_weights(&refiner, path)?),
+        None => None,
+    };
     let mut adam = Adam::new(refiner.var_store(), config.lr);
     let state_json = run.state_json();
     let mut state = TrainState {
@@ -767,6 +776,7 @@ pub fn train(
             weights: config.weights,
             sparse_points: config.sparse_points,
             noisy: config.noisy,
+            fine_tuned_from: parent.clone().map(Box::new),
         };
         refiner.save(&run.last(), Precision::F32, Some(info.clone()))?;
         if best {
@@ -794,6 +804,24 @@ pub fn train(
         records.push(record);
     }
     Ok(TrainOutcome { records, finished: true })
+}
+
+/// Copies the weights of the checkpoint `path` into `refiner` (whose config must be the checkpoint's)
+/// and returns how that checkpoint was trained, for the new one's lineage.
+fn load_initial_weights(refiner: &Refiner, path: &Path) -> Result<TrainingInfo> {
+    let (weights, json) = checkpoint::checkpoint_paths(path);
+    let meta = CheckpointMeta::read(&json)?;
+    if meta.model != *refiner.config() {
+        return Err(RefineError::BadInput(format!(
+            "{} is a model of another configuration than this training run's ({:?} against {:?}); fine-tune with the \
+             options it was trained with",
+            json.display(),
+            meta.model,
+            refiner.config()
+        )));
+    }
+    checkpoint::load_into(refiner.var_store(), checkpoint::read_tensors(&weights)?, &weights)?;
+    Ok(meta.training.unwrap_or_default())
 }
 
 fn save_state(refiner: &Refiner, adam: &Adam, state: &TrainState, run: &RunDir) -> Result<()> {

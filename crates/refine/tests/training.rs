@@ -138,3 +138,43 @@ fn augmented_training_is_deterministic_and_resumes() {
     let err = train(&cfg, &plain, &val_set, &RunDir(c.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
     assert!(err.to_string().contains("keep_source"), "{err}");
 }
+
+/// Fine-tuning (`init_from`) starts from the checkpoint's weights: with a vanishing learning rate its
+/// first epoch scores about what the checkpoint scored, where a fresh run scores the initial meshes; the new
+/// checkpoint records the one it came from; a checkpoint of another model is refused.
+#[test]
+fn fine_tuning_starts_from_the_checkpoint_it_is_given() {
+    tch::set_num_threads(2);
+    let model = small_model();
+    let train_set = train_samples(&model, 4);
+    let val_set = train_samples(&model, 2);
+    let a = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig { epochs: 2, lr: 3e-3, ..config() };
+    let parent = train(&cfg, &train_set, &val_set, &RunDir(a.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    let parent_l2 = parent.records.last().unwrap().val.l2;
+    let initial_l2 = parent.records[0].val_initial.l2;
+    assert!((parent_l2 - initial_l2).abs() > 1e-3, "the parent run did not move: {parent_l2} vs {initial_l2}");
+
+    let still = TrainConfig { epochs: 1, lr: 1e-12, ..config() };
+    let fresh_dir = tempfile::tempdir().unwrap();
+    let fresh = train(&still, &train_set, &val_set, &RunDir(fresh_dir.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    assert!((fresh.records[0].val.l2 - initial_l2).abs() < 1e-4, "{:?}", fresh.records[0].val);
+
+    let tuned_cfg = TrainConfig { init_from: Some(RunDir(a.path().to_path_buf()).last()), ..still.clone() };
+    let b = tempfile::tempdir().unwrap();
+    let tuned = train(&tuned_cfg, &train_set, &val_set, &RunDir(b.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    // Not equal: the training-mode forward still moves the batch-norm statistics.
+    let tuned_l2 = tuned.records[0].val.l2;
+    assert!(
+        (tuned_l2 - parent_l2).abs() < 0.2 * (initial_l2 - parent_l2).abs(),
+        "{tuned_l2} vs the parent's {parent_l2} (initial meshes {initial_l2})"
+    );
+    let best = terramesh_refine::Refiner::load(&RunDir(b.path().to_path_buf()).best(), Device::Cpu).unwrap();
+    let lineage = best.training().and_then(|t| t.fine_tuned_from.as_deref()).expect("lineage recorded");
+    assert_eq!((lineage.epochs, lineage.preset.as_str()), (2, "test"));
+
+    let other = TrainConfig { model: terramesh_refine::ModelConfig { hidden: model.hidden * 2, ..model }, ..tuned_cfg };
+    let c = tempfile::tempdir().unwrap();
+    let err = train(&other, &train_set, &val_set, &RunDir(c.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
+    assert!(err.to_string().contains("another configuration"), "{err}");
+}

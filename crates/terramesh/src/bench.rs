@@ -80,6 +80,12 @@ pub struct BenchArgs {
     /// the right, a black and a mirrored image).
     #[arg(long)]
     skip_refiner_checks: bool,
+    /// Refiner checks on keyframes that lost a roof: first remove the sparse depths on one raised
+    /// surface per keyframe (found in the ground truth, drawn from a seed per keyframe), as real SfM
+    /// loses glass and untextured roofs, and score only the keyframes where one was found. Does the
+    /// model lift a roof the sparse depths say nothing of, as the initial mesh cannot?
+    #[arg(long)]
+    drop_roofs: bool,
     /// Seconds to spend on each timed stage (at least 5 runs each).
     #[arg(long, default_value_t = 1.0)]
     stage_secs: f64,
@@ -433,6 +439,8 @@ struct RefinerChecks {
     /// The sparse depths they ran on.
     points: usize,
     noisy: bool,
+    /// The sparse depths on one roof per keyframe were removed first (`--drop-roofs`).
+    dropped_roofs: bool,
     /// (camera label or `all`, summary).
     rows: Vec<(String, terramesh_refine::checks::CheckSummary)>,
 }
@@ -451,7 +459,7 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<Re
     let mut clean = 0usize;
     for (seq, id) in &frames {
         bar.inc(1);
-        let sparse = match seq.read_sparse(id, n, true) {
+        let mut sparse = match seq.read_sparse(id, n, true) {
             Ok(s) => s,
             Err(_) => match seq.read_sparse(id, n, false) {
                 Ok(s) => {
@@ -461,12 +469,19 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<Re
                 Err(_) => continue,
             },
         };
+        let depth = seq.read_depth(id)?;
+        if a.drop_roofs {
+            let key = format!("{}/{id}", seq.name()).bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+            let Some(fewer) = terramesh_refine::augment::without_a_roof(&depth, &sparse, EVAL_SEED ^ key) else {
+                continue;
+            };
+            sparse = fewer;
+        }
         let meas = measurements(&sparse);
         if meas.len() < terramesh_refine::train::MIN_SPARSE {
             continue;
         }
         let camera = seq.read_cams(id)?.camera;
-        let depth = seq.read_depth(id)?;
         let rgb = seq.read_image(id)?;
         if init.as_ref().is_none_or(|(c, _)| *c != camera) {
             init = Some((camera, Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, camera)?));
@@ -482,9 +497,16 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<Re
     }
     bar.finish_and_clear();
     let all: Vec<_> = per_camera.values().flatten().copied().collect();
+    if all.is_empty() {
+        bail!(
+            "refiner checks: no keyframe of split `{}` could be scored{}",
+            a.split,
+            if a.drop_roofs { " (--drop-roofs found no raised surface with sparse depths on it in any)" } else { "" }
+        );
+    }
     let mut rows: Vec<(String, CheckSummary)> = per_camera.iter().map(|(k, v)| (k.clone(), CheckSummary::of(v))).collect();
     rows.push(("all".into(), CheckSummary::of(&all)));
-    Ok(RefinerChecks { points: n, noisy: clean == 0, rows })
+    Ok(RefinerChecks { points: n, noisy: clean == 0, dropped_roofs: a.drop_roofs, rows })
 }
 
 /// Map rows: per test sequence and method (the original initialiser, the paper's best refiner, ours),
@@ -932,6 +954,12 @@ fn report(r: &Results, columns: &[Column]) -> String {
             c.points,
             if c.noisy { "noisy" } else { "noiseless" }
         );
+        if c.dropped_roofs {
+            let _ = writeln!(
+                o,
+                "`--drop-roofs`: in every keyframe scored, the sparse depths on one roof (a raised patch of nearly equal true depth) were removed first; keyframes without one are left out.\n"
+            );
+        }
         let _ = writeln!(o, "| keyframes | n | initial | refined | gated | gated (global) | offsets kept | harmed: refined / gated / global | right image | black | mirrored |");
         let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|---|");
         for (label, s) in &c.rows {

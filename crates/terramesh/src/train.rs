@@ -85,6 +85,11 @@ pub struct TrainArgs {
     /// real images) when the dataset has one, else `val`.
     #[arg(long, value_name = "SPLIT")]
     val_split: Option<String>,
+    /// Start from this checkpoint's weights instead of fresh ones (fine-tuning; the optimiser starts
+    /// afresh): a checkpoint path or stem, or `bundled` for the bundled model. It must have the run's
+    /// model options (for the bundled model: the `transfer` preset's).
+    #[arg(long, value_name = "MODEL")]
+    init_from: Option<PathBuf>,
     /// Continue the run in --out where it stopped.
     #[arg(long)]
     resume: bool,
@@ -121,6 +126,10 @@ pub struct TrainArgs {
     /// With --augment on: the range of the factor on the SfM error, `MIN-MAX` [default: 0.5-1.5].
     #[arg(long, value_name = "MIN-MAX")]
     noise_range: Option<String>,
+    /// With --augment on: the probability per keyframe of removing the sparse depths on one roof (as
+    /// real SfM loses glass and untextured roofs) [default: 0.3].
+    #[arg(long, value_name = "P")]
+    structure_dropout: Option<f64>,
 }
 
 /// `on` / `off`.
@@ -244,9 +253,15 @@ pub fn run(a: TrainArgs) -> Result<()> {
         Some(OnOff::Off) => config.augment = terramesh_refine::AugmentConfig::default(),
         _ => {}
     }
-    let tuning = a.no_symmetries || a.no_photometric || a.points_range.is_some() || a.noise_range.is_some();
+    let tuning =
+        a.no_symmetries || a.no_photometric || a.points_range.is_some() || a.noise_range.is_some() || a.structure_dropout.is_some();
     if tuning && !config.augment.enabled {
-        anyhow::bail!("--no-symmetries, --no-photometric, --points-range and --noise-range need --augment on (or the transfer preset)");
+        anyhow::bail!(
+            "--no-symmetries, --no-photometric, --points-range, --noise-range and --structure-dropout need --augment on (or the transfer preset)"
+        );
+    }
+    if let Some(p) = a.structure_dropout {
+        config.augment.sparse.structure_dropout_p = p;
     }
     if a.no_symmetries {
         config.augment.symmetries = false;
@@ -260,6 +275,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if let Some(r) = &a.noise_range {
         (config.augment.sparse.noise_scale_min, config.augment.sparse.noise_scale_max) = range(r, "--noise-range")?;
     }
+    config.init_from = a.init_from.as_ref().map(|m| {
+        if m.as_os_str() == "bundled" { terramesh_refine::bundled_model() } else { m.clone() }
+    });
     config.validate()?;
     let threads = terramesh_refine::set_threads_from_cores();
     let device = a.device.device()?;
@@ -284,6 +302,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
         if config.augment.enabled { "on" } else { "off" },
         a.data.display()
     );
+    if let Some(parent) = &config.init_from {
+        eprintln!("fine-tuning: starting from the weights of {} (a fresh optimiser)", parent.display());
+    }
     let train_set = load_split_with(&a.data, scale, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
     let val_split = validation_split(&a.data, a.val_split.as_deref());
     let val_set = load_split(&a.data, scale, &val_split, &config, config.max_val_frames, &bars)?;

@@ -310,3 +310,36 @@ fn each_cause_is_said_once() {
         assert_eq!(String::from_utf8_lossy(&out.stderr), expected, "{what}");
     }
 }
+
+/// `bench --drop-roofs` scores the refiner checks on keyframes with one roof's sparse depths removed:
+/// recorded in the report, on a subset of the keyframes, with a higher initial-mesh error than the
+/// same keyframes get with every depth.
+#[test]
+fn bench_drop_roofs_scores_keyframes_that_lost_a_roof() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../refine/test_data/keyframes");
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec!["bench", "--data", s(&fixtures), "--depth-scale", "100", "--split", "test", "--points", "1000"];
+        args.extend(["--skip-accuracy", "--skip-map", "--skip-timing", "--device", "cpu", "--out", s(&out)]);
+        args.extend(extra);
+        let o = terramesh(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+        let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+        (r["refiner_checks"].clone(), md)
+    };
+    let all = |c: &serde_json::Value| c["rows"].as_array().unwrap().iter().find(|r| r[0] == "all").unwrap()[1].clone();
+    let (plain, _) = run("plain", &[]);
+    let (dropped, md) = run("dropped", &["--drop-roofs"]);
+    assert_eq!((plain["dropped_roofs"].as_bool(), dropped["dropped_roofs"].as_bool()), (Some(false), Some(true)));
+    assert!(md.contains("`--drop-roofs`"), "{md}");
+    let (p, d) = (all(&plain), all(&dropped));
+    let n = d["keyframes"].as_u64().unwrap();
+    assert!(n >= 4 && n <= p["keyframes"].as_u64().unwrap(), "{d}");
+    // The SensatUrban-like fixtures all have a roof: the same keyframes, each initial mesh now sags one.
+    let sensat = |c: &serde_json::Value| c["rows"].as_array().unwrap().iter().find(|r| r[0].as_str().unwrap().starts_with("SensatUrban")).unwrap()[1].clone();
+    let (ps, ds) = (sensat(&plain), sensat(&dropped));
+    assert_eq!(ps["keyframes"], ds["keyframes"]);
+    assert!(ds["initial"].as_f64().unwrap() > 1.05 * ps["initial"].as_f64().unwrap(), "{ps} vs {ds}");
+}
