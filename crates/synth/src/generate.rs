@@ -691,7 +691,8 @@ pub struct GenReport {
     pub timing: Vec<SequenceTiming>,
 }
 
-fn fnv1a(bytes: &[u8]) -> u64 {
+/// FNV-1a, 64 bit: a stable hash of names and configs (seeds, fingerprints) across runs and machines.
+pub fn fnv1a(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 

@@ -471,7 +471,7 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<Re
         };
         let depth = seq.read_depth(id)?;
         if a.drop_roofs {
-            let key = format!("{}/{id}", seq.name()).bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+            let key = terramesh_synth::generate::fnv1a(format!("{}/{id}", seq.name()).as_bytes());
             let Some(fewer) = terramesh_refine::augment::without_a_roof(&depth, &sparse, EVAL_SEED ^ key) else {
                 continue;
             };
