@@ -1,8 +1,9 @@
 //! Refiner timings on one 512 x 512 keyframe (1024 vertices, 1000 sparse points) on the CPU with the
 //! machine's cores: input preparation (render + EDT + resampling), the forward pass of the `cpu` model
-//! (128 px backbone input), of the `transfer` model (256 px, extra inputs) and of the paper's (512 px),
-//! the forward with the backbone frozen for inference (`forward/*`, as loaded models run) and not
-//! (`forward_unfrozen/*`), and the whole keyframe (initialise + prepare + refine). Weights are random: time does not depend on them.
+//! (128 px backbone input), of the `transfer` model (256 px, extra inputs; also at 224 and 192 px) and of
+//! the paper's (512 px), the forward with the backbone frozen for inference (`forward/*`, as loaded models
+//! run) and not (`forward_unfrozen/*`), and the whole keyframe (initialise + prepare + refine). Weights are
+//! random: time does not depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -50,6 +51,14 @@ fn bench(c: &mut Criterion) {
                 refiner.refine(&input).unwrap()
             })
         });
+    }
+    // The transfer model at smaller backbone inputs (the same weights run at any size): what a lower
+    // resolution would buy against the 60 ms budget (docs/MODEL.md "Speed").
+    for px in [224i64, 192] {
+        let mut refiner = Refiner::new(ModelConfig { backbone_px: px, ..ModelConfig::transfer() }, Device::Cpu, 0).unwrap();
+        refiner.freeze();
+        let prepared = refiner.prepare(&input).unwrap();
+        group.bench_function(format!("forward/transfer_model_{px}px"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
     }
     group.finish();
 }

@@ -117,7 +117,8 @@ pub fn mean_depth(vertices: &[DVec3]) -> Result<f64> {
 /// Builds the backbone input and normalised vertices of one keyframe (DESIGN.md "The refiner"):
 /// RGB / 255; rendered depth of the initial mesh as `rd_gain * (rho / d - 1)`, 0 where uncovered;
 /// EDT of the sparse mask in pixels scaled to 512 px width, / 20, clamped to [0, 2]; all resampled to
-/// `backbone_px` (area average for integer factors, bilinear with pixel-centre alignment otherwise).
+/// `backbone_px` (area average for integer factors, antialiased bilinear with pixel-centre alignment
+/// otherwise).
 pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<PreparedInput> {
     let camera = input.camera;
     let (w, h) = (camera.width as usize, camera.height as usize);
@@ -289,12 +290,37 @@ fn resample(image: &Tensor, side: i64) -> Result<Tensor> {
         let (kh, kw) = (h / side, w / side);
         return Ok(image.f_avg_pool2d([kh, kw], [kh, kw], [0, 0], false, true, None::<i64>)?);
     }
+    if h > side || w > side {
+        // Antialiased: each output pixel averages the footprint it covers, as the integer-factor area
+        // average does, where plain bilinear would read 2 x 2 input pixels and alias fine texture.
+        return Ok(image.f_internal_upsample_bilinear2d_aa([side, side], false, None, None)?);
+    }
     Ok(image.f_upsample_bilinear2d([side, side], false, None, None)?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Downsampling by a non-integer factor averages what each output pixel covers: one-pixel stripes
+    /// become their mean grey, as with the integer factors, instead of aliasing into new stripes.
+    #[test]
+    fn non_integer_downsampling_does_not_alias() {
+        let (h, w) = (48i64, 40i64);
+        let stripes: Vec<f32> = (0..h * w).map(|i| ((i % w) % 2) as f32).collect();
+        let image = Tensor::from_slice(&stripes).view([1, 1, h, w]);
+        for side in [16i64, 15, 12] {
+            let out = resample(&image, side).unwrap();
+            assert_eq!(out.size(), vec![1, 1, side, side]);
+            let worst = (out - 0.5).abs().max().double_value(&[]);
+            assert!(worst < 0.1, "side {side}: a pixel {worst} from the stripes' mean");
+        }
+        // Plain bilinear, for contrast, keeps stripes at these factors (the test can tell them apart).
+        let plain = image.upsample_bilinear2d([15, 15], false, None, None);
+        assert!((plain - 0.5).abs().max().double_value(&[]) > 0.2);
+        let flat = Tensor::full([1, 2, 48, 40], 0.75, (Kind::Float, Device::Cpu));
+        assert!((resample(&flat, 15).unwrap() - 0.75).abs().max().double_value(&[]) < 1e-6);
+    }
 
     #[test]
     fn vertices_round_trip_through_tensors() {

@@ -283,6 +283,10 @@ struct TrainState {
     /// then replaces state.json, so a kill between the two leaves the old pair intact.
     #[serde(default = "first_state_weights")]
     weights: String,
+    /// How the checkpoint a fine-tuning run started from was trained, read when the run began: a resumed
+    /// run records this lineage even if the file at `init_from` has changed since (a new bundled model).
+    #[serde(default)]
+    parent: Option<TrainingInfo>,
 }
 
 /// The tensor file of states saved before `TrainState::weights` existed.
@@ -303,7 +307,8 @@ impl RunDir {
     pub fn last(&self) -> PathBuf {
         self.0.join("last")
     }
-    fn state_json(&self) -> PathBuf {
+    /// The resumable state (its tensors beside it, named in it).
+    pub fn state_json(&self) -> PathBuf {
         self.0.join("state.json")
     }
     /// The JSON-lines log.
@@ -654,12 +659,14 @@ pub fn train(
     }
     std::fs::create_dir_all(&run.0).map_err(|e| RefineError::io(&run.0, e))?;
     let refiner = Refiner::new(config.model, device, config.seed)?;
-    let parent = match &config.init_from {
-        Some(path) => Some(load_initial_weights(&refiner, path)?),
-        None => None,
-    };
     let mut adam = Adam::new(refiner.var_store(), config.lr);
     let state_json = run.state_json();
+    let resuming = options.resume && state_json.exists();
+    // A resumed run's weights come from its state; its lineage too when the state recorded one.
+    let parent = match &config.init_from {
+        Some(path) if !resuming => Some(load_initial_weights(&refiner, path)?),
+        _ => None,
+    };
     let mut state = TrainState {
         config: config.clone(),
         epoch: 0,
@@ -672,12 +679,15 @@ pub fn train(
         count: 0,
         epoch_secs: 0.0,
         weights: first_state_weights(),
+        parent,
     };
-    if options.resume && state_json.exists() {
+    if resuming {
         let text = std::fs::read_to_string(&state_json).map_err(|e| RefineError::io(&state_json, e))?;
         let saved: TrainState =
             serde_json::from_str(&text).map_err(|e| RefineError::Config { path: state_json.clone(), error: e })?;
-        if saved.config != *config {
+        // Only the number of epochs may change: a finished run can be trained further (or stopped sooner).
+        let extended = TrainConfig { epochs: config.epochs, ..saved.config.clone() };
+        if extended != *config {
             return Err(RefineError::BadInput(format!(
                 "{} was written by another training configuration; use a new run folder or drop --resume",
                 state_json.display()
@@ -692,7 +702,11 @@ pub fn train(
         }
         checkpoint::load_into(refiner.var_store(), model, &state_weights)?;
         adam.load_state(&mut tensors)?;
-        state = saved;
+        state = TrainState { config: extended, ..saved };
+        if state.parent.is_none() {
+            // States written before the lineage was kept in them: read it from init_from as then.
+            state.parent = config.init_from.as_deref().map(|path| read_parent_training(&refiner, path)).transpose()?;
+        }
         progress.note(&format!("resuming at epoch {} step {}", state.epoch + 1, state.step_in_epoch));
     } else if state_json.exists() {
         return Err(RefineError::BadInput(format!(
@@ -776,7 +790,7 @@ pub fn train(
             weights: config.weights,
             sparse_points: config.sparse_points,
             noisy: config.noisy,
-            fine_tuned_from: parent.clone().map(Box::new),
+            fine_tuned_from: state.parent.clone().map(Box::new),
         };
         refiner.save(&run.last(), Precision::F32, Some(info.clone()))?;
         if best {
@@ -806,21 +820,31 @@ pub fn train(
     Ok(TrainOutcome { records, finished: true })
 }
 
-/// Copies the weights of the checkpoint `path` into `refiner` (whose config must be the checkpoint's)
-/// and returns how that checkpoint was trained, for the new one's lineage.
+/// Copies the weights of the checkpoint `path` into `refiner` and returns how that checkpoint was
+/// trained, for the new one's lineage. The checkpoint's config must be the run's, except for the backbone's
+/// input size, which no weight's shape depends on: a model can be fine-tuned to another resolution.
 fn load_initial_weights(refiner: &Refiner, path: &Path) -> Result<TrainingInfo> {
-    let (weights, json) = checkpoint::checkpoint_paths(path);
+    let (weights, _) = checkpoint::checkpoint_paths(path);
+    let training = read_parent_training(refiner, path)?;
+    checkpoint::load_into(refiner.var_store(), checkpoint::read_tensors(&weights)?, &weights)?;
+    Ok(training)
+}
+
+/// The training record of the checkpoint `path`, after checking that its weights fit `refiner`.
+fn read_parent_training(refiner: &Refiner, path: &Path) -> Result<TrainingInfo> {
+    let (_, json) = checkpoint::checkpoint_paths(path);
     let meta = CheckpointMeta::read(&json)?;
-    if meta.model != *refiner.config() {
+    let ours = refiner.config();
+    let resized = ModelConfig { backbone_px: ours.backbone_px, ..meta.model };
+    if resized != *ours {
         return Err(RefineError::BadInput(format!(
             "{} is a model of another configuration than this training run's ({:?} against {:?}); fine-tune with the \
-             options it was trained with",
+             options it was trained with (only --backbone-px may differ)",
             json.display(),
             meta.model,
-            refiner.config()
+            ours
         )));
     }
-    checkpoint::load_into(refiner.var_store(), checkpoint::read_tensors(&weights)?, &weights)?;
     Ok(meta.training.unwrap_or_default())
 }
 

@@ -51,7 +51,8 @@ fn overfitting_one_keyframe_halves_its_l2() {
 }
 
 /// Stopping after 3 steps (mid second epoch of three) and resuming gives the uninterrupted run's losses
-/// for the epoch it stopped in and for the next one, to 1e-6, and its weights exactly.
+/// for the epoch it stopped in and for the next one, to 1e-6, and its weights exactly; so does a finished
+/// shorter run resumed with more epochs.
 #[test]
 fn killed_training_resumes_to_the_same_result() {
     tch::set_num_threads(2);
@@ -97,6 +98,21 @@ fn killed_training_resumes_to_the_same_result() {
     let wb = std::fs::read(b.path().join("last.safetensors")).unwrap();
     assert!(wa == wb, "resumed weights differ from the uninterrupted run's");
     assert_eq!(state_files(b.path()).len(), 1, "{:?}", state_files(b.path()));
+
+    // A finished 2-epoch run resumed with 3 epochs trains the third as the 3-epoch run did: same
+    // losses, same weights. Any other change of options is still refused.
+    let c = tempfile::tempdir().unwrap();
+    let short = RunDir(c.path().to_path_buf());
+    let two = TrainConfig { epochs: 2, ..cfg.clone() };
+    assert!(train(&two, &train_set, &val_set, &short, Device::Cpu, &RunOptions::default(), &Silent).unwrap().finished);
+    let other = TrainConfig { lr: cfg.lr * 2.0, ..cfg.clone() };
+    let err = train(&other, &train_set, &val_set, &short, Device::Cpu, &resume, &Silent).unwrap_err();
+    assert!(err.to_string().contains("another training configuration"), "{err}");
+    let longer = train(&cfg, &train_set, &val_set, &short, Device::Cpu, &resume, &Silent).unwrap();
+    assert!(longer.finished && longer.records.len() == 3);
+    let (x, y) = (&whole.records[2], &longer.records[2]);
+    assert!((x.train.total - y.train.total).abs() < 1e-6 && (x.val.l2 - y.val.l2).abs() < 1e-6, "{x:?} vs {y:?}");
+    assert!(std::fs::read(c.path().join("last.safetensors")).unwrap() == wa, "the extended run's weights differ");
 }
 
 /// Augmented training (every augmentation at once: symmetries, photometric, density, dropout, noise
@@ -141,7 +157,8 @@ fn augmented_training_is_deterministic_and_resumes() {
 
 /// Fine-tuning (`init_from`) starts from the checkpoint's weights: with a vanishing learning rate its
 /// first epoch scores about what the checkpoint scored, where a fresh run scores the initial meshes; the new
-/// checkpoint records the one it came from; a checkpoint of another model is refused.
+/// checkpoint records the one it came from, also after a resume; a checkpoint of another model is refused,
+/// one that differs only in the backbone's input size is not.
 #[test]
 fn fine_tuning_starts_from_the_checkpoint_it_is_given() {
     tch::set_num_threads(2);
@@ -173,8 +190,40 @@ fn fine_tuning_starts_from_the_checkpoint_it_is_given() {
     let lineage = best.training().and_then(|t| t.fine_tuned_from.as_deref()).expect("lineage recorded");
     assert_eq!((lineage.epochs, lineage.preset.as_str()), (2, "test"));
 
-    let other = TrainConfig { model: terramesh_refine::ModelConfig { hidden: model.hidden * 2, ..model }, ..tuned_cfg };
+    let other = TrainConfig { model: terramesh_refine::ModelConfig { hidden: model.hidden * 2, ..model }, ..tuned_cfg.clone() };
     let c = tempfile::tempdir().unwrap();
     let err = train(&other, &train_set, &val_set, &RunDir(c.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
     assert!(err.to_string().contains("another configuration"), "{err}");
+
+    // Another backbone input size has the same weights: the parent's moves carry over (a fresh model
+    // would return the initial meshes exactly), at a resolution it was not trained at.
+    let smaller = terramesh_refine::ModelConfig { backbone_px: model.backbone_px / 2, ..model };
+    let (train_small, val_small) = (train_samples(&smaller, 4), train_samples(&smaller, 2));
+    let resized = TrainConfig { model: smaller, ..tuned_cfg.clone() };
+    let d = tempfile::tempdir().unwrap();
+    let moved = train(&resized, &train_small, &val_small, &RunDir(d.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent)
+        .unwrap();
+    let l2 = moved.records[0].val.l2;
+    assert!((l2 - moved.records[0].val_initial.l2).abs() > 1e-3, "{l2} vs the initial meshes' {initial_l2}");
+
+    // A resumed fine-tuning run keeps the lineage it started with, even when the file it started from was
+    // replaced in between (here by the fresh run's checkpoint, trained for 1 epoch, not 2).
+    let parent_copy = tempfile::tempdir().unwrap();
+    let stem = parent_copy.path().join("parent");
+    for ext in ["json", "safetensors"] {
+        std::fs::copy(a.path().join(format!("last.{ext}")), stem.with_extension(ext)).unwrap();
+    }
+    let two = TrainConfig { epochs: 2, state_every_steps: 1, init_from: Some(stem.clone()), ..still };
+    let e = tempfile::tempdir().unwrap();
+    let run = RunDir(e.path().to_path_buf());
+    let stop = RunOptions { stop_after_steps: Some(1), ..Default::default() };
+    assert!(!train(&two, &train_set, &val_set, &run, Device::Cpu, &stop, &Silent).unwrap().finished);
+    for ext in ["json", "safetensors"] {
+        std::fs::copy(fresh_dir.path().join(format!("last.{ext}")), stem.with_extension(ext)).unwrap();
+    }
+    let resume = RunOptions { resume: true, ..Default::default() };
+    assert!(train(&two, &train_set, &val_set, &run, Device::Cpu, &resume, &Silent).unwrap().finished);
+    let resumed = terramesh_refine::Refiner::load(&run.last(), Device::Cpu).unwrap();
+    let lineage = resumed.training().and_then(|t| t.fine_tuned_from.as_deref()).expect("lineage recorded");
+    assert_eq!(lineage.epochs, 2, "the lineage of the replaced file ({} epochs), not the parent's", lineage.epochs);
 }

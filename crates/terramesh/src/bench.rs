@@ -726,7 +726,7 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
     let prepared = ours.prepare(&input)?;
     push(stage(
         "refine_forward_cpu",
-        "refine forward, shipped model (128 px backbone), CPU",
+        &format!("refine forward, shipped model ({} px backbone), CPU", ours.config().backbone_px),
         Some(150.0),
         time_runs(secs, || Ok(ours.forward_prepared(&[&prepared]).map(|_| ())?))?,
     ));

@@ -87,10 +87,12 @@ pub struct TrainArgs {
     val_split: Option<String>,
     /// Start from this checkpoint's weights instead of fresh ones (fine-tuning; the optimiser starts
     /// afresh): a checkpoint path or stem, or `bundled` for the bundled model. It must have the run's
-    /// model options (for the bundled model: the `transfer` preset's).
+    /// model options (for the bundled model: the `transfer` preset's), except --backbone-px, which no
+    /// weight depends on: `--init-from bundled --backbone-px 192` fine-tunes the model to a smaller input.
     #[arg(long, value_name = "MODEL")]
     init_from: Option<PathBuf>,
-    /// Continue the run in --out where it stopped.
+    /// Continue the run in --out where it stopped, with the options it was started with; --epochs may
+    /// differ, so a finished run can be trained further (optimiser state and learning rate kept).
     #[arg(long)]
     resume: bool,
     /// Device: `auto` (CUDA when available), `cpu` or `cuda`.
@@ -303,7 +305,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         a.data.display()
     );
     if let Some(parent) = &config.init_from {
-        eprintln!("fine-tuning: starting from the weights of {} (a fresh optimiser)", parent.display());
+        if a.resume && RunDir(a.out.clone()).state_json().exists() {
+            eprintln!("fine-tuning from {}: the weights and optimiser come from the run being resumed", parent.display());
+        } else {
+            eprintln!("fine-tuning: starting from the weights of {} (a fresh optimiser)", parent.display());
+        }
     }
     let train_set = load_split_with(&a.data, scale, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
     let val_split = validation_split(&a.data, a.val_split.as_deref());
