@@ -307,8 +307,7 @@ impl RunDir {
     pub fn last(&self) -> PathBuf {
         self.0.join("last")
     }
-    /// The resumable state (its tensors beside it, named in it).
-    pub fn state_json(&self) -> PathBuf {
+    fn state_json(&self) -> PathBuf {
         self.0.join("state.json")
     }
     /// The JSON-lines log.
@@ -664,8 +663,15 @@ pub fn train(
     let resuming = options.resume && state_json.exists();
     // A resumed run's weights come from its state; its lineage too when the state recorded one.
     let parent = match &config.init_from {
-        Some(path) if !resuming => Some(load_initial_weights(&refiner, path)?),
-        _ => None,
+        Some(path) if !resuming => {
+            progress.note(&format!("fine-tuning: starting from the weights of {} (a fresh optimiser)", path.display()));
+            Some(load_initial_weights(&refiner, path)?)
+        }
+        Some(path) => {
+            progress.note(&format!("fine-tuning from {}: the weights and optimiser come from the run being resumed", path.display()));
+            None
+        }
+        None => None,
     };
     let mut state = TrainState {
         config: config.clone(),

@@ -304,13 +304,6 @@ pub fn run(a: TrainArgs) -> Result<()> {
         if config.augment.enabled { "on" } else { "off" },
         a.data.display()
     );
-    if let Some(parent) = &config.init_from {
-        if a.resume && RunDir(a.out.clone()).state_json().exists() {
-            eprintln!("fine-tuning from {}: the weights and optimiser come from the run being resumed", parent.display());
-        } else {
-            eprintln!("fine-tuning: starting from the weights of {} (a fresh optimiser)", parent.display());
-        }
-    }
     let train_set = load_split_with(&a.data, scale, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
     let val_split = validation_split(&a.data, a.val_split.as_deref());
     let val_set = load_split(&a.data, scale, &val_split, &config, config.max_val_frames, &bars)?;
