@@ -2,15 +2,17 @@
 //! machine's cores: input preparation (render + EDT + resampling), the forward pass of the `cpu` model
 //! (128 px backbone input), of the `transfer` model (256 px, extra inputs; also at 224 and 192 px) and of
 //! the paper's (512 px), the forward with the backbone frozen for inference (`forward/*`, as loaded models
-//! run) and not (`forward_unfrozen/*`), and the whole keyframe (initialise + prepare + refine). Weights are
-//! random: time does not depend on them.
+//! run) and not (`forward_unfrozen/*`), the frozen backbone alone at the transfer model's input
+//! (`backbone/*`), and the whole keyframe (initialise + prepare + refine). Weights are random: time does not
+//! depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use terramesh_init::{DepthMeasurement, InitConfig, Initializer};
 use terramesh_mesh::{Camera, GridMesh};
-use terramesh_refine::tch::Device;
+use terramesh_refine::resnet::{FrozenResNet18, ResNet18};
+use terramesh_refine::tch::{Device, Kind, Tensor};
 use terramesh_refine::{ModelConfig, RefineInput, Refiner};
 
 fn bench(c: &mut Criterion) {
@@ -59,6 +61,16 @@ fn bench(c: &mut Criterion) {
         refiner.freeze();
         let prepared = refiner.prepare(&input).unwrap();
         group.bench_function(format!("forward/transfer_model_{px}px"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
+    }
+    // The frozen ResNet-18 alone on the transfer model's backbone input (8 channels, 256 px): how much of
+    // the forward is the backbone (docs/MODEL.md "Speed").
+    {
+        let _guard = terramesh_refine::tch::no_grad_guard();
+        let vs = terramesh_refine::tch::nn::VarStore::new(Device::Cpu);
+        let channels = ModelConfig::transfer().image_channels();
+        let backbone = FrozenResNet18::new(&ResNet18::new(&vs.root(), channels));
+        let images = Tensor::randn([1, channels, 256, 256], (Kind::Float, Device::Cpu));
+        group.bench_function("backbone/resnet18_frozen_8ch_256px", |b| b.iter(|| backbone.forward(&images)));
     }
     group.finish();
 }

@@ -32,10 +32,13 @@ pub enum OffsetsArg {
 /// Options of `terramesh train`.
 #[derive(clap::Args)]
 pub struct TrainArgs {
-    /// Dataset root in the TerrainMesh_Data layout with `train` and `val` splits.
-    #[arg(long, value_name = "DIR")]
-    data: PathBuf,
-    /// Depth PNG scale (metres = value / scale); default: the one in the dataset's manifest.json.
+    /// Dataset root in the TerrainMesh_Data layout with `train` and `val` splits. Repeat it to train on
+    /// several (`--data ours --data generated`): the training keyframes of every root, checkpoints chosen
+    /// on the validation split of every root that has it (a root without `train` serves validation only),
+    /// each root read with its own depth scale.
+    #[arg(long, value_name = "DIR", required = true)]
+    data: Vec<PathBuf>,
+    /// Depth PNG scale (metres = value / scale) of every --data root; default: each root's manifest.json.
     #[arg(long, value_name = "S")]
     depth_scale: Option<f64>,
     /// Run folder: best.* and last.* checkpoints, state.* (for --resume), train.jsonl.
@@ -283,11 +286,30 @@ pub fn run(a: TrainArgs) -> Result<()> {
     config.validate()?;
     let threads = terramesh_refine::set_threads_from_cores();
     let device = a.device.device()?;
-    let scale = match a.depth_scale {
-        Some(s) => s,
-        None => crate::evaluate::manifest_depth_scale(&a.data)?,
+    let scales = a
+        .data
+        .iter()
+        .map(|root| {
+            let scale = match a.depth_scale {
+                Some(s) => s,
+                None => crate::evaluate::manifest_depth_scale(root)?,
+            };
+            crate::check_scale(scale)?;
+            Ok(scale)
+        })
+        .collect::<Result<Vec<f64>>>()?;
+    let with_split = |split: &str| -> Vec<(&PathBuf, f64)> {
+        a.data.iter().zip(scales.iter().copied()).filter(|(root, _)| root.join(split).is_dir()).collect()
     };
-    crate::check_scale(scale)?;
+    let train_roots = with_split("train");
+    if train_roots.is_empty() {
+        anyhow::bail!("no --data root has a `train` split");
+    }
+    let val_split = validation_split(&a.data, a.val_split.as_deref());
+    let val_roots = with_split(&val_split);
+    if val_roots.is_empty() {
+        anyhow::bail!("no --data root has a `{val_split}` split to choose checkpoints on (--val-split names another)");
+    }
     let bars = Bars {
         bar: Mutex::new(None),
         style: ProgressStyle::with_template("{msg:>24} [{bar:30}] {pos}/{len} {per_sec} (eta {eta})")?
@@ -302,18 +324,31 @@ pub fn run(a: TrainArgs) -> Result<()> {
         config.model.initialiser.name(),
         config.model.backbone_px,
         if config.augment.enabled { "on" } else { "off" },
-        a.data.display()
+        a.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(" + ")
     );
-    let train_set = load_split_with(&a.data, scale, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
-    let val_split = validation_split(&a.data, a.val_split.as_deref());
-    let val_set = load_split(&a.data, scale, &val_split, &config, config.max_val_frames, &bars)?;
+    // One root thins its own split while loading; several are thinned together once loaded.
+    let per_root = |max: Option<usize>| if a.data.len() == 1 { max } else { None };
+    let mut train_set = Vec::new();
+    for (root, scale) in train_roots {
+        let max = per_root(config.max_train_frames);
+        train_set.extend(load_split_with(root, scale, "train", &config, max, config.augment.enabled, &bars)?);
+    }
+    let train_set = evenly_spread(train_set, config.max_train_frames);
+    let mut val_set = Vec::new();
+    for (root, scale) in &val_roots {
+        val_set.extend(load_split(root, *scale, &val_split, &config, per_root(config.max_val_frames), &bars)?);
+    }
+    let val_set = evenly_spread(val_set, config.max_val_frames);
     eprintln!("{} training and {} validation keyframes (checkpoints chosen on `{val_split}`)", train_set.len(), val_set.len());
     let run = RunDir(a.out.clone());
     let options = RunOptions {
         resume: a.resume,
         stop_after_steps: None,
         git_commit: git_commit(),
-        data_name: format!("{}, validated on {val_split}", dataset_description(&a.data)),
+        data_name: format!(
+            "{}, validated on {val_split}",
+            a.data.iter().map(|d| dataset_description(d)).collect::<Vec<_>>().join(" + ")
+        ),
     };
     let outcome = train(&config, &train_set, &val_set, &run, device, &options, &bars)?;
     let best = outcome.records.iter().rfind(|r| r.best).context("no epoch finished")?;
@@ -337,12 +372,24 @@ pub fn run(a: TrainArgs) -> Result<()> {
 /// How a checkpoint names its training data: the dataset folder's name, plus the generator version and
 /// seed from its manifest.json when it has one (not the absolute path, which only means something on the
 /// machine that trained it).
-/// The split that chooses checkpoints: `given`, else the cross-domain `val-xd` where the dataset has
-/// one, else `val`.
-fn validation_split(root: &Path, given: Option<&str>) -> String {
+/// At most `max` of `items`, evenly spread over them (as `load_split` thins one split).
+fn evenly_spread<T>(items: Vec<T>, max: Option<usize>) -> Vec<T> {
+    match max.filter(|&m| m < items.len()) {
+        None => items,
+        Some(m) => {
+            let step = items.len() as f64 / m as f64;
+            let keep: std::collections::HashSet<usize> = (0..m).map(|i| (i as f64 * step) as usize).collect();
+            items.into_iter().enumerate().filter(|(i, _)| keep.contains(i)).map(|(_, t)| t).collect()
+        }
+    }
+}
+
+/// The split that chooses checkpoints: `given`, else the cross-domain `val-xd` where one of the roots
+/// has one, else `val`.
+fn validation_split(roots: &[PathBuf], given: Option<&str>) -> String {
     match given {
         Some(s) => s.to_string(),
-        None if root.join("val-xd").is_dir() => "val-xd".to_string(),
+        None if roots.iter().any(|r| r.join("val-xd").is_dir()) => "val-xd".to_string(),
         None => "val".to_string(),
     }
 }
@@ -380,12 +427,26 @@ mod dataset_tests {
     }
 
     #[test]
+    fn several_roots_are_thinned_together_as_one_split_is() {
+        assert_eq!(evenly_spread((0..10).collect(), None), (0..10).collect::<Vec<_>>());
+        assert_eq!(evenly_spread((0..10).collect(), Some(20)), (0..10).collect::<Vec<_>>());
+        assert_eq!(evenly_spread((0..10).collect(), Some(4)), vec![0, 2, 5, 7]);
+        assert_eq!(evenly_spread((0..9).collect(), Some(3)), vec![0, 3, 6]);
+    }
+
+    #[test]
     fn checkpoints_are_chosen_on_the_cross_domain_split_when_there_is_one() {
         let dir = tempfile::tempdir().unwrap();
-        std::fs::create_dir_all(dir.path().join("val")).unwrap();
-        assert_eq!(validation_split(dir.path(), None), "val");
-        std::fs::create_dir_all(dir.path().join("val-xd")).unwrap();
-        assert_eq!(validation_split(dir.path(), None), "val-xd");
-        assert_eq!(validation_split(dir.path(), Some("val")), "val");
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        std::fs::create_dir_all(a.join("val")).unwrap();
+        std::fs::create_dir_all(b.join("val")).unwrap();
+        let roots = [a.clone(), b.clone()];
+        assert_eq!(validation_split(&roots[..1], None), "val");
+        assert_eq!(validation_split(&roots, None), "val");
+        // One root with a cross-domain split is enough: checkpoints are chosen on it.
+        std::fs::create_dir_all(b.join("val-xd")).unwrap();
+        assert_eq!(validation_split(&roots[..1], None), "val");
+        assert_eq!(validation_split(&roots, None), "val-xd");
+        assert_eq!(validation_split(&roots, Some("val")), "val");
     }
 }

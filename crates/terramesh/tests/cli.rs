@@ -343,3 +343,60 @@ fn bench_drop_roofs_scores_keyframes_that_lost_a_roof() {
     assert_eq!(ps["keyframes"], ds["keyframes"]);
     assert!(ds["initial"].as_f64().unwrap() > 1.05 * ps["initial"].as_f64().unwrap(), "{ps} vs {ds}");
 }
+
+/// Copies the fixture sequence `name` into `root/split/name`.
+fn copy_sequence(name: &str, root: &Path, split: &str) {
+    let from = Path::new(env!("CARGO_MANIFEST_DIR")).join("../refine/test_data/keyframes/test").join(name);
+    for entry in walk(&from) {
+        let to = root.join(split).join(name).join(entry.strip_prefix(&from).unwrap());
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(&entry, &to).unwrap();
+    }
+    std::fs::write(root.join("manifest.json"), br#"{"generator_version": 4, "depth_scale": 100.0}"#).unwrap();
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut files = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() { files.extend(walk(&p)) } else { files.push(p) }
+    }
+    files
+}
+
+#[test]
+fn train_reads_every_data_root() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, v) = (dir.path().join("ours"), dir.path().join("more"), dir.path().join("held-out"));
+    copy_sequence("035_campus", &a, "train");
+    copy_sequence("036_campus", &a, "val-xd");
+    copy_sequence("037_campus", &b, "train");
+    copy_sequence("038_campus", &v, "val-xd");
+    let run = dir.path().join("run");
+    let o = terramesh(&["train", "--data", s(&a), "--data", s(&b), "--data", s(&v), "--out", s(&run), "--preset", "cpu", "--epochs", "1", "--device", "cpu"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    // Training keyframes from both roots with a train split, validation from both roots with val-xd.
+    assert!(err.contains("4 training and 4 validation keyframes (checkpoints chosen on `val-xd`)"), "{err}");
+    let best: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("best.json")).unwrap()).unwrap();
+    let data = best["training"]["data"].as_str().unwrap();
+    assert_eq!(data, "ours (terramesh-gen-dataset, generator version 4) + more (terramesh-gen-dataset, generator version 4) + held-out (terramesh-gen-dataset, generator version 4), validated on val-xd", "{best}");
+    // Thinned together: 3 of the 4 training keyframes, 1 of the validation ones.
+    let thin = dir.path().join("thin");
+    let o = terramesh(&["train", "--data", s(&a), "--data", s(&b), "--out", s(&thin), "--preset", "cpu", "--epochs", "1", "--device", "cpu", "--max-train-frames", "3", "--max-val-frames", "1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("3 training and 1 validation keyframes"), "{err}");
+    // No root with the validation split, or none with a train split: one line each, nothing written.
+    for (data, needle) in [(vec![&b], "no --data root has a `val` split"), (vec![&v], "no --data root has a `train` split")] {
+        let out = dir.path().join("none");
+        let mut args = vec!["train"];
+        for d in &data {
+            args.extend(["--data", s(d)]);
+        }
+        args.extend(["--out", s(&out), "--preset", "cpu", "--epochs", "1", "--device", "cpu"]);
+        let o = terramesh(&args);
+        assert_rejected(&o, needle);
+        assert!(!out.join("best.json").exists());
+    }
+}
