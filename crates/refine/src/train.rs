@@ -355,10 +355,7 @@ pub fn load_split_with(
             }
         }
     }
-    if let Some(m) = max.filter(|&m| m < frames.len()) {
-        let step = frames.len() as f64 / m as f64;
-        frames = (0..m).map(|i| frames[(i as f64 * step) as usize].clone()).collect();
-    }
+    let frames = evenly_spread(frames, max);
     if frames.is_empty() {
         return Err(RefineError::EmptySplit(data.join(split), config.sparse_points));
     }
@@ -393,6 +390,26 @@ pub fn load_split_with(
         return Err(RefineError::EmptySplit(data.join(split), config.sparse_points));
     }
     Ok(prepared)
+}
+
+/// At most `max` of `items`, evenly spread over them (item `floor(i n / max)` for i < max), in order: how a
+/// split is thinned to `--max-train-frames` / `--max-val-frames`.
+pub fn evenly_spread<T>(items: Vec<T>, max: Option<usize>) -> Vec<T> {
+    match max.filter(|&m| m < items.len()) {
+        None => items,
+        Some(m) => {
+            let step = items.len() as f64 / m as f64;
+            let mut next = 0;
+            let mut kept = Vec::with_capacity(m);
+            for (i, item) in items.into_iter().enumerate() {
+                if next < m && i == (next as f64 * step) as usize {
+                    kept.push(item);
+                    next += 1;
+                }
+            }
+            kept
+        }
+    }
 }
 
 /// Identifies a camera's intrinsics bit for bit (initialisers are cached per camera).

@@ -6,7 +6,7 @@ use std::sync::Mutex;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, load_split, load_split_with, train};
+use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, evenly_spread, load_split, load_split_with, train};
 use terramesh_refine::{Channels, Precision, Refiner};
 
 use crate::methods::DeviceArg;
@@ -372,18 +372,6 @@ pub fn run(a: TrainArgs) -> Result<()> {
 /// How a checkpoint names its training data: the dataset folder's name, plus the generator version and
 /// seed from its manifest.json when it has one (not the absolute path, which only means something on the
 /// machine that trained it).
-/// At most `max` of `items`, evenly spread over them (as `load_split` thins one split).
-fn evenly_spread<T>(items: Vec<T>, max: Option<usize>) -> Vec<T> {
-    match max.filter(|&m| m < items.len()) {
-        None => items,
-        Some(m) => {
-            let step = items.len() as f64 / m as f64;
-            let keep: std::collections::HashSet<usize> = (0..m).map(|i| (i as f64 * step) as usize).collect();
-            items.into_iter().enumerate().filter(|(i, _)| keep.contains(i)).map(|(_, t)| t).collect()
-        }
-    }
-}
-
 /// The split that chooses checkpoints: `given`, else the cross-domain `val-xd` where one of the roots
 /// has one, else `val`.
 fn validation_split(roots: &[PathBuf], given: Option<&str>) -> String {

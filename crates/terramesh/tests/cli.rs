@@ -387,6 +387,12 @@ fn train_reads_every_data_root() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("3 training and 1 validation keyframes"), "{err}");
+    // One root is thinned while it loads, the same way.
+    let one = dir.path().join("one");
+    let o = terramesh(&["train", "--data", s(&a), "--out", s(&one), "--preset", "cpu", "--epochs", "1", "--device", "cpu", "--max-train-frames", "1", "--max-val-frames", "1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("1 training and 1 validation keyframes"), "{err}");
     // No root with the validation split, or none with a train split: one line each, nothing written.
     for (data, needle) in [(vec![&b], "no --data root has a `val` split"), (vec![&v], "no --data root has a `train` split")] {
         let out = dir.path().join("none");
