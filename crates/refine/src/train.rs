@@ -319,18 +319,19 @@ impl RunDir {
 /// Keyframes with fewer sparse depths are left out of training and validation.
 pub const MIN_SPARSE: usize = 10;
 
-/// Builds the initial mesh of every keyframe of `split` (the default robust initialiser on its
-/// `n`-point sparse depth) and the model's inputs, in parallel. Keyframes without the sparse file or
-/// with fewer than [`MIN_SPARSE`] depths are skipped; `max` keeps an evenly spread subset.
+/// Builds the initial mesh of every keyframe of `split` in each of `roots` (a dataset root and its depth
+/// scale; several are read as one split) with the model's initialiser on its `n`-point sparse depth, and
+/// the model's inputs, in parallel. Keyframes without the sparse file or with fewer than [`MIN_SPARSE`]
+/// depths are skipped; `max` keeps an evenly spread subset of all the roots' keyframes, chosen before any
+/// is prepared.
 pub fn load_split(
-    data: &Path,
-    depth_scale: f64,
+    roots: &[(&Path, f64)],
     split: &str,
     config: &TrainConfig,
     max: Option<usize>,
     progress: &dyn TrainProgress,
 ) -> Result<Vec<TrainSample>> {
-    load_split_with(data, depth_scale, split, config, max, false, progress)
+    load_split_with(roots, split, config, max, false, progress)
 }
 
 /// [`load_split`], keeping each keyframe's dataset sample when `keep_source` (the training split of an
@@ -338,27 +339,31 @@ pub fn load_split(
 /// largest draw (the smallest N >= `points_max`, else the largest N there is), so that density
 /// randomisation can also add points; the prepared (unaugmented) input keeps `config.sparse_points`.
 pub fn load_split_with(
-    data: &Path,
-    depth_scale: f64,
+    roots: &[(&Path, f64)],
     split: &str,
     config: &TrainConfig,
     max: Option<usize>,
     keep_source: bool,
     progress: &dyn TrainProgress,
 ) -> Result<Vec<TrainSample>> {
-    let dataset = Dataset::open(data, depth_scale)?;
+    let empty = |root: &Path| RefineError::EmptySplit(root.join(split), config.sparse_points);
+    let &(first, _) = roots.first().ok_or_else(|| RefineError::BadInput(format!("no dataset root to read `{split}` from")))?;
     let mut frames = Vec::new();
-    for seq in dataset.sequences(split)? {
-        for id in seq.frame_ids()? {
-            if seq.sparse_path(&id, config.sparse_points, config.noisy).exists() {
-                frames.push((seq.clone(), id));
+    for &(data, depth_scale) in roots {
+        let dataset = Dataset::open(data, depth_scale)?;
+        let before = frames.len();
+        for seq in dataset.sequences(split)? {
+            for id in seq.frame_ids()? {
+                if seq.sparse_path(&id, config.sparse_points, config.noisy).exists() {
+                    frames.push((seq.clone(), id));
+                }
             }
+        }
+        if frames.len() == before {
+            return Err(empty(data));
         }
     }
     let frames = evenly_spread(frames, max);
-    if frames.is_empty() {
-        return Err(RefineError::EmptySplit(data.join(split), config.sparse_points));
-    }
     progress.preparing(split, frames.len());
     let model = config.model;
     let prepared: Vec<Option<TrainSample>> = frames
@@ -387,14 +392,14 @@ pub fn load_split_with(
         .collect::<Result<_>>()?;
     let prepared: Vec<TrainSample> = prepared.into_iter().flatten().collect();
     if prepared.is_empty() {
-        return Err(RefineError::EmptySplit(data.join(split), config.sparse_points));
+        return Err(empty(first));
     }
     Ok(prepared)
 }
 
 /// At most `max` of `items`, evenly spread over them (item `floor(i n / max)` for i < max), in order: how a
 /// split is thinned to `--max-train-frames` / `--max-val-frames`.
-pub fn evenly_spread<T>(items: Vec<T>, max: Option<usize>) -> Vec<T> {
+fn evenly_spread<T>(items: Vec<T>, max: Option<usize>) -> Vec<T> {
     match max.filter(|&m| m < items.len()) {
         None => items,
         Some(m) => {
@@ -917,4 +922,17 @@ fn append_log(path: &Path, lines: usize, record: &EpochRecord) -> Result<()> {
         let mut f = std::fs::File::create(tmp).map_err(|e| RefineError::io(tmp, e))?;
         f.write_all(text.as_bytes()).map_err(|e| RefineError::io(tmp, e))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::evenly_spread;
+
+    #[test]
+    fn thinning_keeps_evenly_spread_items_in_order() {
+        assert_eq!(evenly_spread((0..10).collect(), None), (0..10).collect::<Vec<_>>());
+        assert_eq!(evenly_spread((0..10).collect(), Some(20)), (0..10).collect::<Vec<_>>());
+        assert_eq!(evenly_spread((0..10).collect(), Some(4)), vec![0, 2, 5, 7]);
+        assert_eq!(evenly_spread((0..9).collect(), Some(3)), vec![0, 3, 6]);
+    }
 }

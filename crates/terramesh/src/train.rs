@@ -6,7 +6,7 @@ use std::sync::Mutex;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, evenly_spread, load_split, load_split_with, train};
+use terramesh_refine::train::{EpochRecord, RunDir, RunOptions, TrainConfig, TrainProgress, load_split, load_split_with, train};
 use terramesh_refine::{Channels, Precision, Refiner};
 
 use crate::methods::DeviceArg;
@@ -298,8 +298,8 @@ pub fn run(a: TrainArgs) -> Result<()> {
             Ok(scale)
         })
         .collect::<Result<Vec<f64>>>()?;
-    let with_split = |split: &str| -> Vec<(&PathBuf, f64)> {
-        a.data.iter().zip(scales.iter().copied()).filter(|(root, _)| root.join(split).is_dir()).collect()
+    let with_split = |split: &str| -> Vec<(&Path, f64)> {
+        a.data.iter().map(PathBuf::as_path).zip(scales.iter().copied()).filter(|(root, _)| root.join(split).is_dir()).collect()
     };
     let train_roots = with_split("train");
     if train_roots.is_empty() {
@@ -326,19 +326,8 @@ pub fn run(a: TrainArgs) -> Result<()> {
         if config.augment.enabled { "on" } else { "off" },
         a.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(" + ")
     );
-    // One root thins its own split while loading; several are thinned together once loaded.
-    let per_root = |max: Option<usize>| if a.data.len() == 1 { max } else { None };
-    let mut train_set = Vec::new();
-    for (root, scale) in train_roots {
-        let max = per_root(config.max_train_frames);
-        train_set.extend(load_split_with(root, scale, "train", &config, max, config.augment.enabled, &bars)?);
-    }
-    let train_set = evenly_spread(train_set, config.max_train_frames);
-    let mut val_set = Vec::new();
-    for (root, scale) in &val_roots {
-        val_set.extend(load_split(root, *scale, &val_split, &config, per_root(config.max_val_frames), &bars)?);
-    }
-    let val_set = evenly_spread(val_set, config.max_val_frames);
+    let train_set = load_split_with(&train_roots, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
+    let val_set = load_split(&val_roots, &val_split, &config, config.max_val_frames, &bars)?;
     eprintln!("{} training and {} validation keyframes (checkpoints chosen on `{val_split}`)", train_set.len(), val_set.len());
     let run = RunDir(a.out.clone());
     let options = RunOptions {
@@ -412,14 +401,6 @@ mod dataset_tests {
         assert_eq!(dataset_description(&root), "train-cpu");
         std::fs::write(root.join("manifest.json"), br#"{"generator_version": 3, "config": {"seed": 0}}"#).unwrap();
         assert_eq!(dataset_description(&root), "train-cpu (terramesh-gen-dataset, generator version 3, seed 0)");
-    }
-
-    #[test]
-    fn several_roots_are_thinned_together_as_one_split_is() {
-        assert_eq!(evenly_spread((0..10).collect(), None), (0..10).collect::<Vec<_>>());
-        assert_eq!(evenly_spread((0..10).collect(), Some(20)), (0..10).collect::<Vec<_>>());
-        assert_eq!(evenly_spread((0..10).collect(), Some(4)), vec![0, 2, 5, 7]);
-        assert_eq!(evenly_spread((0..9).collect(), Some(3)), vec![0, 3, 6]);
     }
 
     #[test]

@@ -387,7 +387,7 @@ fn train_reads_every_data_root() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("3 training and 1 validation keyframes"), "{err}");
-    // One root is thinned while it loads, the same way.
+    // One root alone is thinned the same way.
     let one = dir.path().join("one");
     let o = terramesh(&["train", "--data", s(&a), "--out", s(&one), "--preset", "cpu", "--epochs", "1", "--device", "cpu", "--max-train-frames", "1", "--max-val-frames", "1"]);
     let err = String::from_utf8_lossy(&o.stderr);
