@@ -1,6 +1,12 @@
 //! The do-no-harm gate's parameters against a dataset split: per setting, the mean l2 of the initial,
 //! refined and gated meshes and the share of keyframes more than 5 % worse than the initial mesh.
 //!
+//! A second table gates refinements of known quality (`checks::probes`): the oracle (the grid at the
+//! ground truth), the refiner's offsets negated and another keyframe's offsets transplanted, and says of
+//! the refiner's vertex moves (those changing the vertex's depth error by 5 cm or more) how many the gate
+//! rejects (weight < 0.5) and how many of those moved away from the truth: a gate that can tell a right
+//! move from a wrong one rejects harmful moves more often than their base rate.
+//!
 //! `cargo run --release -p terramesh-refine --example gate_sweep -- DATA SPLIT DEPTH_SCALE [MODEL]`
 //! (noisy 1000-point sparse depths; the bundled model by default).
 
@@ -10,7 +16,8 @@ use std::path::PathBuf;
 use terramesh_data::Dataset;
 use terramesh_init::{DepthMeasurement, Initializer};
 use terramesh_mesh::GridMesh;
-use terramesh_refine::checks::{CheckSummary, check_keyframe};
+use terramesh_mesh::TriMesh;
+use terramesh_refine::checks::{CheckSummary, check_keyframe, probes};
 use terramesh_refine::tch::Device;
 use terramesh_refine::{GateConfig, GateMode, RefineInput, Refiner};
 
@@ -46,6 +53,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     println!("{} keyframes", frames.len());
+    // The refiner's own mesh (no gate) and the oracle, once per keyframe.
+    let mut refined = Vec::new();
+    let mut oracles = Vec::new();
+    for (s, meas, initial) in &frames {
+        let mask = s.sparse.mask();
+        let input = RefineInput { camera: &s.camera, rgb: &s.rgb.pixels, initial, sparse_mask: &mask, sparse: meas };
+        refined.push(refiner.refine(&input)?.mesh().clone());
+        oracles.push(probes::oracle(initial, &s.camera, grid, &s.depth.depth_m)?);
+    }
     let base = GateConfig::default();
     let mut settings = vec![("default".to_string(), base)];
     for t in [0.1, 0.25, 0.5, 1.0, 2.0] {
@@ -56,6 +72,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     settings.push(("cap 3, slope 0.2".into(), GateConfig { cap: 3.0, tail_slope: 0.2, ..base }));
     settings.push(("min points 8".into(), GateConfig { min_points: 8, ..base }));
+    let probe_rows = probe_table(&frames, &refined, &oracles, grid, &settings)?;
     println!("| setting | initial | refined | gated | global | kept | harmed refined / gated / global |");
     println!("|---|---|---|---|---|---|---|");
     for (name, cfg) in settings {
@@ -71,5 +88,89 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             m.initial, m.refined, m.gated, m.gated_global, 100.0 * m.kept, 100.0 * m.harmed, 100.0 * m.harmed_gated, 100.0 * m.harmed_gated_global
         );
     }
+    println!();
+    println!("Probes, gated per vertex (the global rows: per keyframe): mean l2 (share of the offsets kept, keyframes harmed); the refiner's vertex moves the gate rejects, and the share of those that were harmful");
+    println!("| setting | oracle | negated | transplanted | refiner: moves rejected | harmful among rejected (all moves) |");
+    println!("|---|---|---|---|---|---|");
+    for row in probe_rows {
+        println!("{row}");
+    }
     Ok(())
+}
+
+type Frame = (terramesh_data::Sample, Vec<DepthMeasurement>, TriMesh);
+
+/// One line per setting (and one ungated) of the probe table.
+fn probe_table(frames: &[Frame], refined: &[TriMesh], oracles: &[TriMesh], grid: usize, settings: &[(String, GateConfig)]) -> Result<Vec<String>, Box<dyn std::error::Error>> {
+    let n = frames.len();
+    let l2 = |m: &TriMesh, s: &terramesh_data::Sample| terramesh_loss::l2(m, &s.camera, &s.depth.depth_m).map(|l| l.value).unwrap_or(f64::NAN);
+    let mut probe_meshes = Vec::new();
+    for k in 0..n {
+        let o = (k + 1) % n;
+        probe_meshes.push([
+            oracles[k].clone(),
+            probes::negated(&frames[k].2, &refined[k])?,
+            probes::transplanted(&frames[k].2, &frames[o].2, &refined[o])?,
+        ]);
+    }
+    let mut rows = Vec::new();
+    let mut configs: Vec<(String, Option<GateConfig>)> = vec![("off".into(), None)];
+    configs.extend(settings.iter().map(|(name, c)| (name.clone(), Some(GateConfig { mode: GateMode::PerVertex, ..*c }))));
+    for t in [0.25, 0.5] {
+        configs.push((format!("global, tolerance {t}"), Some(GateConfig { mode: GateMode::Global, tolerance: t, ..GateConfig::default() })));
+    }
+    for (name, cfg) in configs {
+        let mut cells = Vec::new();
+        for p in [0usize, 1, 2] {
+            let (mut sum, mut kept, mut harmed) = (0.0, 0.0, 0);
+            for (k, (s, meas, initial)) in frames.iter().enumerate() {
+                let (mesh, weight) = match cfg {
+                    None => (probe_meshes[k][p].clone(), 1.0),
+                    Some(c) => {
+                        let (m, r) = terramesh_refine::gate::gate(initial, &probe_meshes[k][p], &s.camera, grid, meas, &c)?;
+                        (m, r.mean_weight())
+                    }
+                };
+                let (l, li) = (l2(&mesh, s), l2(initial, s));
+                sum += l;
+                kept += weight;
+                harmed += usize::from(l > 1.05 * li);
+            }
+            cells.push(format!("{:.3} ({:.0} %, {harmed})", sum / n as f64, 100.0 * kept / n as f64));
+        }
+        // The refiner's vertex moves: rejected, and harmful.
+        let (mut moves, mut harmful, mut rejected, mut harmful_rejected) = (0usize, 0usize, 0usize, 0usize);
+        for (k, (s, meas, initial)) in frames.iter().enumerate() {
+            let weights = match cfg {
+                None => vec![1.0; initial.vertices.len()],
+                Some(c) => terramesh_refine::gate::gate(initial, &refined[k], &s.camera, grid, meas, &c)?.1.weights,
+            };
+            for (i, v) in initial.vertices.iter().enumerate() {
+                // The truth at the vertex's pixel is the oracle's depth there (the initial one over holes).
+                let zt = oracles[k].vertices[i].z;
+                let (ei, er) = ((v.z - zt).abs(), (refined[k].vertices[i].z - zt).abs());
+                if (ei - er).abs() < 0.05 {
+                    continue;
+                }
+                moves += 1;
+                let bad = er > ei;
+                harmful += usize::from(bad);
+                if weights[i] < 0.5 {
+                    rejected += 1;
+                    harmful_rejected += usize::from(bad);
+                }
+            }
+        }
+        let pct = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
+        rows.push(format!(
+            "| {name} | {} | {} | {} | {:.0} % | {:.0} % ({:.0} %) |",
+            cells[0],
+            cells[1],
+            cells[2],
+            pct(rejected, moves),
+            pct(harmful_rejected, rejected),
+            pct(harmful, moves)
+        ));
+    }
+    Ok(rows)
 }

@@ -5,7 +5,7 @@
 //! the refiner makes more than 5 % worse.
 
 use serde::{Deserialize, Serialize};
-use terramesh_mesh::TriMesh;
+use terramesh_mesh::{Camera, GridMesh, TriMesh};
 
 use crate::gate::{self, GateConfig, GateMode};
 use crate::tensors::RefineInput;
@@ -122,9 +122,101 @@ impl CheckSummary {
     }
 }
 
+/// Refinements of known quality, to see what a gate keeps and what it stops (`examples/gate_sweep.rs`).
+///
+/// The oracle is the grid lifted to the ground truth at its vertices (a refiner that is right everywhere
+/// its vertices are; vertices over holes keep the initial depth); the negated refinement moves every
+/// vertex by minus the refiner's offset (as wrong as the refiner is right, with the same sizes and the same
+/// places); the transplanted one applies another keyframe's relative offsets (plausible sizes, the
+/// content of another image: a refiner that does not see the image it is given).
+pub mod probes {
+    use super::*;
+    use crate::RefineError;
+
+    fn same_layout(a: &TriMesh, b: &TriMesh) -> Result<()> {
+        if a.vertices.len() != b.vertices.len() {
+            return Err(RefineError::BadInput(format!("probe: meshes of {} and {} vertices", a.vertices.len(), b.vertices.len())));
+        }
+        Ok(())
+    }
+
+    /// The `grid x grid` mesh over `camera`'s image lifted to `depth_m` (row-major, 0 = none) at each
+    /// vertex's pixel; where the truth has none, the initial mesh's depth.
+    pub fn oracle(initial: &TriMesh, camera: &Camera, grid: usize, depth_m: &[f64]) -> Result<TriMesh> {
+        let g = GridMesh::new(grid, camera.width, camera.height)?;
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        if initial.vertices.len() != grid * grid || depth_m.len() != w * h {
+            return Err(RefineError::BadInput(format!(
+                "probe: {} vertices for a {grid} x {grid} grid, {} depths for {w} x {h} px",
+                initial.vertices.len(),
+                depth_m.len()
+            )));
+        }
+        let depths: Vec<f64> = (0..grid * grid)
+            .map(|i| {
+                let uv = g.vertex_uv(i);
+                let (col, row) = ((uv.x.max(0.0) as usize).min(w - 1), (uv.y.max(0.0) as usize).min(h - 1));
+                let z = depth_m[row * w + col];
+                if z > 0.0 && z.is_finite() { z } else { initial.vertices[i].z }
+            })
+            .collect();
+        Ok(g.lift(camera, &depths)?)
+    }
+
+    /// v_init - (v_refined - v_init) for every vertex.
+    pub fn negated(initial: &TriMesh, refined: &TriMesh) -> Result<TriMesh> {
+        same_layout(initial, refined)?;
+        let v = initial.vertices.iter().zip(&refined.vertices).map(|(a, b)| *a * 2.0 - *b).collect();
+        Ok(TriMesh::new(v, initial.faces.clone())?)
+    }
+
+    /// Each initial vertex scaled along its ray by the depth ratio another keyframe's refiner gave the same
+    /// vertex (`other_refined.z / other_initial.z`).
+    pub fn transplanted(initial: &TriMesh, other_initial: &TriMesh, other_refined: &TriMesh) -> Result<TriMesh> {
+        same_layout(initial, other_initial)?;
+        same_layout(other_initial, other_refined)?;
+        let v = initial
+            .vertices
+            .iter()
+            .zip(other_initial.vertices.iter().zip(&other_refined.vertices))
+            .map(|(a, (oi, or))| *a * (or.z / oi.z))
+            .collect();
+        Ok(TriMesh::new(v, initial.faces.clone())?)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn probes_compute_the_meshes_they_name() {
+        let camera = Camera::new(64.0, 64.0, 32.0, 32.0, 64, 64).unwrap();
+        let g = GridMesh::new(5, 64, 64).unwrap();
+        let initial = g.flat(&camera, 50.0).unwrap();
+        // Truth: 40 m over the left half, 60 m over the right, no depth on row 0.
+        let depth: Vec<f64> = (0..64 * 64).map(|i| if i < 64 { 0.0 } else if i % 64 < 32 { 40.0 } else { 60.0 }).collect();
+        let o = probes::oracle(&initial, &camera, 5, &depth).unwrap();
+        for i in 0..25 {
+            let uv = g.vertex_uv(i);
+            let want = if uv.y < 1.0 { 50.0 } else if uv.x < 32.0 { 40.0 } else { 60.0 };
+            assert!((o.vertices[i].z - want).abs() < 1e-9, "vertex {i} at {uv}: {}", o.vertices[i].z);
+            // On the vertex's own ray.
+            let dir = o.vertices[i] / o.vertices[i].z - initial.vertices[i] / initial.vertices[i].z;
+            assert!(dir.length() < 1e-12);
+        }
+        let n = probes::negated(&initial, &o).unwrap();
+        for i in 0..25 {
+            assert!((n.vertices[i].z - (100.0 - o.vertices[i].z)).abs() < 1e-9);
+        }
+        assert_eq!(probes::negated(&initial, &n).unwrap().vertices.len(), 25);
+        // Another keyframe at 100 m refined to 110 m everywhere: this one moves by the same 10 %.
+        let other = g.flat(&camera, 100.0).unwrap();
+        let t = probes::transplanted(&initial, &other, &g.flat(&camera, 110.0).unwrap()).unwrap();
+        assert!(t.vertices.iter().all(|v| (v.z - 55.0).abs() < 1e-9));
+        assert!(probes::transplanted(&initial, &GridMesh::new(4, 64, 64).unwrap().flat(&camera, 1.0).unwrap(), &other).is_err());
+        assert!(probes::oracle(&initial, &camera, 5, &depth[1..]).is_err());
+    }
 
     fn check(initial: f64, refined: f64, gated: f64) -> KeyframeCheck {
         KeyframeCheck { initial, refined, gated, gated_global: initial, black: refined, mirrored: refined, kept: 0.5 }

@@ -29,6 +29,12 @@
 //! loosest setting that still rejects a vertex the sparse depths put two noise units against, so that on a
 //! real image, where the model has never been checked, the gate still vetoes what the keyframe's own
 //! evidence contradicts (`examples/gate_sweep.rs`; the numbers are in docs/MODEL.md).
+//!
+//! What it cannot do: tell a right move from a wrong one where the sparse depths are. The initial mesh is
+//! a robust fit to those same depths, so a vertex moved either way from it looks further from them; the
+//! gate limits how far the refiner moves near sparse depths rather than judging the direction (the refiner's
+//! offsets negated pass as often as its own). It does stop offsets that do not fit the keyframe at all
+//! (another keyframe's, transplanted). `checks::probes` and the second table of `gate_sweep` measure both.
 
 use serde::{Deserialize, Serialize};
 use terramesh_init::DepthMeasurement;
