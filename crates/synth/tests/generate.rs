@@ -46,6 +46,20 @@ fn generation_is_reproducible_complete_and_resumable() {
     assert_eq!(fa.len(), 2 * 6 * 6 + 2 * 3 + 1, "{:#?}", fa.keys().collect::<Vec<_>>());
     assert!(fa.keys().all(|k| !k.to_string_lossy().contains("Pcds_50/")), "no noisy depth without SfM");
 
+    // One split of the plan alone: the test sequence keeps its number, world and every byte, and the
+    // manifest lists only it.
+    let only = tempfile::tempdir().unwrap();
+    let test_only = GenConfig { only_splits: vec!["test".into()], ..cfg.clone() };
+    let r = generate_dataset(&test_only, only.path(), &NoProgress).unwrap();
+    assert_eq!(r.manifest.sequences.len(), 1);
+    let fo = files(only.path());
+    let in_test = |m: &std::collections::BTreeMap<std::path::PathBuf, Vec<u8>>| {
+        m.iter().filter(|(k, _)| k.starts_with("test")).map(|(k, v)| (k.clone(), v.clone())).collect::<Vec<_>>()
+    };
+    assert!(!in_test(&fo).is_empty());
+    assert_eq!(in_test(&fo), in_test(&fa), "the test split alone differs from the test split of the whole plan");
+    assert!(fo.keys().all(|k| k.starts_with("test") || k == Path::new("manifest.json")), "{:?}", fo.keys().collect::<Vec<_>>());
+
     // A different seed gives different images.
     let c = tempfile::tempdir().unwrap();
     generate_dataset(&GenConfig { seed: 18, ..cfg.clone() }, c.path(), &NoProgress).unwrap();
@@ -116,6 +130,7 @@ fn bad_configurations_are_rejected_before_any_work() {
         GenConfig { sparse_counts: vec![], ..config() },
         GenConfig { splits: vec![], ..config() },
         GenConfig { dsm_resolution_m: 0.0, ..config() },
+        GenConfig { only_splits: vec!["val".into()], ..config() },
         GenConfig { camera: terramesh_synth::generate::CameraSpec { altitude_m: 2000.0, ..config().camera }, ..config() },
     ] {
         assert!(matches!(generate_dataset(&bad, dir.path(), &NoProgress), Err(terramesh_synth::SynthError::BadParameter { .. })));

@@ -175,6 +175,11 @@ struct Args {
     /// no i.i.d. extra noise): write what COLMAP measured.
     #[arg(long)]
     no_extra_noise: bool,
+    /// Generate only these splits of the plan (comma-separated, e.g. `val-xd,test-xd`): their sequences
+    /// get the numbers, worlds and files they would have in the whole dataset, without generating the
+    /// others first. Sequences of other splits already in the output folder are removed.
+    #[arg(long, value_delimiter = ',')]
+    only_split: Option<Vec<String>>,
     /// Print the configuration as JSON and exit.
     #[arg(long)]
     print_config: bool,
@@ -271,6 +276,9 @@ fn config(args: &Args) -> GenConfig {
         c.render.supersample = s;
     }
     c.write_meshes = args.meshes;
+    if let Some(only) = &args.only_split {
+        c.only_splits = only.clone();
+    }
     c.sfm = if args.no_sfm {
         None
     } else {
@@ -384,7 +392,7 @@ fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     config.validate().context("invalid generator options")?;
-    let sequences = config.sequences();
+    let sequences = config.planned();
     let multi = MultiProgress::new();
     let overall = multi.add(ProgressBar::new(sequences.len() as u64));
     overall.set_style(ProgressStyle::with_template("{msg:>23} [{bar:32}] {pos}/{len} sequences").unwrap_or_else(|_| ProgressStyle::default_bar()));
