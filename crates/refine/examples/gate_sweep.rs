@@ -67,6 +67,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for t in [0.1, 0.25, 0.5, 1.0, 2.0] {
         settings.push((format!("tolerance {t}"), GateConfig { tolerance: t, ..base }));
     }
+    for k in [0.25, 0.5] {
+        settings.push((format!("keyframe share {k}"), GateConfig { keyframe_share: k, ..base }));
+    }
+    settings.push(("per vertex only, tolerance 0.5".into(), GateConfig { keyframe_share: 1e3, tolerance: 0.5, ..base }));
+    settings.push(("per vertex only, tolerance 1".into(), GateConfig { keyframe_share: 1e3, ..base }));
     for r in [1.0, 3.0] {
         settings.push((format!("radius {r}"), GateConfig { radius_cells: r, ..base }));
     }
@@ -116,9 +121,7 @@ fn probe_table(frames: &[Frame], refined: &[TriMesh], oracles: &[TriMesh], grid:
     let mut rows = Vec::new();
     let mut configs: Vec<(String, Option<GateConfig>)> = vec![("off".into(), None)];
     configs.extend(settings.iter().map(|(name, c)| (name.clone(), Some(GateConfig { mode: GateMode::PerVertex, ..*c }))));
-    for t in [0.25, 0.5] {
-        configs.push((format!("global, tolerance {t}"), Some(GateConfig { mode: GateMode::Global, tolerance: t, ..GateConfig::default() })));
-    }
+    configs.push(("global (default)".into(), Some(GateConfig { mode: GateMode::Global, ..GateConfig::default() })));
     for (name, cfg) in configs {
         let mut cells = Vec::new();
         for p in [0usize, 1, 2] {

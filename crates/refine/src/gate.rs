@@ -16,19 +16,23 @@
 //!
 //! Per vertex, the mean cost difference dC = mean(rho_refined) - mean(rho_initial) over the sparse depths
 //! within `radius_cells` grid cells of it gives a weight w: 1 for dC <= t, 0 for dC >= 2 t, linear
-//! between (t = `tolerance`), and the gated mesh is v = v_init + w (v_refined - v_init) (along the same ray
-//! when the model moves vertices along rays). Vertices with fewer than `min_points` sparse depths around
-//! them take the keyframe's global weight, the same rule over all its sparse depths; in `Global` mode every
-//! vertex takes it. The tolerance is in units of the noise (a mean cost increase of 0.5 is a mesh about
-//! one sigma further from the points). The default t = 0.5 was chosen for the bundled transfer model on
-//! held-out generated cross-domain keyframes (campus worlds under appearance families training never saw):
-//! the 256 px val-xd split (56 keyframes) and a 512 px one (`--preset sensat`, 24 keyframes), checked on
-//! both `sensat-tiny` splits (512 px). On all of them t = 0.1 / 0.25 / 0.5 / 1 harm no keyframe (none more
-//! than 5 % worse than its initial mesh; ungated, one `sensat-tiny` test keyframe of 9 is) and keep
-//! 37-55 / 64-76 / 86-90 / 97-98 % of the offsets; t = 2 keeps all and harms that keyframe. t = 0.5 is the
-//! loosest setting that still rejects a vertex the sparse depths put two noise units against, so that on a
-//! real image, where the model has never been checked, the gate still vetoes what the keyframe's own
-//! evidence contradicts (`examples/gate_sweep.rs`; the numbers are in docs/MODEL.md).
+//! between (t = `tolerance`); vertices with fewer than `min_points` sparse depths around them take the
+//! same rule over all the keyframe's sparse depths. Every weight is then multiplied by the keyframe's own
+//! decision, the same rule over all its sparse depths at the stricter tolerance `keyframe_share` x t, and
+//! the gated mesh is v = v_init + w (v_refined - v_init) (along the same ray when the model moves vertices
+//! along rays). In `Global` mode the keyframe's decision is the only one. The tolerance is in units of the
+//! noise (a mean cost increase of 0.5 is a mesh about one sigma further from the points).
+//!
+//! The defaults, t = 1 per vertex and 0.35 t = 0.35 for the keyframe, were chosen with the bundled model
+//! and the probes of `checks::probes` on the cross-domain validation splits (xd 512 and seed-4 val-xd:
+//! campus worlds under appearance families training never saw, 512 and 256 px) by one rule: keep at
+//! least the protection of the earlier default (per vertex alone at t = 0.5) against offsets that do not
+//! fit the keyframe (another keyframe's, transplanted: mean l2 and keyframes harmed), and within that keep
+//! the most of the refiner's gain. The keyframe's decision is what stops transplanted offsets; the
+//! per-vertex one is looser than before because its rejections of the refiner's own moves were no better
+//! than chance (next paragraph). On the test splits the refiner keeps 5-15 % more of its gain than under
+//! the earlier default while transplanted offsets harm fewer keyframes (`examples/gate_sweep.rs`; the
+//! numbers are in docs/MODEL.md).
 //!
 //! What it cannot do: tell a right move from a wrong one where the sparse depths are. The initial mesh is
 //! a robust fit to those same depths, so a vertex moved either way from it looks further from them; the
@@ -94,8 +98,13 @@ pub struct GateConfig {
     pub radius_cells: f64,
     /// Fewest sparse depths a vertex needs to decide on its own.
     pub min_points: usize,
-    /// t: the mean cost increase per sparse depth (noise units) still accepted in full; 2 t rejects.
+    /// t: the mean cost increase per sparse depth (noise units) still accepted in full around a vertex; 2 t
+    /// rejects.
     pub tolerance: f64,
+    /// The keyframe's own decision, over all its sparse depths, at tolerance `keyframe_share` x t: every
+    /// vertex's weight is multiplied by it (in [`GateMode::Global`] it is the only decision).
+    #[serde(default = "default_keyframe_share")]
+    pub keyframe_share: f64,
     /// Huber threshold k, in noise units.
     pub huber_k: f64,
     /// Past this many noise units a residual only adds `tail_slope` per unit (outliers).
@@ -107,13 +116,18 @@ pub struct GateConfig {
     pub sigma_floor: f64,
 }
 
+fn default_keyframe_share() -> f64 {
+    0.35
+}
+
 impl Default for GateConfig {
     fn default() -> Self {
         Self {
             mode: GateMode::PerVertex,
             radius_cells: 2.0,
             min_points: 4,
-            tolerance: 0.5,
+            tolerance: 1.0,
+            keyframe_share: default_keyframe_share(),
             huber_k: 1.345,
             cap: 4.0,
             tail_slope: 0.1,
@@ -133,6 +147,7 @@ impl GateConfig {
         for (name, v) in [
             ("gate radius_cells", self.radius_cells),
             ("gate tolerance", self.tolerance),
+            ("gate keyframe_share", self.keyframe_share),
             ("gate huber_k", self.huber_k),
             ("gate cap", self.cap),
             ("gate tail_slope", self.tail_slope),
@@ -333,8 +348,11 @@ pub fn gate(
     let n = usable.len() as f64;
     let cost_initial = c_init.iter().sum::<f64>() / n;
     let cost_refined = c_ref.iter().sum::<f64>() / n;
-    let global_weight = weight_of(cost_refined - cost_initial, config.tolerance);
-    let mut weights = vec![global_weight; nv];
+    let global_weight = weight_of(cost_refined - cost_initial, config.keyframe_share * config.tolerance);
+    // Per vertex: its neighbourhood's decision at t (the keyframe's at t where it has too few points),
+    // times the keyframe's decision.
+    let fallback = weight_of(cost_refined - cost_initial, config.tolerance);
+    let mut weights = vec![if config.mode == GateMode::PerVertex { fallback * global_weight } else { global_weight }; nv];
     let mut local_vertices = 0;
     if config.mode == GateMode::PerVertex {
         // Sums of the cost difference and counts per vertex, over the box of +- radius cells around it
@@ -351,7 +369,7 @@ pub fn gate(
         }
         for i in 0..nv {
             if count[i] >= config.min_points {
-                weights[i] = weight_of(sum[i] / count[i] as f64, config.tolerance);
+                weights[i] = weight_of(sum[i] / count[i] as f64, config.tolerance) * global_weight;
                 local_vertices += 1;
             }
         }
@@ -466,6 +484,28 @@ mod tests {
         let (_, global) = gate(&init, &bad, &camera(), N, &sparse(2), &GateConfig { mode: GateMode::Global, ..cfg }).unwrap();
         assert!(global.weights.iter().all(|&w| w == global.global_weight));
         assert_eq!(global.local_vertices, 0);
+    }
+
+    #[test]
+    fn the_keyframe_decision_scales_down_a_drift_every_neighbourhood_tolerates() {
+        // The truth pushed 1 % away everywhere: each neighbourhood's cost rises by less than t = 1, the
+        // keyframe's by more than its 0.35 t, so only the keyframe's decision holds it back.
+        let init = lifted(|_, u, v| truth_depth(u, v));
+        let drift = lifted(|_, u, v| truth_depth(u, v) * 1.01);
+        let pts = sparse(6);
+        let (_, per_vertex_only) = gate(&init, &drift, &camera(), N, &pts, &GateConfig { keyframe_share: 1e3, ..GateConfig::default() }).unwrap();
+        assert!(per_vertex_only.mean_weight() > 0.99, "{}", per_vertex_only.summary());
+        let (mesh, both) = gate(&init, &drift, &camera(), N, &pts, &GateConfig::default()).unwrap();
+        let d = both.cost_refined - both.cost_initial;
+        assert!(d > 0.35 && d < 1.0, "cost increase {d}");
+        assert!(both.global_weight < 0.6 && both.global_weight > 0.0, "{}", both.summary());
+        // Every vertex carries the keyframe's weight.
+        assert!(both.weights.iter().all(|&w| (w - both.global_weight).abs() < 1e-9));
+        let moved = |m: &TriMesh| m.vertices.iter().zip(&init.vertices).map(|(a, b)| (*a - *b).length()).sum::<f64>();
+        assert!(moved(&mesh) < 0.6 * moved(&drift));
+        // In the global mode the keyframe's decision is the only one.
+        let (_, global) = gate(&init, &drift, &camera(), N, &pts, &GateConfig { mode: GateMode::Global, ..GateConfig::default() }).unwrap();
+        assert_eq!(global.global_weight, both.global_weight);
     }
 
     #[test]
