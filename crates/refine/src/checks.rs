@@ -31,6 +31,15 @@ pub struct KeyframeCheck {
     pub mirrored: f64,
     /// Mean offset weight the per-vertex gate kept.
     pub kept: f64,
+    /// The previous keyframe's offsets transplanted onto this one ([`probes::transplanted`]) and gated:
+    /// what the gate lets through of a refiner that does not see the image it is given (`NaN` without a
+    /// previous keyframe).
+    #[serde(default = "nan")]
+    pub transplanted: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
 }
 
 /// l2 of `mesh` against `depth_m` (metres), `NaN` when it covers no valid pixel.
@@ -43,10 +52,30 @@ fn l2(mesh: &TriMesh, input: &RefineInput<'_>, depth_m: &[f64]) -> Result<f64> {
 }
 
 /// Runs every check on one keyframe (`input.initial` is the mesh the refiner starts from; `gate` gives
-/// the gate's parameters, whose mode is overridden per column).
+/// the gate's parameters, whose mode is overridden per column). No transplant check.
 pub fn check_keyframe(refiner: &Refiner, input: &RefineInput<'_>, depth_m: &[f64], gate_config: &GateConfig) -> Result<KeyframeCheck> {
+    Ok(check_keyframe_after(refiner, input, depth_m, gate_config, None)?.0)
+}
+
+/// As [`check_keyframe`], with the transplant check when `previous` gives another keyframe's initial and
+/// refined meshes (same grid); also returns this keyframe's refined mesh, for the next one.
+pub fn check_keyframe_after(
+    refiner: &Refiner,
+    input: &RefineInput<'_>,
+    depth_m: &[f64],
+    gate_config: &GateConfig,
+    previous: Option<(&TriMesh, &TriMesh)>,
+) -> Result<(KeyframeCheck, TriMesh)> {
     let grid = refiner.config().grid;
     let refined = refiner.refine(input)?;
+    let transplanted = match previous {
+        Some((other_initial, other_refined)) if other_initial.vertices.len() == input.initial.vertices.len() => {
+            let t = probes::transplanted(input.initial, other_initial, other_refined)?;
+            let (gated, _) = gate::gate(input.initial, &t, input.camera, grid, input.sparse, &GateConfig { mode: GateMode::PerVertex, ..*gate_config })?;
+            l2(&gated, input, depth_m)?
+        }
+        _ => f64::NAN,
+    };
     let gated = |mode| gate::gate(input.initial, refined.mesh(), input.camera, grid, input.sparse, &GateConfig { mode, ..*gate_config });
     let (per_vertex, report) = gated(GateMode::PerVertex)?;
     let (global, _) = gated(GateMode::Global)?;
@@ -55,7 +84,7 @@ pub fn check_keyframe(refiner: &Refiner, input: &RefineInput<'_>, depth_m: &[f64
     let mirrored: Vec<[u8; 3]> = (0..w * h).map(|i| input.rgb[(i / w) * w + (w - 1 - i % w)]).collect();
     let black_mesh = refiner.refine(&RefineInput { rgb: &black, ..*input })?;
     let mirrored_mesh = refiner.refine(&RefineInput { rgb: &mirrored, ..*input })?;
-    Ok(KeyframeCheck {
+    let check = KeyframeCheck {
         initial: l2(input.initial, input, depth_m)?,
         refined: l2(refined.mesh(), input, depth_m)?,
         gated: l2(&per_vertex, input, depth_m)?,
@@ -63,7 +92,9 @@ pub fn check_keyframe(refiner: &Refiner, input: &RefineInput<'_>, depth_m: &[f64
         black: l2(black_mesh.mesh(), input, depth_m)?,
         mirrored: l2(mirrored_mesh.mesh(), input, depth_m)?,
         kept: report.mean_weight(),
-    })
+        transplanted,
+    };
+    Ok((check, refined.mesh().clone()))
 }
 
 /// Means over keyframes and the shares harmed.
@@ -85,6 +116,19 @@ pub struct CheckSummary {
     pub mirrored: f64,
     /// Mean share of the offsets the per-vertex gate kept.
     pub kept: f64,
+    /// Keyframes with a transplant check, and over them the mean initial and gated transplanted l2 and
+    /// the share harmed by the transplanted offsets behind the gate.
+    #[serde(default)]
+    pub transplant_keyframes: usize,
+    /// See `transplant_keyframes`.
+    #[serde(default)]
+    pub transplant_initial: f64,
+    /// See `transplant_keyframes`.
+    #[serde(default)]
+    pub transplanted: f64,
+    /// See `transplant_keyframes`.
+    #[serde(default)]
+    pub harmed_transplanted: f64,
     /// Share of keyframes whose l2 is more than [`HARM_MARGIN`] above the initial mesh's: refined, no gate.
     pub harmed: f64,
     /// The same, gated per vertex.
@@ -106,7 +150,13 @@ impl CheckSummary {
         }
         let mean = |f: fn(&KeyframeCheck) -> f64| ok.iter().map(|c| f(c)).sum::<f64>() / n as f64;
         let harmed = |f: fn(&KeyframeCheck) -> f64| ok.iter().filter(|c| f(c) > (1.0 + HARM_MARGIN) * c.initial).count() as f64 / n as f64;
+        let probed: Vec<&&KeyframeCheck> = ok.iter().filter(|c| c.transplanted.is_finite()).collect();
+        let np = probed.len().max(1) as f64;
         Self {
+            transplant_keyframes: probed.len(),
+            transplant_initial: probed.iter().map(|c| c.initial).sum::<f64>() / np,
+            transplanted: probed.iter().map(|c| c.transplanted).sum::<f64>() / np,
+            harmed_transplanted: probed.iter().filter(|c| c.transplanted > (1.0 + HARM_MARGIN) * c.initial).count() as f64 / np,
             keyframes: n,
             initial: mean(|c| c.initial),
             refined: mean(|c| c.refined),
@@ -219,7 +269,7 @@ mod tests {
     }
 
     fn check(initial: f64, refined: f64, gated: f64) -> KeyframeCheck {
-        KeyframeCheck { initial, refined, gated, gated_global: initial, black: refined, mirrored: refined, kept: 0.5 }
+        KeyframeCheck { initial, refined, gated, gated_global: initial, black: refined, mirrored: refined, kept: 0.5, transplanted: f64::NAN }
     }
 
     #[test]
@@ -233,5 +283,13 @@ mod tests {
         assert!((s.initial - 4.0 / 3.0).abs() < 1e-12);
         assert!((s.refined - (1.06 + 2.09 + 0.8) / 3.0).abs() < 1e-12);
         assert_eq!(CheckSummary::of(&[]), CheckSummary::default());
+        // The transplant check: over the keyframes that have one only.
+        let mut with = checks;
+        with[0].transplanted = 1.2;
+        with[1].transplanted = 2.05;
+        let s = CheckSummary::of(&with);
+        assert_eq!((s.keyframes, s.transplant_keyframes), (3, 2));
+        assert!((s.transplanted - 1.625).abs() < 1e-12 && (s.transplant_initial - 1.5).abs() < 1e-12, "{s:?}");
+        assert!((s.harmed_transplanted - 0.5).abs() < 1e-12, "{s:?}");
     }
 }

@@ -449,7 +449,7 @@ struct RefinerChecks {
 /// keyframe of the split with noisy 1000-point sparse depths (the first of `--points` when 1000 is not
 /// among them; the noiseless ones where a dataset has no noisy ones).
 fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<RefinerChecks> {
-    use terramesh_refine::checks::{CheckSummary, check_keyframe};
+    use terramesh_refine::checks::{CheckSummary, check_keyframe_after};
     let n = if a.points.contains(&1000) { 1000 } else { *a.points.first().context("--points is empty")? };
     let frames = frames_of(d, a)?;
     let bar = bar(frames.len(), "checks")?;
@@ -457,6 +457,8 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<Re
     let mut init: Option<(Camera, Initializer)> = None;
     let grid = ours.config().grid;
     let mut clean = 0usize;
+    // The previous keyframe's initial and refined meshes, whose offsets are transplanted onto the next.
+    let mut previous: Option<(terramesh_mesh::TriMesh, terramesh_mesh::TriMesh)> = None;
     for (seq, id) in &frames {
         bar.inc(1);
         let mut sparse = match seq.read_sparse(id, n, true) {
@@ -491,9 +493,10 @@ fn refiner_checks(d: &Dataset, a: &BenchArgs, ours: &SharedRefiner) -> Result<Re
         let mask = measurement_mask(&meas, &camera);
         let input = RefineInput { camera: &camera, rgb: &rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas };
         let model = ours.lock();
-        let check = check_keyframe(&model, &input, &depth.depth_m, model.gate())
+        let (check, refined) = check_keyframe_after(&model, &input, &depth.depth_m, model.gate(), previous.as_ref().map(|(a, b)| (a, b)))
             .with_context(|| format!("{}/{id}: refiner checks", seq.name()))?;
         per_camera.entry(camera_label(&camera)).or_default().push(check);
+        previous = Some((initial, refined));
     }
     bar.finish_and_clear();
     let all: Vec<_> = per_camera.values().flatten().copied().collect();
@@ -950,7 +953,7 @@ fn report(r: &Results, columns: &[Column]) -> String {
         let _ = writeln!(o, "## Refiner checks: does it help, does it harm, does it look at the image\n");
         let _ = writeln!(
             o,
-            "Mean l2 (metres) over the split's keyframes with {} {} sparse depths; the shipped (or `--model`) refiner on the robust initial mesh. *Gated*: the do-no-harm gate (`--gate per-vertex`, the default of every command; *global*: one decision per keyframe). *Harmed*: the share of keyframes whose l2 is more than 5 % above the initial mesh's. *Black* / *mirrored*: the same keyframe refined (no gate) from an all-black image and from the image mirrored left-right (its content where the sparse depths say nothing of it): a model that uses the image is clearly worse with either.\n",
+            "Mean l2 (metres) over the split's keyframes with {} {} sparse depths; the shipped (or `--model`) refiner on the robust initial mesh. *Gated*: the do-no-harm gate (`--gate per-vertex`, the default of every command; *global*: one decision per keyframe). *Harmed*: the share of keyframes whose l2 is more than 5 % above the initial mesh's. *Black* / *mirrored*: the same keyframe refined (no gate) from an all-black image and from the image mirrored left-right (its content where the sparse depths say nothing of it): a model that uses the image is clearly worse with either. *Transplanted*: the previous keyframe's offsets applied to this one and gated, a refiner that does not see the image it is given; a gate that protects keeps its l2 near the initial mesh's (mean over the keyframes after the first, the initial mesh's over the same in brackets, and the share of them harmed).\n",
             c.points,
             if c.noisy { "noisy" } else { "noiseless" }
         );
@@ -960,12 +963,12 @@ fn report(r: &Results, columns: &[Column]) -> String {
                 "`--drop-roofs`: in every keyframe scored, the sparse depths on one roof (a raised patch of nearly equal true depth) were removed first; keyframes without one are left out.\n"
             );
         }
-        let _ = writeln!(o, "| keyframes | n | initial | refined | gated | gated (global) | offsets kept | harmed: refined / gated / global | right image | black | mirrored |");
-        let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(o, "| keyframes | n | initial | refined | gated | gated (global) | offsets kept | harmed: refined / gated / global | right image | black | mirrored | transplanted, gated (initial; harmed) |");
+        let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|---|---|");
         for (label, s) in &c.rows {
             let _ = writeln!(
                 o,
-                "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.0} % | {:.1} % / {:.1} % / {:.1} % | {:.3} | {:.3} | {:.3} |",
+                "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.0} % | {:.1} % / {:.1} % / {:.1} % | {:.3} | {:.3} | {:.3} | {} |",
                 s.keyframes,
                 s.initial,
                 s.refined,
@@ -977,7 +980,12 @@ fn report(r: &Results, columns: &[Column]) -> String {
                 100.0 * s.harmed_gated_global,
                 s.refined,
                 s.black,
-                s.mirrored
+                s.mirrored,
+                if s.transplant_keyframes == 0 {
+                    "–".to_string()
+                } else {
+                    format!("{:.3} ({:.3}; {:.1} %)", s.transplanted, s.transplant_initial, 100.0 * s.harmed_transplanted)
+                }
             );
         }
         o.push('\n');

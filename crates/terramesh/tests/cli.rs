@@ -334,7 +334,11 @@ fn bench_drop_roofs_scores_keyframes_that_lost_a_roof() {
     let (dropped, md) = run("dropped", &["--drop-roofs"]);
     assert_eq!((plain["dropped_roofs"].as_bool(), dropped["dropped_roofs"].as_bool()), (Some(false), Some(true)));
     assert!(md.contains("`--drop-roofs`"), "{md}");
+    assert!(md.contains("transplanted, gated (initial; harmed)"), "{md}");
     let (p, d) = (all(&plain), all(&dropped));
+    // The transplant check: every keyframe after the first carries the previous one's offsets.
+    assert_eq!(p["transplant_keyframes"].as_u64().unwrap() + 1, p["keyframes"].as_u64().unwrap(), "{p}");
+    assert!(p["transplanted"].as_f64().unwrap() > 0.0 && p["transplant_initial"].as_f64().unwrap() > 0.0, "{p}");
     let n = d["keyframes"].as_u64().unwrap();
     assert!(n >= 4 && n <= p["keyframes"].as_u64().unwrap(), "{d}");
     // The SensatUrban-like fixtures all have a roof: the same keyframes, each initial mesh now sags one.
