@@ -670,6 +670,8 @@ impl PyDataset {
 #[pyo3(name = "_native")]
 fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TerraMeshError", m.py().get_type::<TerraMeshError>())?;
+    // The names `Refiner(gate=...)` and `terramesh.distributed` accept, from the one parser.
+    m.add("GATE_MODES", terramesh_refine::GateMode::NAMES.iter().map(|(name, _)| *name).collect::<Vec<_>>())?;
     m.add_class::<PyCamera>()?;
     m.add_class::<PyRefiner>()?;
     m.add_class::<PyMap>()?;

@@ -114,6 +114,12 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
     assert np.array_equal(v2, read_obj(tight)[0])
     with pytest.raises(tm.TerraMeshError, match="tolerance"):
         tm.Refiner(device="cpu", gate_tolerance=-1.0)
+    # The gate names the package accepts come from the one parser; each of them builds a refiner.
+    assert {"off", "global", "per-vertex"} <= set(tm._native.GATE_MODES)
+    for name in tm._native.GATE_MODES:
+        tm.Refiner(device="cpu", gate=name)
+    with pytest.raises(ValueError, match="gate"):
+        tm.Refiner(device="cpu", gate="sometimes")
 
 
 def map_cli(data, seq_dir, out, fusion="robust", method="init"):

@@ -61,6 +61,10 @@ pub enum GateMode {
 }
 
 impl GateMode {
+    /// Every name a mode parses from (lower case), with the mode.
+    pub const NAMES: [(&'static str, GateMode); 5] =
+        [("off", GateMode::Off), ("none", GateMode::Off), ("global", GateMode::Global), ("per-vertex", GateMode::PerVertex), ("vertex", GateMode::PerVertex)];
+
     /// The CLI name (`off`, `global`, `per-vertex`).
     pub fn name(self) -> &'static str {
         match self {
@@ -74,12 +78,12 @@ impl GateMode {
 impl std::str::FromStr for GateMode {
     type Err = RefineError;
     fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "off" | "none" => Ok(GateMode::Off),
-            "global" => Ok(GateMode::Global),
-            "per-vertex" | "vertex" => Ok(GateMode::PerVertex),
-            _ => Err(RefineError::bad("gate", s, "one of off, global, per-vertex")),
-        }
+        let lower = s.to_ascii_lowercase();
+        Self::NAMES
+            .iter()
+            .find(|(name, _)| *name == lower)
+            .map(|&(_, mode)| mode)
+            .ok_or_else(|| RefineError::bad("gate", s, "one of off, global, per-vertex"))
     }
 }
 

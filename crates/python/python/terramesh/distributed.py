@@ -98,7 +98,7 @@ def _depth_scale(seq: Path) -> float:
 
 
 _REFINERS: dict[tuple[str | None, str, float | None], Any] = {}
-_GATES = ("off", "none", "global", "per-vertex", "vertex")
+_GATES = tuple(_native.GATE_MODES)
 
 
 def _mapper(opts: dict[str, Any]) -> _native.KeyframeMapper:
