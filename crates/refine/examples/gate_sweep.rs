@@ -70,7 +70,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for k in [0.25, 0.5] {
         settings.push((format!("keyframe share {k}"), GateConfig { keyframe_share: k, ..base }));
     }
-    settings.push(("per vertex only, tolerance 0.5".into(), GateConfig { keyframe_share: 1e3, tolerance: 0.5, ..base }));
+    // The grid the default was chosen from: per-vertex t and the keyframe's tolerance (share x t).
+    for t in [0.5, 0.75, 1.0] {
+        for kt in [0.35, 0.5, 0.75] {
+            settings.push((format!("per vertex {t}, keyframe {kt}"), GateConfig { tolerance: t, keyframe_share: kt / t, ..base }));
+        }
+    }
+    settings.push(("per vertex only, tolerance 0.5 (the earlier default)".into(), GateConfig { keyframe_share: 1e3, tolerance: 0.5, ..base }));
     settings.push(("per vertex only, tolerance 1".into(), GateConfig { keyframe_share: 1e3, ..base }));
     for r in [1.0, 3.0] {
         settings.push((format!("radius {r}"), GateConfig { radius_cells: r, ..base }));
