@@ -4,21 +4,32 @@
 //! disagreement of the two runs at a vertex, relative to the vertex's move, flags the moves that took the
 //! vertex away from the truth (the share harmful among the most and the least disputed moves, against
 //! the base rate), and per keyframe the rank correlation of the mean relative disagreement with refined /
-//! initial l2. The mirrored initial mesh keeps the grid's faces, so its quads' diagonals run the other
-//! way: the mirrored run is a slightly different problem, which inflates the disagreement a little.
+//! initial l2. The keyframe is mirrored with the training augmentation's `Symmetry` and gets its own
+//! initial mesh. The mirrored run is a slightly different problem, which inflates the disagreement a
+//! little: the grid's quads keep their diagonals, which relative to the image run the other way, and the
+//! grid's margins (-2 and +1 px) are not symmetric, so a vertex mirrored back sits 1 px from its twin.
 //!
 //! `cargo run --release -p terramesh-refine --example flip_probe -- DATA SPLIT DEPTH_SCALE`
 //! (noisy 1000-point sparse depths; the bundled model).
 use std::collections::HashMap;
 use terramesh_data::Dataset;
 use terramesh_init::{DepthMeasurement, Initializer};
-use terramesh_mesh::{Camera, GridMesh, TriMesh};
+use terramesh_mesh::{GridMesh, TriMesh};
+use terramesh_refine::augment::Symmetry;
 use terramesh_refine::tch::Device;
 use terramesh_refine::{GateConfig, RefineInput, Refiner};
 
-fn mirror_mesh(m: &TriMesh, n: usize) -> TriMesh {
-    let v = (0..n * n).map(|i| { let (r, c) = (i / n, i % n); let p = m.vertices[r * n + (n - 1 - c)]; terramesh_mesh::glam::DVec3::new(-p.x, p.y, p.z) }).collect();
-    TriMesh::new(v, m.faces.clone()).unwrap()
+const MIRROR: Symmetry = Symmetry { mirror: true, quarter_turns: 0 };
+
+/// A mesh of the mirrored keyframe's `n x n` grid back in the keyframe's frame: vertex (r, c) of the
+/// mirrored grid is vertex (r, n - 1 - c) of the keyframe's, its point mirrored back (an involution).
+fn mirrored_back(m: &TriMesh, n: usize) -> Result<TriMesh, Box<dyn std::error::Error>> {
+    let v = (0..n * n).map(|i| MIRROR.point(m.vertices[(i / n) * n + (n - 1 - i % n)])).collect();
+    Ok(TriMesh::new(v, m.faces.clone())?)
+}
+
+fn measurements(s: &terramesh_data::Sample) -> Vec<DepthMeasurement> {
+    s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect()
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -36,21 +47,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let Ok(s) = seq.sample(&id, 1000, true) else { continue };
             if s.sparse.len() < 10 { continue; }
             let c = s.camera;
-            let key = [c.fx.to_bits(), c.cx.to_bits(), c.width as u64, c.height as u64];
             let g = GridMesh::new(grid, c.width, c.height)?;
-            let init = inits.entry(key).or_insert_with(|| Initializer::new(g.clone(), c).unwrap());
-            let meas: Vec<DepthMeasurement> = s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
-            let initial = init.initialize(&meas, &refiner.config().initialiser.config())?.mesh;
-            let mask = s.sparse.mask();
-            let refined = refiner.refine(&RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas })?.mesh().clone();
+            // The keyframe and its mirror image, each with its own initial mesh and refinement.
+            let mut run = |s: &terramesh_data::Sample| -> Result<(Vec<DepthMeasurement>, TriMesh, TriMesh), Box<dyn std::error::Error>> {
+                let k = s.camera;
+                let key = [k.fx.to_bits(), k.cx.to_bits(), k.width as u64, k.height as u64];
+                let init = match inits.entry(key) {
+                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, k.width, k.height)?, k)?),
+                };
+                let meas = measurements(s);
+                let initial = init.initialize(&meas, &refiner.config().initialiser.config())?.mesh;
+                let mask = s.sparse.mask();
+                let input = RefineInput { camera: &k, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas };
+                let refined = refiner.refine(&input)?.mesh().clone();
+                Ok((meas, initial, refined))
+            };
+            let (meas, initial, refined) = run(&s)?;
+            let (_, _, refined_m) = run(&MIRROR.sample(&s)?)?;
+            let flipped_back = mirrored_back(&refined_m, grid)?;
             let (w, h) = (c.width as usize, c.height as usize);
-            let rgb_m: Vec<[u8; 3]> = (0..w * h).map(|i| s.rgb.pixels[(i / w) * w + (w - 1 - i % w)]).collect();
-            let mask_m: Vec<bool> = (0..w * h).map(|i| mask[(i / w) * w + (w - 1 - i % w)]).collect();
-            let meas_m: Vec<DepthMeasurement> = meas.iter().map(|m| DepthMeasurement::new(w as f64 - m.u, m.v, m.depth_m)).collect();
-            let cam_m = Camera::new(c.fx, c.fy, w as f64 - c.cx, c.cy, c.width, c.height)?;
-            let init_m = mirror_mesh(&initial, grid);
-            let ref_m = refiner.refine(&RefineInput { camera: &cam_m, rgb: &rgb_m, initial: &init_m, sparse_mask: &mask_m, sparse: &meas_m })?.mesh().clone();
-            let flipped_back = mirror_mesh(&ref_m, grid);
             let avg = TriMesh::new(refined.vertices.iter().zip(&flipped_back.vertices).map(|(a, b)| (*a + *b) * 0.5).collect(), initial.faces.clone())?;
             let l2 = |m: &TriMesh| terramesh_loss::l2(m, &c, &s.depth.depth_m).map(|l| l.value).unwrap_or(f64::NAN);
             let gcfg = GateConfig::default();
