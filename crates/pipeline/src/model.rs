@@ -48,6 +48,8 @@ pub struct ModelSource {
     pub gate: terramesh_refine::GateMode,
     /// The gate's tolerance t (`terramesh_refine::GateConfig::tolerance`, noise units); `None`: the default.
     pub gate_tolerance: Option<f64>,
+    /// The mirror consensus before the gate (see `terramesh_refine::consensus`).
+    pub consensus: terramesh_refine::ConsensusMode,
 }
 
 impl ModelSource {
@@ -55,6 +57,11 @@ impl ModelSource {
     pub fn gate_config(&self) -> terramesh_refine::GateConfig {
         let default = terramesh_refine::GateConfig::default();
         terramesh_refine::GateConfig { mode: self.gate, tolerance: self.gate_tolerance.unwrap_or(default.tolerance), ..default }
+    }
+
+    /// The mirror consensus these settings give.
+    pub fn consensus_config(&self) -> terramesh_refine::ConsensusConfig {
+        terramesh_refine::ConsensusConfig { mode: self.consensus, ..Default::default() }
     }
 
     /// The checkpoint path this resolves to.
@@ -78,6 +85,7 @@ impl ModelSource {
         let device = self.device.device()?;
         let refiner = Refiner::load(&path, device)
             .and_then(|r| r.with_gate(self.gate_config()))
+            .and_then(|r| r.with_consensus(self.consensus_config()))
             .map_err(|error| PipelineError::LoadModel { path, error })?;
         Ok(SharedRefiner::new(refiner))
     }
@@ -147,6 +155,11 @@ impl SharedRefiner {
     /// [`Refiner::refine_gated`]: the refined mesh behind the model's do-no-harm gate.
     pub fn refine_gated(&self, input: &RefineInput<'_>) -> Result<terramesh_refine::Gated> {
         Ok(self.lock().refine_gated(input)?)
+    }
+
+    /// [`Refiner::refine_gated_with`]: the mirrored keyframe's initial mesh fitted with `init`.
+    pub fn refine_gated_with(&self, input: &RefineInput<'_>, init: &terramesh_init::InitConfig) -> Result<terramesh_refine::Gated> {
+        Ok(self.lock().refine_gated_with(input, init)?)
     }
 
     /// [`Refiner::prepare`].

@@ -80,7 +80,7 @@ impl Reconstructor {
             let initial = init.initialize(measurements, &self.config)?;
             let mask = measurement_mask(measurements, &self.camera);
             let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask, sparse: measurements };
-            let gated = refiner.refine_gated(&input)?;
+            let gated = refiner.refine_gated_with(&input, &self.config)?;
             let moved = gated
                 .mesh
                 .vertices
@@ -89,8 +89,9 @@ impl Reconstructor {
                 .map(|(a, b)| (*a - *b).length())
                 .sum::<f64>()
                 / initial.mesh.vertices.len().max(1) as f64;
+            let consensus = gated.consensus.as_ref().map(|c| format!("{}; ", c.report.summary())).unwrap_or_default();
             let note = format!(
-                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh; {}",
+                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh; {consensus}{}",
                 gated.refined.stages.len(),
                 refiner.device(),
                 gated.report.summary()

@@ -266,7 +266,9 @@ fn l3(py: Python<'_>, v: PyReadonlyArray2<'_, f64>, f: PyReadonlyArray2<'_, u32>
 
 /// The learned refiner (paper Sec. V-B). `path`: a checkpoint (`NAME.safetensors` beside `NAME.json`, or
 /// their stem); default: $TERRAMESH_MODEL, else the model bundled with TerraMesh. `device`: "auto"
-/// (CUDA when available), "cpu" or "cuda".
+/// (CUDA when available), "cpu" or "cuda". `gate`, `gate_tolerance`: the do-no-harm gate, as
+/// `terramesh reconstruct --gate`; `consensus`: "mirror" (each keyframe also refined mirrored left-right,
+/// offsets kept where the two runs agree; about 2.1x the time) or "off", as `--consensus`.
 #[pyclass(name = "Refiner", module = "terramesh._native", frozen)]
 struct PyRefiner {
     inner: SharedRefiner,
@@ -275,11 +277,12 @@ struct PyRefiner {
 #[pymethods]
 impl PyRefiner {
     #[new]
-    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None))]
-    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str, gate: &str, gate_tolerance: Option<f64>) -> PyResult<Self> {
+    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror"))]
+    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str, gate: &str, gate_tolerance: Option<f64>, consensus: &str) -> PyResult<Self> {
         let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
         let gate = gate.parse::<terramesh_refine::GateMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let source = ModelSource { path, device, gate, gate_tolerance };
+        let consensus = consensus.parse::<terramesh_refine::ConsensusMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let source = ModelSource { path, device, gate, gate_tolerance, consensus };
         Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
     }
 
@@ -672,6 +675,7 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TerraMeshError", m.py().get_type::<TerraMeshError>())?;
     // The names `Refiner(gate=...)` and `terramesh.distributed` accept, from the one parser.
     m.add("GATE_MODES", terramesh_refine::GateMode::NAMES.iter().map(|(name, _)| *name).collect::<Vec<_>>())?;
+    m.add("CONSENSUS_MODES", terramesh_refine::ConsensusMode::NAMES.iter().map(|(name, _)| *name).collect::<Vec<_>>())?;
     m.add_class::<PyCamera>()?;
     m.add_class::<PyRefiner>()?;
     m.add_class::<PyMap>()?;

@@ -120,6 +120,14 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
         tm.Refiner(device="cpu", gate=name)
     with pytest.raises(ValueError, match="gate"):
         tm.Refiner(device="cpu", gate="sometimes")
+    # The consensus is the CLI's --consensus: off is one forward, and a different mesh from the default.
+    single = tmp_path / "single.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--consensus", "off", "--out", single)
+    v3 = tm.Refiner(device="cpu", consensus="off").refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert np.array_equal(v3, read_obj(single)[0]) and not np.array_equal(v3, v1)
+    assert set(tm._native.CONSENSUS_MODES) >= {"off", "mirror"}
+    with pytest.raises(ValueError, match="consensus"):
+        tm.Refiner(device="cpu", consensus="twice")
 
 
 def map_cli(data, seq_dir, out, fusion="robust", method="init"):

@@ -114,6 +114,8 @@ def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_
     assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match="gate"):
         distributed.map_sequences(seq, tmp_path / "bad", method="refine", gate="sometimes")
+    with pytest.raises(ValueError, match="consensus"):
+        distributed.map_sequences(seq, tmp_path / "bad", method="refine", consensus="twice")
 
 
 def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):

@@ -3,8 +3,10 @@
 //! (128 px backbone input), of the `transfer` model (256 px, extra inputs; also at 224 and 192 px) and of
 //! the paper's (512 px), the forward with the backbone frozen for inference (`forward/*`, as loaded models
 //! run) and not (`forward_unfrozen/*`), the frozen backbone alone at the transfer model's input
-//! (`backbone/*`), and the whole keyframe (initialise + prepare + refine). Weights are random: time does not
-//! depend on them.
+//! (`backbone/*`), the whole keyframe (initialise + prepare + refine), and what every command runs on top
+//! of the transfer model's forward: the gate alone (`gated_single/*`) and the mirror consensus with the gate
+//! (`gated_consensus/*`: the mirrored keyframe's initial fit, both inputs prepared, one forward of two).
+//! Weights are random: time does not depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -13,7 +15,7 @@ use terramesh_init::{DepthMeasurement, InitConfig, Initializer};
 use terramesh_mesh::{Camera, GridMesh};
 use terramesh_refine::resnet::{FrozenResNet18, ResNet18};
 use terramesh_refine::tch::{Device, Kind, Tensor};
-use terramesh_refine::{ModelConfig, RefineInput, Refiner};
+use terramesh_refine::{ConsensusConfig, ModelConfig, RefineInput, Refiner};
 
 fn bench(c: &mut Criterion) {
     terramesh_refine::set_threads_from_cores();
@@ -53,6 +55,12 @@ fn bench(c: &mut Criterion) {
                 refiner.refine(&input).unwrap()
             })
         });
+    }
+    // Refine + gate as every command runs it, with the mirror consensus (the default) and without.
+    for (name, consensus) in [("gated_consensus", ConsensusConfig::default()), ("gated_single", ConsensusConfig::off())] {
+        let mut refiner = Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_consensus(consensus).unwrap();
+        refiner.freeze();
+        group.bench_function(format!("{name}/transfer_model"), |b| b.iter(|| refiner.refine_gated(&input).unwrap()));
     }
     // The transfer model at smaller backbone inputs (the same weights run at any size): what a lower
     // resolution would buy against the 60 ms budget (docs/MODEL.md "Speed").

@@ -1,5 +1,7 @@
 //! The do-no-harm gate's parameters against a dataset split: per setting, the mean l2 of the initial,
-//! refined and gated meshes and the share of keyframes more than 5 % worse than the initial mesh.
+//! refined and gated meshes and the share of keyframes more than 5 % worse than the initial mesh. The
+//! gate judges the refiner's own mesh here (one forward, no mirror consensus: `--consensus off`;
+//! `examples/consensus_probe.rs` measures the two together).
 //!
 //! A second table gates refinements of known quality (`checks::probes`): the oracle (the grid at the
 //! ground truth), the refiner's offsets negated and another keyframe's offsets transplanted, and says of
@@ -10,16 +12,15 @@
 //! `cargo run --release -p terramesh-refine --example gate_sweep -- DATA SPLIT DEPTH_SCALE [MODEL]`
 //! (noisy 1000-point sparse depths; the bundled model by default).
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 
-use terramesh_data::Dataset;
-use terramesh_init::{DepthMeasurement, Initializer};
-use terramesh_mesh::GridMesh;
 use terramesh_mesh::TriMesh;
 use terramesh_refine::checks::{CheckSummary, check_keyframe, probes};
 use terramesh_refine::tch::Device;
 use terramesh_refine::{GateConfig, GateMode, RefineInput, Refiner};
+
+#[path = "common/keyframes.rs"]
+mod keyframes;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -30,28 +31,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     terramesh_refine::set_threads_from_cores();
     let model = args.get(3).map(PathBuf::from).unwrap_or_else(terramesh_refine::bundled_model);
     let refiner = Refiner::load(&model, Device::Cpu)?;
-    let dataset = Dataset::open(std::path::Path::new(&args[0]), args[2].parse()?)?;
     let grid = refiner.config().grid;
-    let mut inits: HashMap<[u64; 4], Initializer> = HashMap::new();
-    // Prepared once: (initial mesh, rgb, mask, measurements, depth, camera).
-    let mut frames = Vec::new();
-    for seq in dataset.sequences(&args[1])? {
-        for id in seq.frame_ids()? {
-            let Ok(s) = seq.sample(&id, 1000, true) else { continue };
-            if s.sparse.len() < 10 {
-                continue;
-            }
-            let c = s.camera;
-            let key = [c.fx.to_bits(), c.cx.to_bits(), c.width as u64, c.height as u64];
-            let init = match inits.entry(key) {
-                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, c.width, c.height)?, c)?),
-            };
-            let meas: Vec<DepthMeasurement> = s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
-            let initial = init.initialize(&meas, &refiner.config().initialiser.config())?.mesh;
-            frames.push((s, meas, initial));
-        }
-    }
+    // Prepared once: (sample, measurements, initial mesh).
+    let frames: Vec<_> = keyframes::keyframes(&refiner, std::path::Path::new(&args[0]), &args[1], args[2].parse()?, true)?
+        .into_iter()
+        .map(|k| (k.sample, k.sparse, k.initial))
+        .collect();
     println!("{} keyframes", frames.len());
     // The refiner's own mesh (no gate) and the oracle, once per keyframe.
     let mut refined = Vec::new();
@@ -109,7 +94,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-type Frame = (terramesh_data::Sample, Vec<DepthMeasurement>, TriMesh);
+type Frame = (terramesh_data::Sample, Vec<terramesh_init::DepthMeasurement>, TriMesh);
 
 /// One line per setting (and one ungated) of the probe table.
 fn probe_table(frames: &[Frame], refined: &[TriMesh], oracles: &[TriMesh], grid: usize, settings: &[(String, GateConfig)]) -> Result<Vec<String>, Box<dyn std::error::Error>> {

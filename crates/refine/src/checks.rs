@@ -1,5 +1,5 @@
 //! Checks of whether the refiner helps on a keyframe: its l2 against the initial mesh's, with and without
-//! the do-no-harm gate, and whether it looks at the image (the same keyframe refined with a black image
+//! the mirror consensus and the do-no-harm gate, and whether it looks at the image (the same keyframe refined with a black image
 //! and with the image mirrored left-right, whose content then sits where the sparse depths say nothing
 //! of it). `terramesh bench` runs them over a split and reports the means and the share of keyframes
 //! the refiner makes more than 5 % worse.
@@ -21,9 +21,12 @@ pub struct KeyframeCheck {
     pub initial: f64,
     /// The refiner's mesh, no gate.
     pub refined: f64,
-    /// Gated per vertex ([`GateMode::PerVertex`]).
+    /// The mirror consensus' mesh ([`crate::consensus`]), no gate (`NaN` with the consensus off).
+    #[serde(default = "nan")]
+    pub consensus: f64,
+    /// Gated per vertex ([`GateMode::PerVertex`]), after the consensus unless it is off.
     pub gated: f64,
-    /// Gated once per keyframe ([`GateMode::Global`]).
+    /// Gated once per keyframe ([`GateMode::Global`]), after the consensus unless it is off.
     pub gated_global: f64,
     /// The refiner's mesh (no gate) from an all-black image.
     pub black: f64,
@@ -67,7 +70,8 @@ pub fn check_keyframe_after(
     previous: Option<(&TriMesh, &TriMesh)>,
 ) -> Result<(KeyframeCheck, TriMesh)> {
     let grid = refiner.config().grid;
-    let refined = refiner.refine(input)?;
+    let (refined, consensus) = refiner.refine_with_consensus(input, &refiner.config().initialiser.config())?;
+    let judged = consensus.as_ref().map(|c| &c.mesh).unwrap_or_else(|| refined.mesh());
     let transplanted = match previous {
         Some((other_initial, other_refined)) if other_initial.vertices.len() == input.initial.vertices.len() => {
             let t = probes::transplanted(input.initial, other_initial, other_refined)?;
@@ -76,7 +80,7 @@ pub fn check_keyframe_after(
         }
         _ => f64::NAN,
     };
-    let gated = |mode| gate::gate(input.initial, refined.mesh(), input.camera, grid, input.sparse, &GateConfig { mode, ..*gate_config });
+    let gated = |mode| gate::gate(input.initial, judged, input.camera, grid, input.sparse, &GateConfig { mode, ..*gate_config });
     let (per_vertex, report) = gated(GateMode::PerVertex)?;
     let (global, _) = gated(GateMode::Global)?;
     let black = vec![[0u8; 3]; input.rgb.len()];
@@ -86,6 +90,10 @@ pub fn check_keyframe_after(
     let check = KeyframeCheck {
         initial: l2(input.initial, input, depth_m)?,
         refined: l2(refined.mesh(), input, depth_m)?,
+        consensus: match &consensus {
+            Some(c) => l2(&c.mesh, input, depth_m)?,
+            None => f64::NAN,
+        },
         gated: l2(&per_vertex, input, depth_m)?,
         gated_global: l2(&global, input, depth_m)?,
         black: l2(black_mesh.mesh(), input, depth_m)?,
@@ -105,6 +113,9 @@ pub struct CheckSummary {
     pub initial: f64,
     /// See `initial`.
     pub refined: f64,
+    /// See `initial` (`NaN` with the consensus off).
+    #[serde(default = "nan")]
+    pub consensus: f64,
     /// See `initial`.
     pub gated: f64,
     /// See `initial`.
@@ -159,6 +170,7 @@ impl CheckSummary {
             keyframes: n,
             initial: mean(|c| c.initial),
             refined: mean(|c| c.refined),
+            consensus: mean(|c| c.consensus),
             gated: mean(|c| c.gated),
             gated_global: mean(|c| c.gated_global),
             black: mean(|c| c.black),
@@ -268,7 +280,7 @@ mod tests {
     }
 
     fn check(initial: f64, refined: f64, gated: f64) -> KeyframeCheck {
-        KeyframeCheck { initial, refined, gated, gated_global: initial, black: refined, mirrored: refined, kept: 0.5, transplanted: f64::NAN }
+        KeyframeCheck { initial, refined, consensus: 0.5 * (refined + gated), gated, gated_global: initial, black: refined, mirrored: refined, kept: 0.5, transplanted: f64::NAN }
     }
 
     #[test]
@@ -281,6 +293,10 @@ mod tests {
         assert_eq!(s.harmed_gated_global, 0.0);
         assert!((s.initial - 4.0 / 3.0).abs() < 1e-12);
         assert!((s.refined - (1.06 + 2.09 + 0.8) / 3.0).abs() < 1e-12);
+        assert!((s.consensus - (2.06 + 4.29 + 1.7) / 6.0).abs() < 1e-12, "{s:?}");
+        // Without the consensus the column is undefined, not zero.
+        let off: Vec<KeyframeCheck> = checks.iter().map(|c| KeyframeCheck { consensus: f64::NAN, ..*c }).collect();
+        assert!(CheckSummary::of(&off).consensus.is_nan() && CheckSummary::of(&off).keyframes == 3);
         assert_eq!(CheckSummary::of(&[]), CheckSummary::default());
         // The transplant check: over the keyframes that have one only.
         let mut with = checks;

@@ -75,23 +75,7 @@ impl GateMode {
     }
 }
 
-impl std::str::FromStr for GateMode {
-    type Err = RefineError;
-    fn from_str(s: &str) -> Result<Self> {
-        let lower = s.to_ascii_lowercase();
-        Self::NAMES
-            .iter()
-            .find(|(name, _)| *name == lower)
-            .map(|&(_, mode)| mode)
-            .ok_or_else(|| RefineError::bad("gate", s, "one of off, global, per-vertex"))
-    }
-}
-
-impl std::fmt::Display for GateMode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+named_mode!(GateMode, "gate", "one of off, global, per-vertex");
 
 /// The gate's parameters (module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

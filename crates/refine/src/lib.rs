@@ -7,12 +7,37 @@
 //! geometry gradients itself: the losses and their vertex gradients come from `terramesh-loss` and
 //! `terramesh-render`, and enter autograd as `sum(v * dL/dv)`.
 
+/// `FromStr` (any of `$t::NAMES`, case-insensitive) and `Display` (`$t::name`) for a mode the CLI and the
+/// Python package name; `$what` is the option in errors, `$expected` the names it lists.
+macro_rules! named_mode {
+    ($t:ty, $what:literal, $expected:literal) => {
+        impl std::str::FromStr for $t {
+            type Err = crate::RefineError;
+            fn from_str(s: &str) -> crate::Result<Self> {
+                let lower = s.to_ascii_lowercase();
+                Self::NAMES
+                    .iter()
+                    .find(|(name, _)| *name == lower)
+                    .map(|&(_, mode)| mode)
+                    .ok_or_else(|| crate::RefineError::bad($what, s, $expected))
+            }
+        }
+
+        impl std::fmt::Display for $t {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    };
+}
+
 mod adam;
 pub mod augment;
 pub mod bundled;
 pub mod checkpoint;
 pub mod checks;
 pub mod config;
+pub mod consensus;
 mod error;
 pub mod gate;
 pub mod model;
@@ -25,6 +50,7 @@ pub use adam::Adam;
 pub use augment::AugmentConfig;
 pub use checkpoint::{CheckpointMeta, Precision, TrainingInfo};
 pub use config::{Channels, Initialiser, ModelConfig, Normalisation, Offsets};
+pub use consensus::{Consensus, ConsensusConfig, ConsensusMode, ConsensusReport};
 pub use error::{RefineError, Result};
 pub use gate::{GateConfig, GateMode, GateReport};
 pub use model::RefinerNet;

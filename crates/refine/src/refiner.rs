@@ -1,13 +1,17 @@
 //! Inference: a loaded model that turns initial keyframe meshes into refined ones.
 
+use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Mutex;
 
 use tch::nn::VarStore;
 use tch::Device;
-use terramesh_mesh::TriMesh;
+use terramesh_init::{InitConfig, Initializer};
+use terramesh_mesh::{GridMesh, TriMesh};
 
 use crate::checkpoint::{self, CheckpointMeta, Precision, TrainingInfo};
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, Offsets};
+use crate::consensus::{self, Consensus, ConsensusConfig, ConsensusMode, MirroredKeyframe};
 use crate::gate::{self, GateConfig, GateReport};
 use crate::model::RefinerNet;
 use crate::tensors::{self, Batch, PreparedInput, RefineInput};
@@ -27,25 +31,32 @@ impl Refined {
     }
 }
 
-/// A keyframe refined and then gated against its sparse depths ([`crate::gate`]).
+/// A keyframe refined (with the mirror consensus, [`crate::consensus`], unless it is off) and then gated
+/// against its sparse depths ([`crate::gate`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Gated {
-    /// The refiner's own stages, ungated.
+    /// The refiner's own stages on the keyframe, before consensus and gate.
     pub refined: Refined,
-    /// The gated final mesh: the initial mesh plus the kept share of the refined offsets.
+    /// The mirror consensus (the mesh the gate judged); `None` with the consensus off.
+    pub consensus: Option<Consensus>,
+    /// The gated final mesh: the initial mesh plus the kept share of the (consensus) offsets.
     pub mesh: TriMesh,
     /// What the gate decided.
     pub report: GateReport,
 }
 
-/// A refiner model and its variables on one device, and the gate its refinements pass
-/// ([`Refiner::refine_gated`]; [`GateConfig::default`] unless [`Refiner::with_gate`] says otherwise).
+/// A refiner model and its variables on one device, the mirror consensus and the gate its refinements pass
+/// ([`Refiner::refine_gated`]; [`ConsensusConfig::default`] and [`GateConfig::default`] unless
+/// [`Refiner::with_consensus`] and [`Refiner::with_gate`] say otherwise).
 #[derive(Debug)]
 pub struct Refiner {
     vs: VarStore,
     net: RefinerNet,
     training: Option<TrainingInfo>,
     gate: GateConfig,
+    consensus: ConsensusConfig,
+    /// The initialisers of the mirrored keyframes, per mirrored camera (their factorisations reused).
+    mirrored_initialisers: Mutex<HashMap<[u64; 6], Initializer>>,
 }
 
 impl Refiner {
@@ -58,7 +69,14 @@ impl Refiner {
         tch::manual_seed(seed as i64);
         let vs = VarStore::new(device);
         let net = RefinerNet::new(&vs.root(), config)?;
-        Ok(Self { vs, net, training: None, gate: GateConfig::default() })
+        Ok(Self {
+            vs,
+            net,
+            training: None,
+            gate: GateConfig::default(),
+            consensus: ConsensusConfig::default(),
+            mirrored_initialisers: Mutex::new(HashMap::new()),
+        })
     }
 
     /// Loads a checkpoint (`NAME.safetensors` + `NAME.json`; either path or the stem) onto `device`,
@@ -107,6 +125,18 @@ impl Refiner {
         &self.gate
     }
 
+    /// The same model with the mirror consensus `consensus` (checked).
+    pub fn with_consensus(mut self, consensus: ConsensusConfig) -> Result<Self> {
+        consensus.validate()?;
+        self.consensus = consensus;
+        Ok(self)
+    }
+
+    /// The mirror consensus of [`Refiner::refine_gated`].
+    pub fn consensus(&self) -> &ConsensusConfig {
+        &self.consensus
+    }
+
     /// The model's configuration.
     pub fn config(&self) -> &ModelConfig {
         self.net.config()
@@ -142,13 +172,55 @@ impl Refiner {
         Ok(self.refine_batch(std::slice::from_ref(input))?.pop().expect("one input gives one output"))
     }
 
-    /// Refines one keyframe and gates the result against its sparse depths (`input.sparse`): the refined
-    /// offsets are kept only where the refined mesh agrees with them at least as well as the initial mesh
-    /// does ([`crate::gate`]).
+    /// Refines one keyframe, with the mirror consensus unless it is off ([`crate::consensus`]: the keyframe
+    /// mirrored left-right is refined in the same batch and the offsets kept where the two runs agree),
+    /// and gates the result against its sparse depths (`input.sparse`): the offsets are kept only where the
+    /// mesh agrees with them at least as well as the initial mesh does ([`crate::gate`]). The mirrored
+    /// keyframe's initial mesh is fitted with the model's own initialiser
+    /// ([`crate::config::Initialiser::config`]); [`Refiner::refine_gated_with`] takes the options the
+    /// caller fitted `input.initial` with.
     pub fn refine_gated(&self, input: &RefineInput<'_>) -> Result<Gated> {
-        let refined = self.refine(input)?;
-        let (mesh, report) = gate::gate(input.initial, refined.mesh(), input.camera, self.config().grid, input.sparse, &self.gate)?;
-        Ok(Gated { refined, mesh, report })
+        self.refine_gated_with(input, &self.config().initialiser.config())
+    }
+
+    /// [`Refiner::refine_gated`], the mirrored keyframe's initial mesh fitted with `init` (the options
+    /// `input.initial` was fitted with).
+    pub fn refine_gated_with(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<Gated> {
+        let (refined, consensus) = self.refine_with_consensus(input, init)?;
+        let judged = consensus.as_ref().map(|c| &c.mesh).unwrap_or_else(|| refined.mesh());
+        let (mesh, report) = gate::gate(input.initial, judged, input.camera, self.config().grid, input.sparse, &self.gate)?;
+        Ok(Gated { refined, consensus, mesh, report })
+    }
+
+    /// The refiner's own stages on the keyframe and, unless the consensus is off, the mirror consensus
+    /// (both runs in one batch; the mirrored keyframe's initial mesh fitted with `init`); no gate.
+    pub fn refine_with_consensus(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<(Refined, Option<Consensus>)> {
+        if self.consensus.mode == ConsensusMode::Off {
+            return Ok((self.refine(input)?, None));
+        }
+        let grid = self.config().grid;
+        let mirrored = self.mirror(input, init)?;
+        let mut both = self.refine_batch(&[*input, mirrored.input()])?;
+        let mirrored_refined = both.pop().expect("two inputs give two outputs");
+        let refined = both.pop().expect("two inputs give two outputs");
+        let along_ray = self.config().offsets == Offsets::AlongRay;
+        let (mesh, report) = consensus::combine(input.initial, refined.mesh(), mirrored_refined.mesh(), grid, along_ray, &self.consensus)?;
+        let mirrored = consensus::mirrored_back(mirrored_refined.mesh(), input.initial, grid)?;
+        Ok((refined, Some(Consensus { mirrored, mesh, report })))
+    }
+
+    /// The keyframe mirrored left-right, its initial mesh fitted with `init` to the mirrored sparse depths.
+    pub fn mirror(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<MirroredKeyframe> {
+        let grid = self.config().grid;
+        MirroredKeyframe::new(input, |camera, sparse| {
+            let key = [camera.fx, camera.fy, camera.cx, camera.cy, camera.width as f64, camera.height as f64].map(f64::to_bits);
+            let mut cache = self.mirrored_initialisers.lock().unwrap_or_else(|e| e.into_inner());
+            let initialiser = match cache.entry(key) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, *camera)?),
+            };
+            Ok(initialiser.initialize(sparse, init)?.mesh)
+        })
     }
 
     /// Refines keyframes in one batch (any mix of cameras; inference batch norms). Deterministic on CPU.

@@ -11,7 +11,9 @@ use std::path::Path;
 use tch::Device;
 use terramesh_data::Dataset;
 use terramesh_refine::train::{prepare_sample, refine_samples, score};
-use terramesh_refine::{Refiner, bundled_model};
+use terramesh_init::{DepthMeasurement, Initializer};
+use terramesh_mesh::GridMesh;
+use terramesh_refine::{ConsensusConfig, ConsensusMode, RefineInput, Refiner, bundled_model, consensus};
 
 #[test]
 fn bundled_model_refines_held_out_keyframes_below_their_initial_l2() {
@@ -72,4 +74,64 @@ fn the_frozen_inference_path_gives_the_trainable_networks_meshes() {
     }
     assert!(moved > 0.05, "the model moves vertices (max {moved} m), so the comparison means something");
     assert!(worst < 1e-5, "frozen and trainable meshes differ by {worst} of the depth");
+}
+
+#[test]
+fn the_mirror_consensus_combines_the_keyframe_and_its_mirror_image_and_keeps_the_gain() {
+    // `refine_gated` runs the keyframe and its mirror image in one batch; its consensus is the combination
+    // of the two single runs, the mirrored run is a fair second opinion (about as good as the first, which
+    // a mirror that put image, points, camera or initial mesh in the wrong place would not be), and the
+    // gated consensus mesh beats the initial mesh on these cross-domain fixtures. Off, the refiner runs
+    // once and gates its own mesh.
+    tch::set_num_threads(2);
+    let refiner = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
+    let single = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_consensus(ConsensusConfig::off()).unwrap();
+    assert_eq!(refiner.consensus().mode, ConsensusMode::Mirror, "the default");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("test_data/keyframes");
+    let dataset = Dataset::open(&root, 100.0).unwrap();
+    let init_config = refiner.config().initialiser.config();
+    let grid = refiner.config().grid;
+    let along_ray = refiner.config().offsets == terramesh_refine::Offsets::AlongRay;
+    let mut inits: HashMap<[u64; 4], Initializer> = HashMap::new();
+    let (mut l_init, mut l_ref, mut l_mirror, mut l_gated, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for seq in dataset.sequences("test").unwrap() {
+        for id in seq.frame_ids().unwrap() {
+            let s = seq.sample(&id, 1000, true).unwrap();
+            let c = s.camera;
+            let key = [c.fx.to_bits(), c.cx.to_bits(), c.width as u64, c.height as u64];
+            let init = inits.entry(key).or_insert_with(|| Initializer::new(GridMesh::new(grid, c.width, c.height).unwrap(), c).unwrap());
+            let meas: Vec<DepthMeasurement> = s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+            let initial = init.initialize(&meas, &init_config).unwrap().mesh;
+            let mask = s.sparse.mask();
+            let input = RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas };
+            let gated = refiner.refine_gated(&input).unwrap();
+            let consensus = gated.consensus.as_ref().expect("the consensus runs by default");
+            // The same from the two runs one at a time (batching changes only float rounding).
+            let mirrored = refiner.mirror(&input, &init_config).unwrap();
+            assert_eq!(mirrored.camera.cx, c.width as f64 - c.cx);
+            let own = refiner.refine(&input).unwrap();
+            let other = refiner.refine(&mirrored.input()).unwrap();
+            let (mesh, report) = consensus::combine(&initial, own.mesh(), other.mesh(), grid, along_ray, refiner.consensus()).unwrap();
+            let gap = mesh.vertices.iter().zip(&consensus.mesh.vertices).map(|(a, b)| (*a - *b).length()).fold(0.0, f64::max);
+            assert!(gap < 1e-3, "{}/{id}: consensus {gap} m from the single runs'", seq.name());
+            assert!((report.mean_weight() - consensus.report.mean_weight()).abs() < 1e-3);
+            assert!(consensus.report.mean_weight() > 0.2 && consensus.report.mean_weight() < 1.0, "{}", consensus.report.summary());
+            // Off: one run, its own mesh gated.
+            let plain = single.refine_gated(&input).unwrap();
+            assert!(plain.consensus.is_none());
+            let (own_gated, _) = terramesh_refine::gate::gate(&initial, plain.refined.mesh(), &c, grid, &meas, single.gate()).unwrap();
+            assert_eq!(own_gated, plain.mesh);
+            let l2 = |m: &terramesh_mesh::TriMesh| terramesh_loss::l2(m, &c, &s.depth.depth_m).unwrap().value;
+            l_init += l2(&initial);
+            l_ref += l2(gated.refined.mesh());
+            l_mirror += l2(&consensus.mirrored);
+            l_gated += l2(&gated.mesh);
+            n += 1.0;
+        }
+    }
+    let (l_init, l_ref, l_mirror, l_gated) = (l_init / n, l_ref / n, l_mirror / n, l_gated / n);
+    eprintln!("{n} keyframes: initial {l_init:.3} m, refined {l_ref:.3} m, mirrored run {l_mirror:.3} m, gated consensus {l_gated:.3} m");
+    assert!(n >= 4.0);
+    assert!(l_mirror < 1.1 * l_ref, "mirrored run {l_mirror:.3} m against the keyframe's own {l_ref:.3} m");
+    assert!(l_gated < l_init, "gated consensus {l_gated:.3} m, initial {l_init:.3} m");
 }

@@ -175,6 +175,14 @@ pub struct ModelArgs {
     /// with the bundled model on generated cross-domain keyframes at 256 and 512 px; docs/MODEL.md].
     #[arg(long, value_name = "T")]
     pub gate_tolerance: Option<f64>,
+    /// Mirror consensus before the gate: `mirror` refines each keyframe a second time mirrored
+    /// left-right (in the same batch) and keeps each vertex's averaged offset where the two runs agree,
+    /// less of it where they disagree by more than half the move, none from the whole move (a judge of a
+    /// move's direction, which the sparse depths cannot give; about 2.1x the refiner's time); `off` runs
+    /// the refiner once (`bench`: every refiner column alike; `off` with `--gate off` gives the paper's
+    /// Table I) [default: mirror; docs/MODEL.md].
+    #[arg(long, default_value = "mirror", value_name = "MODE")]
+    pub consensus: terramesh_refine::ConsensusMode,
 }
 
 /// `--device` values.
@@ -207,7 +215,13 @@ impl DeviceArg {
 impl ModelArgs {
     /// The pipeline's model source.
     pub fn source(&self) -> ModelSource {
-        ModelSource { path: self.model.clone(), device: self.device.choice(), gate: self.gate, gate_tolerance: self.gate_tolerance }
+        ModelSource {
+            path: self.model.clone(),
+            device: self.device.choice(),
+            gate: self.gate,
+            gate_tolerance: self.gate_tolerance,
+            consensus: self.consensus,
+        }
     }
 
     /// The checkpoint path this resolves to.

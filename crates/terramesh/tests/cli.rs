@@ -334,8 +334,16 @@ fn bench_drop_roofs_scores_keyframes_that_lost_a_roof() {
     let (dropped, md) = run("dropped", &["--drop-roofs"]);
     assert_eq!((plain["dropped_roofs"].as_bool(), dropped["dropped_roofs"].as_bool()), (Some(false), Some(true)));
     assert!(md.contains("`--drop-roofs`"), "{md}");
-    assert!(md.contains("transplanted, gated (initial; harmed)"), "{md}");
+    assert!(md.contains("transplanted, gated (initial; harmed)") && md.contains("| refined | consensus | gated |"), "{md}");
     let (p, d) = (all(&plain), all(&dropped));
+    // The mirror consensus by default; `--consensus off` gates the refiner's own mesh (the same refined
+    // column, no consensus column, another gated one).
+    let (single, single_md) = run("single", &["--consensus", "off"]);
+    let q = all(&single);
+    assert!(p["consensus"].as_f64().is_some_and(|c| c > 0.0) && q["consensus"].is_null(), "{p} / {q}");
+    assert!(single_md.contains("| – |"), "{single_md}");
+    assert_eq!(p["refined"], q["refined"]);
+    assert_ne!(p["gated"], q["gated"]);
     // The transplant check: every keyframe after the first carries the previous one's offsets.
     assert_eq!(p["transplant_keyframes"].as_u64().unwrap() + 1, p["keyframes"].as_u64().unwrap(), "{p}");
     assert!(p["transplanted"].as_f64().unwrap() > 0.0 && p["transplant_initial"].as_f64().unwrap() > 0.0, "{p}");

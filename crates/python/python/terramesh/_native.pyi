@@ -63,7 +63,9 @@ def l3(v: F64, f: U32, camera: Camera, depth: F64, samples: int = 10000, seed: i
 class Refiner:
     """The learned refiner; path=None loads $TERRAMESH_MODEL or the bundled model. Its output passes the
     do-no-harm gate (gate="per-vertex", "global" or "off"; gate_tolerance: its tolerance in noise units,
-    None for the default 0.5), as every terramesh command's does."""
+    None for the default 1), as every terramesh command's does, after the mirror consensus
+    (consensus="mirror": each keyframe also refined mirrored left-right, offsets kept where the two runs
+    agree, about 2.1x the time; "off": one forward)."""
 
     def __init__(
         self,
@@ -71,6 +73,7 @@ class Refiner:
         device: Literal["auto", "cpu", "cuda"] = "auto",
         gate: Literal["per-vertex", "global", "off"] = "per-vertex",
         gate_tolerance: float | None = None,
+        consensus: Literal["mirror", "off"] = "mirror",
     ) -> None: ...
     @property
     def grid(self) -> int:
