@@ -144,6 +144,8 @@ pub fn working_camera(camera: &ModelCamera, width: Option<u32>) -> Result<Camera
 /// The sparse depths of one registered image in the working camera `camera`: every observation of a
 /// 3-D point with at least `min_track_length` views and at most `max_error_px` error, undistorted to
 /// the working image; of two in one pixel the one with the smaller error stays.
+// `!(x <= limit)` on purpose: a NaN error or limit fails the comparison and is rejected.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn sparse_depths(rec: &Reconstruction, image_id: u32, camera: &Camera, options: &KeyframeOptions) -> Result<SparseDepthImage> {
     let image = &rec.images[&image_id];
     let model = rec.cameras[&image.camera_id].model;
@@ -222,6 +224,8 @@ pub fn undistort_image(src: &RgbImage, model: &CameraModel, out: &Camera) -> Res
 /// Every registered image of `rec` as a keyframe, in name order. With `images_dir` each image is read
 /// (its size must be its camera's) and undistorted. Fails, before anything is made, on a model without
 /// registered images or with registered images of different sizes.
+// `!(x >= 0)` on purpose: a NaN limit fails the comparison and is rejected.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn keyframes(rec: &Reconstruction, model_path: &Path, images_dir: Option<&Path>, options: &KeyframeOptions) -> Result<Vec<Keyframe>> {
     if !(options.max_error_px >= 0.0) {
         return Err(IngestError::bad_parameter("max reprojection error", options.max_error_px, "must be >= 0 px"));

@@ -57,15 +57,15 @@ fn text_and_binary_models_read_back_as_pycolmap_wrote_them() {
         assert_eq!(txt.registered().len(), 4);
         for (id, im) in t["images"].as_object().unwrap() {
             let Some(m) = im["cam_from_world"].as_array() else {
-                assert!(!txt.images.get(&id.parse().unwrap()).is_some_and(|i| i.world_from_camera.is_some()));
+                assert!(txt.images.get(&id.parse().unwrap()).is_none_or(|i| i.world_from_camera.is_none()));
                 continue;
             };
             let ours = &txt.images[&id.parse().unwrap()];
             assert_eq!(ours.name, im["name"].as_str().unwrap());
             let cam_from_world = ours.world_from_camera.unwrap().inverse().to_matrix();
-            for r in 0..3 {
+            for (r, row) in m.iter().take(3).enumerate() {
                 for c in 0..4 {
-                    let want = m[r][c].as_f64().unwrap();
+                    let want = row[c].as_f64().unwrap();
                     let got = cam_from_world.col(c)[r];
                     assert!((got - want).abs() < 1e-12, "{model} image {id} [{r}][{c}]: {got} vs {want}");
                 }

@@ -340,9 +340,9 @@ impl SparseAugment {
         if self.points_max > 0 && (self.points_min < crate::train::MIN_SPARSE || self.points_min > self.points_max) {
             return Err(RefineError::bad("points_min", self.points_min, "must be >= 10 and <= points_max"));
         }
-        if !(self.region_dropout_p.is_finite() && (0.0..=1.0).contains(&self.region_dropout_p))
-            || !(self.region_max_side.is_finite() && self.region_max_side > 0.0 && self.region_max_side <= 1.0)
-        {
+        // `contains` and the comparisons are false for NaN and the infinities.
+        let side_ok = self.region_max_side > 0.0 && self.region_max_side <= 1.0;
+        if !((0.0..=1.0).contains(&self.region_dropout_p) && side_ok) {
             return Err(RefineError::bad("region dropout", self.region_dropout_p, "probability and side must lie in [0, 1]"));
         }
         if !(self.structure_dropout_p.is_finite() && (0.0..=1.0).contains(&self.structure_dropout_p)) {

@@ -177,7 +177,10 @@ impl MirroredKeyframe {
             )));
         }
         let camera = MIRROR.camera(c)?;
-        let sparse: Vec<DepthMeasurement> = input.sparse.iter().map(|m| DepthMeasurement::new(w as f64 - m.u, m.v, m.depth_m)).collect();
+        // u' = W - u maps [0, W) onto (0, W]: a depth on the image's left edge (u = 0) moves just inside
+        // the right one, so that the mirrored keyframe keeps every depth the keyframe has.
+        let mirror_u = |u: f64| if u == 0.0 { (w as f64).next_down() } else { w as f64 - u };
+        let sparse: Vec<DepthMeasurement> = input.sparse.iter().map(|m| DepthMeasurement::new(mirror_u(m.u), m.v, m.depth_m)).collect();
         let initial = fit(&camera, &sparse)?;
         Ok(Self { camera, rgb: MIRROR.image(input.rgb, w, h), sparse_mask: MIRROR.image(input.sparse_mask, w, h), sparse, initial })
     }

@@ -31,6 +31,9 @@ impl Refined {
     }
 }
 
+/// How many mirrored cameras' initialisers a refiner keeps.
+const MIRRORED_INITIALISERS: usize = 8;
+
 /// A keyframe refined (with the mirror consensus, [`crate::consensus`], unless it is off) and then gated
 /// against its sparse depths ([`crate::gate`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -193,13 +196,19 @@ impl Refiner {
     }
 
     /// The refiner's own stages on the keyframe and, unless the consensus is off, the mirror consensus
-    /// (both runs in one batch; the mirrored keyframe's initial mesh fitted with `init`); no gate.
+    /// (both runs in one batch; the mirrored keyframe's initial mesh fitted with `init`); no gate. A
+    /// keyframe without a usable sparse depth (whose initial mesh came from elsewhere) has nothing to fit
+    /// the mirrored initial mesh to: it is refined once, without a consensus, as the gate then passes it.
     pub fn refine_with_consensus(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<(Refined, Option<Consensus>)> {
         if self.consensus.mode == ConsensusMode::Off {
             return Ok((self.refine(input)?, None));
         }
         let grid = self.config().grid;
-        let mirrored = self.mirror(input, init)?;
+        let mirrored = match self.mirror(input, init) {
+            Ok(m) => m,
+            Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine(input)?, None)),
+            Err(e) => return Err(e),
+        };
         let mut both = self.refine_batch(&[*input, mirrored.input()])?;
         let mirrored_refined = both.pop().expect("two inputs give two outputs");
         let refined = both.pop().expect("two inputs give two outputs");
@@ -215,6 +224,11 @@ impl Refiner {
         MirroredKeyframe::new(input, |camera, sparse| {
             let key = [camera.fx, camera.fy, camera.cx, camera.cy, camera.width as f64, camera.height as f64].map(f64::to_bits);
             let mut cache = self.mirrored_initialisers.lock().unwrap_or_else(|e| e.into_inner());
+            // Bounded: a flight whose intrinsics change per image (self-calibrated per frame) must not
+            // keep a factorisation per frame.
+            if cache.len() >= MIRRORED_INITIALISERS && !cache.contains_key(&key) {
+                cache.clear();
+            }
             let initialiser = match cache.entry(key) {
                 std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
                 std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, *camera)?),

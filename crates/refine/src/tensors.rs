@@ -353,7 +353,7 @@ mod tests {
                 assert!(gy[r * w + c].abs() < 1e-12);
             }
         }
-        let (gx, gy) = luminance_gradients(&vec![[7, 7, 7]; 12], 4, 3);
+        let (gx, gy) = luminance_gradients(&[[7, 7, 7]; 12], 4, 3);
         assert!(gx.iter().chain(&gy).all(|g| *g == 0.0));
     }
 

@@ -894,7 +894,7 @@ fn save_state(refiner: &Refiner, adam: &Adam, state: &TrainState, run: &RunDir) 
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
         if name.starts_with("state") && name.ends_with(".safetensors") && name != state.weights {
-            std::fs::remove_file(entry.path()).map_err(|e| RefineError::io(&entry.path(), e))?;
+            std::fs::remove_file(entry.path()).map_err(|e| RefineError::io(entry.path(), e))?;
         }
     }
     Ok(())

@@ -135,3 +135,33 @@ fn the_mirror_consensus_combines_the_keyframe_and_its_mirror_image_and_keeps_the
     assert!(l_mirror < 1.1 * l_ref, "mirrored run {l_mirror:.3} m against the keyframe's own {l_ref:.3} m");
     assert!(l_gated < l_init, "gated consensus {l_gated:.3} m, initial {l_init:.3} m");
 }
+
+#[test]
+fn a_keyframe_without_sparse_depths_is_refined_once_and_left_to_the_gate() {
+    // The Python API refines an initial mesh from elsewhere: with no usable sparse depth there is nothing
+    // to fit the mirrored keyframe's initial mesh to, so the refiner runs once (no consensus) and the gate,
+    // with nothing to judge by, passes its mesh.
+    tch::set_num_threads(2);
+    let refiner = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("test_data/keyframes");
+    let dataset = Dataset::open(&root, 100.0).unwrap();
+    let seq = dataset.sequences("test").unwrap().remove(0);
+    let s = seq.sample(&seq.frame_ids().unwrap()[0], 1000, true).unwrap();
+    let c = s.camera;
+    let meas: Vec<DepthMeasurement> = s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+    let grid = refiner.config().grid;
+    let initial = Initializer::new(GridMesh::new(grid, c.width, c.height).unwrap(), c).unwrap().initialize(&meas, &refiner.config().initialiser.config()).unwrap().mesh;
+    let mask = vec![false; s.rgb.pixels.len()];
+    let outside = [DepthMeasurement::new(-5.0, 3.0, 60.0)];
+    for sparse in [&[][..], &outside[..]] {
+        let input = RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse };
+        let gated = refiner.refine_gated(&input).unwrap();
+        assert!(gated.consensus.is_none());
+        assert_eq!(&gated.mesh, gated.refined.mesh());
+    }
+    // A depth on the image's left edge stays in the mirrored keyframe (on its right edge).
+    let edge = [DepthMeasurement::new(0.0, 10.5, 60.0)];
+    let input = RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &edge };
+    let mirrored = refiner.mirror(&input, &refiner.config().initialiser.config()).unwrap();
+    assert!(mirrored.sparse[0].check(&mirrored.camera).is_none() && mirrored.sparse[0].u < c.width as f64);
+}

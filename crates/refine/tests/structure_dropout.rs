@@ -76,7 +76,7 @@ fn without_a_roof_the_initial_mesh_sags_it() {
             let t = terramesh_data::Sample { sparse: fewer, ..s.clone() };
             let [a, b] = [&s, &t].map(|x| {
                 let p = prepare_sample(&model, x, &mut cache).unwrap();
-                score(std::slice::from_ref(&p), &[p.truth.initial.clone()]).unwrap().l2
+                score(std::slice::from_ref(&p), std::slice::from_ref(&p.truth.initial)).unwrap().l2
             });
             eprintln!("{} {id}: initial l2 {a:.3} m with every depth, {b:.3} m without the roof's", seq.name());
             worse.push((a, b));

@@ -265,6 +265,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
 /// trained on it; the robust initialiser and the shipped refiner on top of it.
 fn columns(a: &BenchArgs, ours: &SharedRefiner, device: Device, notes: &mut Vec<String>) -> Result<Vec<Column>> {
     let mut out = vec![Column { key: "sdtri".into(), group: "", label: "SD-tri".into(), kind: Kind::Sdtri }];
+    // Read once: a guard held by a temporary lives to the end of its statement, and a second lock in
+    // the same statement would wait on it for ever.
+    let (gate, consensus) = {
+        let r = ours.lock();
+        (*r.gate(), *r.consensus())
+    };
     for (grid, group) in [(24usize, "576 v:"), (32, "1024 v:")] {
         out.push(Column {
             key: format!("init{}", grid * grid),
@@ -279,8 +285,8 @@ fn columns(a: &BenchArgs, ours: &SharedRefiner, device: Device, notes: &mut Vec<
                 Some(p) if crate::methods::check_model_file(p).is_ok() => Some(
                     Refiner::load(p, device)
                         .with_context(|| format!("loading the variant {}", p.display()))?
-                        .with_gate(*ours.lock().gate())?
-                        .with_consensus(*ours.lock().consensus())?,
+                        .with_gate(gate)?
+                        .with_consensus(consensus)?,
                 ),
                 _ => None,
             };

@@ -180,7 +180,7 @@ pub struct ModelArgs {
     /// less of it where they disagree by more than half the move, none from the whole move (a judge of a
     /// move's direction, which the sparse depths cannot give; about 2.1x the refiner's time); `off` runs
     /// the refiner once (`bench`: every refiner column alike; `off` with `--gate off` gives the paper's
-    /// Table I) [default: mirror; docs/MODEL.md].
+    /// Table I; docs/MODEL.md).
     #[arg(long, default_value = "mirror", value_name = "MODE")]
     pub consensus: terramesh_refine::ConsensusMode,
 }

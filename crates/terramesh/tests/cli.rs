@@ -219,6 +219,8 @@ fn reconstruct_with_an_image_refines_with_the_bundled_model() {
                 let stderr = String::from_utf8_lossy(&o.stderr);
                 assert!(o.status.success(), "{stderr}");
                 assert!(stderr.starts_with(if method.is_none() { "refine:" } else { "init:" }), "{stderr}");
+                // The refiner says what its mirror consensus and its gate kept.
+                assert_eq!(method.is_none(), stderr.contains("mirror consensus: kept") && stderr.contains("gate per-vertex: kept"), "{stderr}");
                 let e = terramesh(&["eval", "--mesh", s(&out), "--gt-depth", s(&depth), "--depth-scale", "100", "--camera", s(&cams), "--json"]);
                 assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
                 let v: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();

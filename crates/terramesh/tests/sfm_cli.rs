@@ -97,8 +97,7 @@ fn generate(out: &Path) -> PathBuf {
     c.sfm = None;
     generate_dataset(&c, out, &NoProgress).unwrap();
     let split = out.join("test");
-    let seq = std::fs::read_dir(&split).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap();
-    seq
+    std::fs::read_dir(&split).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap()
 }
 
 #[test]
