@@ -84,7 +84,7 @@ pub fn check_keyframe_after(
     let (per_vertex, report) = gated(GateMode::PerVertex)?;
     let (global, _) = gated(GateMode::Global)?;
     let black = vec![[0u8; 3]; input.rgb.len()];
-    let mirrored = crate::augment::Symmetry { mirror: true, quarter_turns: 0 }.image(input.rgb, input.camera.width, input.camera.height);
+    let mirrored = crate::consensus::MIRROR.image(input.rgb, input.camera.width, input.camera.height);
     let black_mesh = refiner.refine(&RefineInput { rgb: &black, ..*input })?;
     let mirrored_mesh = refiner.refine(&RefineInput { rgb: &mirrored, ..*input })?;
     let check = KeyframeCheck {

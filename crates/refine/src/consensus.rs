@@ -203,8 +203,9 @@ pub fn mirrored_back(mirrored: &TriMesh, like: &TriMesh, grid: usize) -> Result<
 }
 
 /// Combines the keyframe's refined mesh with the mirrored run's (`mirrored_refined`, over the mirrored
-/// grid) into the consensus mesh (module docs). `along_ray`: the model moves vertices along their rays
-/// (the consensus then keeps every vertex on its ray).
+/// grid) into the consensus mesh (module docs), with the mirrored run mirrored back and what was decided.
+/// `along_ray`: the model moves vertices along their rays (the consensus then keeps every vertex on its
+/// ray).
 pub fn combine(
     initial: &TriMesh,
     refined: &TriMesh,
@@ -212,7 +213,7 @@ pub fn combine(
     grid: usize,
     along_ray: bool,
     config: &ConsensusConfig,
-) -> Result<(TriMesh, ConsensusReport)> {
+) -> Result<Consensus> {
     config.validate()?;
     let nv = grid * grid;
     if initial.vertices.len() != nv || refined.vertices.len() != nv || mirrored_refined.vertices.len() != nv {
@@ -223,12 +224,12 @@ pub fn combine(
             mirrored_refined.vertices.len()
         )));
     }
-    let back = mirrored_back(mirrored_refined, initial, grid)?;
+    let mirrored = mirrored_back(mirrored_refined, initial, grid)?;
     let (mut disagreement, mut moved) = (0.0, 0.0);
     let mut weights = Vec::with_capacity(nv);
     let vertices: Vec<DVec3> = (0..nv)
         .map(|i| {
-            let twin = back.vertices[i];
+            let twin = mirrored.vertices[i];
             let v0 = initial.vertices[i];
             let a = refined.vertices[i] - v0;
             let b = if along_ray { v0 * (twin.z / v0.z - 1.0) } else { twin - v0 };
@@ -243,7 +244,7 @@ pub fn combine(
         .collect();
     let n = nv as f64;
     let mesh = TriMesh::new(vertices, refined.faces.clone())?;
-    Ok((mesh, ConsensusReport { weights, mean_disagreement_m: disagreement / n, mean_move_m: moved / n }))
+    Ok(Consensus { mirrored, mesh, report: ConsensusReport { weights, mean_disagreement_m: disagreement / n, mean_move_m: moved / n } })
 }
 
 #[cfg(test)]
@@ -273,7 +274,7 @@ mod tests {
         let refined = lifted(&c, |u, _| if u < 40.0 { 58.0 } else { 60.0 });
         let mirrored_agree = lifted(&m, |u, _| if u > 56.0 { 58.0 } else { 60.0 });
         let cfg = ConsensusConfig::default();
-        let (mesh, report) = combine(&initial, &refined, &mirrored_agree, N, true, &cfg).unwrap();
+        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_agree, N, true, &cfg).unwrap();
         let g = GridMesh::new(N, c.width, c.height).unwrap();
         for i in 0..N * N {
             let u = g.vertex_uv(i).x;
@@ -285,7 +286,7 @@ mod tests {
         }
         // The mirrored run lowers the left half instead: every moved vertex disagrees by more than 2 t.
         let mirrored_other = lifted(&m, |u, _| if u > 56.0 { 62.0 } else { 60.0 });
-        let (mesh, report) = combine(&initial, &refined, &mirrored_other, N, true, &cfg).unwrap();
+        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_other, N, true, &cfg).unwrap();
         for i in 0..N * N {
             if g.vertex_uv(i).x < 38.0 {
                 assert_eq!(report.weights[i], 0.0);
@@ -296,7 +297,7 @@ mod tests {
         // Half the size in the mirrored run: rel = 1 / 1.5 = 0.67, between t and 2 t: a partial weight
         // of the averaged 1.5 m lift, along each vertex's ray.
         let mirrored_half = lifted(&m, |u, _| if u > 56.0 { 59.0 } else { 60.0 });
-        let (mesh, report) = combine(&initial, &refined, &mirrored_half, N, true, &cfg).unwrap();
+        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_half, N, true, &cfg).unwrap();
         let i = 5 * N + 1;
         let w = 2.0 - (1.0 / 1.5) / 0.5;
         assert!((report.weights[i] - w).abs() < 1e-9, "{}", report.weights[i]);

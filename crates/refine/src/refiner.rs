@@ -7,7 +7,7 @@ use std::sync::Mutex;
 use tch::nn::VarStore;
 use tch::Device;
 use terramesh_init::{InitConfig, Initializer};
-use terramesh_mesh::{GridMesh, TriMesh};
+use terramesh_mesh::TriMesh;
 
 use crate::checkpoint::{self, CheckpointMeta, Precision, TrainingInfo};
 use crate::config::{ModelConfig, Offsets};
@@ -15,6 +15,7 @@ use crate::consensus::{self, Consensus, ConsensusConfig, ConsensusMode, Mirrored
 use crate::gate::{self, GateConfig, GateReport};
 use crate::model::RefinerNet;
 use crate::tensors::{self, Batch, PreparedInput, RefineInput};
+use crate::train;
 use crate::{RefineError, Result};
 
 /// Every stage's mesh of one refined keyframe (camera frame, the initial mesh's faces).
@@ -59,7 +60,7 @@ pub struct Refiner {
     gate: GateConfig,
     consensus: ConsensusConfig,
     /// The initialisers of the mirrored keyframes, per mirrored camera (their factorisations reused).
-    mirrored_initialisers: Mutex<HashMap<[u64; 6], Initializer>>,
+    mirrored_initialisers: Mutex<HashMap<train::CameraKey, Initializer>>,
 }
 
 impl Refiner {
@@ -213,27 +214,21 @@ impl Refiner {
         let mirrored_refined = both.pop().expect("two inputs give two outputs");
         let refined = both.pop().expect("two inputs give two outputs");
         let along_ray = self.config().offsets == Offsets::AlongRay;
-        let (mesh, report) = consensus::combine(input.initial, refined.mesh(), mirrored_refined.mesh(), grid, along_ray, &self.consensus)?;
-        let mirrored = consensus::mirrored_back(mirrored_refined.mesh(), input.initial, grid)?;
-        Ok((refined, Some(Consensus { mirrored, mesh, report })))
+        let consensus = consensus::combine(input.initial, refined.mesh(), mirrored_refined.mesh(), grid, along_ray, &self.consensus)?;
+        Ok((refined, Some(consensus)))
     }
 
     /// The keyframe mirrored left-right, its initial mesh fitted with `init` to the mirrored sparse depths.
     pub fn mirror(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<MirroredKeyframe> {
         let grid = self.config().grid;
         MirroredKeyframe::new(input, |camera, sparse| {
-            let key = [camera.fx, camera.fy, camera.cx, camera.cy, camera.width as f64, camera.height as f64].map(f64::to_bits);
             let mut cache = self.mirrored_initialisers.lock().unwrap_or_else(|e| e.into_inner());
             // Bounded: a flight whose intrinsics change per image (self-calibrated per frame) must not
             // keep a factorisation per frame.
-            if cache.len() >= MIRRORED_INITIALISERS && !cache.contains_key(&key) {
+            if cache.len() >= MIRRORED_INITIALISERS && !cache.contains_key(&train::camera_key(camera)) {
                 cache.clear();
             }
-            let initialiser = match cache.entry(key) {
-                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, *camera)?),
-            };
-            Ok(initialiser.initialize(sparse, init)?.mesh)
+            Ok(train::cached_initialiser(&mut cache, grid, camera)?.initialize(sparse, init)?.mesh)
         })
     }
 

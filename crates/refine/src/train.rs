@@ -420,8 +420,20 @@ fn evenly_spread<T>(items: Vec<T>, max: Option<usize>) -> Vec<T> {
 /// Identifies a camera's intrinsics bit for bit (initialisers are cached per camera).
 pub type CameraKey = [u64; 6];
 
-fn camera_key(c: &Camera) -> CameraKey {
+pub(crate) fn camera_key(c: &Camera) -> CameraKey {
     [c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits(), c.width as u64, c.height as u64]
+}
+
+/// The initialiser of `camera`'s `grid x grid` mesh from `initialisers`, built and kept there the first time.
+pub(crate) fn cached_initialiser<'a>(
+    initialisers: &'a mut HashMap<CameraKey, Initializer>,
+    grid: usize,
+    camera: &Camera,
+) -> Result<&'a mut Initializer> {
+    Ok(match initialisers.entry(camera_key(camera)) {
+        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+        std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, camera.width, camera.height)?, *camera)?),
+    })
 }
 
 /// The initial mesh of a dataset keyframe (the model's initialiser), with an initialiser cached per camera.
@@ -430,13 +442,7 @@ pub fn initial_mesh(
     sample: &Sample,
     initialisers: &mut HashMap<CameraKey, Initializer>,
 ) -> Result<TriMesh> {
-    let camera = sample.camera;
-    let init = match initialisers.entry(camera_key(&camera)) {
-        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-        std::collections::hash_map::Entry::Vacant(e) => {
-            e.insert(Initializer::new(GridMesh::new(model.grid, camera.width, camera.height)?, camera)?)
-        }
-    };
+    let init = cached_initialiser(initialisers, model.grid, &sample.camera)?;
     let measurements: Vec<Measurement> =
         sample.sparse.points.iter().map(|p| Measurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
     Ok(init.initialize(&measurements, &model.initialiser.config())?.mesh)

@@ -6,8 +6,8 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use terramesh_data::{Dataset, Sample};
-use terramesh_init::{DepthMeasurement, Initializer};
-use terramesh_mesh::{GridMesh, TriMesh};
+use terramesh_init::DepthMeasurement;
+use terramesh_mesh::TriMesh;
 use terramesh_refine::Refiner;
 
 /// One keyframe, ready to refine.
@@ -23,9 +23,7 @@ pub struct Keyframe {
 /// Every keyframe of `split` under `data` (depth PNGs scaled by `depth_scale`), noisy or exact depths.
 pub fn keyframes(refiner: &Refiner, data: &Path, split: &str, depth_scale: f64, noisy: bool) -> Result<Vec<Keyframe>, Box<dyn std::error::Error>> {
     let dataset = Dataset::open(data, depth_scale)?;
-    let grid = refiner.config().grid;
-    let config = refiner.config().initialiser.config();
-    let mut inits: HashMap<[u64; 4], Initializer> = HashMap::new();
+    let mut inits = HashMap::new();
     let mut out = Vec::new();
     for seq in dataset.sequences(split)? {
         for id in seq.frame_ids()? {
@@ -33,14 +31,8 @@ pub fn keyframes(refiner: &Refiner, data: &Path, split: &str, depth_scale: f64, 
             if sample.sparse.len() < 10 {
                 continue;
             }
-            let c = sample.camera;
-            let key = [c.fx.to_bits(), c.cx.to_bits(), c.width as u64, c.height as u64];
-            let init = match inits.entry(key) {
-                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::hash_map::Entry::Vacant(e) => e.insert(Initializer::new(GridMesh::new(grid, c.width, c.height)?, c)?),
-            };
             let sparse: Vec<DepthMeasurement> = sample.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
-            let initial = init.initialize(&sparse, &config)?.mesh;
+            let initial = terramesh_refine::train::initial_mesh(refiner.config(), &sample, &mut inits)?;
             out.push(Keyframe { sample, sparse, initial });
         }
     }
