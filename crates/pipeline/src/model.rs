@@ -50,6 +50,8 @@ pub struct ModelSource {
     pub gate_tolerance: Option<f64>,
     /// The mirror consensus before the gate (see `terramesh_refine::consensus`).
     pub consensus: terramesh_refine::ConsensusMode,
+    /// The arithmetic of the backbone (see `terramesh_refine::compute`).
+    pub precision: terramesh_refine::ComputePrecision,
 }
 
 impl ModelSource {
@@ -86,6 +88,7 @@ impl ModelSource {
         let refiner = Refiner::load(&path, device)
             .and_then(|r| r.with_gate(self.gate_config()))
             .and_then(|r| r.with_consensus(self.consensus_config()))
+            .map(|r| if r.precision() == self.precision { r } else { r.with_precision(self.precision) })
             .map_err(|error| PipelineError::LoadModel { path, error })?;
         Ok(SharedRefiner::new(refiner))
     }
@@ -121,6 +124,7 @@ pub struct SharedRefiner {
     inner: Arc<Mutex<Refiner>>,
     config: ModelConfig,
     device: Device,
+    backbone_kind: terramesh_refine::tch::Kind,
 }
 
 impl SharedRefiner {
@@ -128,7 +132,13 @@ impl SharedRefiner {
     pub fn new(refiner: Refiner) -> Self {
         let config = *refiner.config();
         let device = refiner.device();
-        Self { inner: Arc::new(Mutex::new(refiner)), config, device }
+        let backbone_kind = refiner.backbone_kind();
+        Self { inner: Arc::new(Mutex::new(refiner)), config, device, backbone_kind }
+    }
+
+    /// The arithmetic its backbone runs in (`"f32"` or `"bf16"`; `terramesh_refine::compute`).
+    pub fn backbone_precision(&self) -> &'static str {
+        terramesh_refine::compute::kind_name(self.backbone_kind)
     }
 
     /// The model's configuration.

@@ -91,9 +91,10 @@ impl Reconstructor {
                 / initial.mesh.vertices.len().max(1) as f64;
             let consensus = gated.consensus.as_ref().map(|c| format!("{}; ", c.report.summary())).unwrap_or_default();
             let note = format!(
-                "{} stages on {:?}, mean vertex offset {moved:.3} m from the initial mesh; {consensus}{}",
+                "{} stages on {:?} ({} backbone), mean vertex offset {moved:.3} m from the initial mesh; {consensus}{}",
                 gated.refined.stages.len(),
                 refiner.device(),
+                refiner.backbone_precision(),
                 gated.report.summary()
             );
             return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: gated.mesh, note });

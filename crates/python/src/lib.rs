@@ -268,7 +268,9 @@ fn l3(py: Python<'_>, v: PyReadonlyArray2<'_, f64>, f: PyReadonlyArray2<'_, u32>
 /// their stem); default: $TERRAMESH_MODEL, else the model bundled with TerraMesh. `device`: "auto"
 /// (CUDA when available), "cpu" or "cuda". `gate`, `gate_tolerance`: the do-no-harm gate, as
 /// `terramesh reconstruct --gate`; `consensus`: "mirror" (each keyframe also refined mirrored left-right,
-/// offsets kept where the two runs agree; about 2.1x the time) or "off", as `--consensus`.
+/// offsets kept where the two runs agree; about twice the time) or "off", as `--consensus`; `precision`:
+/// "auto" (the backbone in bfloat16 on a CPU with native bfloat16, else f32), "f32" or "bf16", as
+/// `--precision`.
 #[pyclass(name = "Refiner", module = "terramesh._native", frozen)]
 struct PyRefiner {
     inner: SharedRefiner,
@@ -277,12 +279,21 @@ struct PyRefiner {
 #[pymethods]
 impl PyRefiner {
     #[new]
-    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror"))]
-    fn new(py: Python<'_>, path: Option<PathBuf>, device: &str, gate: &str, gate_tolerance: Option<f64>, consensus: &str) -> PyResult<Self> {
+    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror", precision="auto"))]
+    fn new(
+        py: Python<'_>,
+        path: Option<PathBuf>,
+        device: &str,
+        gate: &str,
+        gate_tolerance: Option<f64>,
+        consensus: &str,
+        precision: &str,
+    ) -> PyResult<Self> {
         let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
         let gate = gate.parse::<terramesh_refine::GateMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
         let consensus = consensus.parse::<terramesh_refine::ConsensusMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let source = ModelSource { path, device, gate, gate_tolerance, consensus };
+        let precision = precision.parse::<terramesh_refine::ComputePrecision>().map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let source = ModelSource { path, device, gate, gate_tolerance, consensus, precision };
         Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
     }
 
@@ -290,6 +301,12 @@ impl PyRefiner {
     #[getter]
     fn grid(&self) -> usize {
         self.inner.config().grid
+    }
+
+    /// The arithmetic the backbone runs in: "f32" or "bf16" (what `precision` resolved to).
+    #[getter]
+    fn backbone_precision(&self) -> &'static str {
+        self.inner.backbone_precision()
     }
 
     /// Refines an initial grid mesh (`initialize(sparse, camera, grid=refiner.grid)`'s V), as
@@ -675,6 +692,7 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TerraMeshError", m.py().get_type::<TerraMeshError>())?;
     // The names `Refiner(gate=...)` and `terramesh.distributed` accept, from the one parser.
     m.add("GATE_MODES", terramesh_refine::GateMode::NAMES.iter().map(|(name, _)| *name).collect::<Vec<_>>())?;
+    m.add("PRECISIONS", terramesh_refine::ComputePrecision::NAMES.iter().map(|(name, _)| *name).collect::<Vec<_>>())?;
     m.add("CONSENSUS_MODES", terramesh_refine::ConsensusMode::NAMES.iter().map(|(name, _)| *name).collect::<Vec<_>>())?;
     m.add_class::<PyCamera>()?;
     m.add_class::<PyRefiner>()?;

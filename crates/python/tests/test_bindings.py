@@ -128,6 +128,21 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
     assert set(tm._native.CONSENSUS_MODES) >= {"off", "mirror"}
     with pytest.raises(ValueError, match="consensus"):
         tm.Refiner(device="cpu", consensus="twice")
+    # The precision is the CLI's --precision: f32 is a different mesh from bf16 (within a small share of
+    # the offsets), and auto is one of the two, whichever this CPU runs.
+    exact = tmp_path / "f32.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--precision", "f32", "--out", exact)
+    r32 = tm.Refiner(device="cpu", precision="f32")
+    assert r32.backbone_precision == "f32" and tm.Refiner(device="cpu", precision="bf16").backbone_precision == "bf16"
+    v4 = r32.refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert np.array_equal(v4, read_obj(exact)[0])
+    v5 = tm.Refiner(device="cpu", precision="bf16").refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert not np.array_equal(v4, v5)
+    assert np.abs(v4 - v5).sum() < 0.05 * np.abs(v4 - v0).sum()
+    assert np.array_equal(v1, v4 if refiner.backbone_precision == "f32" else v5)
+    assert set(tm._native.PRECISIONS) >= {"auto", "f32", "bf16"}
+    with pytest.raises(ValueError, match="precision"):
+        tm.Refiner(device="cpu", precision="half")
 
 
 def map_cli(data, seq_dir, out, fusion="robust", method="init"):

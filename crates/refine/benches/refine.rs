@@ -6,7 +6,9 @@
 //! (`backbone/*`), the whole keyframe (initialise + prepare + refine), and what every command runs on top
 //! of the transfer model's forward: the gate alone (`gated_single/*`) and the mirror consensus with the gate
 //! (`gated_consensus/*`: the mirrored keyframe's initial fit, both inputs prepared, one forward of two).
-//! Weights are random: time does not depend on them.
+//! Frozen rows run the backbone in f32; the `*_bf16` rows run it in bfloat16 (`ComputePrecision::Bf16`,
+//! what `Auto`, every command's default, picks on a CPU with native bfloat16; emulated and slow on one
+//! without). Weights are random: time does not depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -15,7 +17,7 @@ use terramesh_init::{DepthMeasurement, InitConfig, Initializer};
 use terramesh_mesh::{Camera, GridMesh};
 use terramesh_refine::resnet::{FrozenResNet18, ResNet18};
 use terramesh_refine::tch::{Device, Kind, Tensor};
-use terramesh_refine::{ConsensusConfig, ModelConfig, RefineInput, Refiner};
+use terramesh_refine::{ComputePrecision, ConsensusConfig, ModelConfig, RefineInput, Refiner};
 
 fn bench(c: &mut Criterion) {
     terramesh_refine::set_threads_from_cores();
@@ -41,12 +43,14 @@ fn bench(c: &mut Criterion) {
         ("transfer_model", ModelConfig::transfer()),
         ("paper_model", ModelConfig::paper()),
     ] {
-        let mut refiner = Refiner::new(config, Device::Cpu, 0).unwrap();
+        let refiner = Refiner::new(config, Device::Cpu, 0).unwrap();
         let prepared = refiner.prepare(&input).unwrap();
         group.bench_function(format!("prepare/{name}"), |b| b.iter(|| refiner.prepare(&input).unwrap()));
         // The trainable backbone (batch norms, NCHW), then frozen as every loaded model is.
         group.bench_function(format!("forward_unfrozen/{name}"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
-        refiner.freeze();
+        let refiner = refiner.with_precision(ComputePrecision::Bf16);
+        group.bench_function(format!("forward_bf16/{name}"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
+        let refiner = refiner.with_precision(ComputePrecision::F32);
         group.bench_function(format!("forward/{name}"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
         group.bench_function(format!("whole_keyframe/{name}"), |b| {
             b.iter(|| {
@@ -56,17 +60,20 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    // Refine + gate as every command runs it, with the mirror consensus (the default) and without.
-    for (name, consensus) in [("gated_consensus", ConsensusConfig::default()), ("gated_single", ConsensusConfig::off())] {
-        let mut refiner = Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_consensus(consensus).unwrap();
-        refiner.freeze();
-        group.bench_function(format!("{name}/transfer_model"), |b| b.iter(|| refiner.refine_gated(&input).unwrap()));
+    // Refine + gate as every command runs it, with the mirror consensus (the default) and without, the
+    // backbone in f32 and in bfloat16.
+    for (precision, suffix) in [(ComputePrecision::F32, ""), (ComputePrecision::Bf16, "_bf16")] {
+        for (name, consensus) in [("gated_consensus", ConsensusConfig::default()), ("gated_single", ConsensusConfig::off())] {
+            let refiner =
+                Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_consensus(consensus).unwrap().with_precision(precision);
+            group.bench_function(format!("{name}{suffix}/transfer_model"), |b| b.iter(|| refiner.refine_gated(&input).unwrap()));
+        }
     }
     // The transfer model at smaller backbone inputs (the same weights run at any size): what a lower
     // resolution would buy against the 60 ms budget (docs/MODEL.md "Speed").
     for px in [224i64, 192] {
-        let mut refiner = Refiner::new(ModelConfig { backbone_px: px, ..ModelConfig::transfer() }, Device::Cpu, 0).unwrap();
-        refiner.freeze();
+        let refiner =
+            Refiner::new(ModelConfig { backbone_px: px, ..ModelConfig::transfer() }, Device::Cpu, 0).unwrap().with_precision(ComputePrecision::F32);
         let prepared = refiner.prepare(&input).unwrap();
         group.bench_function(format!("forward/transfer_model_{px}px"), |b| b.iter(|| refiner.forward_prepared(&[&prepared]).unwrap()));
     }
@@ -76,9 +83,12 @@ fn bench(c: &mut Criterion) {
         let _guard = terramesh_refine::tch::no_grad_guard();
         let vs = terramesh_refine::tch::nn::VarStore::new(Device::Cpu);
         let channels = ModelConfig::transfer().image_channels();
-        let backbone = FrozenResNet18::new(&ResNet18::new(&vs.root(), channels));
+        let net = ResNet18::new(&vs.root(), channels);
         let images = Tensor::randn([1, channels, 256, 256], (Kind::Float, Device::Cpu));
-        group.bench_function("backbone/resnet18_frozen_8ch_256px", |b| b.iter(|| backbone.forward(&images)));
+        for (kind, name) in [(Kind::Float, "resnet18_frozen_8ch_256px"), (Kind::BFloat16, "resnet18_frozen_bf16_8ch_256px")] {
+            let backbone = FrozenResNet18::new(&net, kind);
+            group.bench_function(format!("backbone/{name}"), |b| b.iter(|| backbone.forward(&images)));
+        }
     }
     group.finish();
 }

@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 use terramesh_mesh::{Camera, GridMesh, TriMesh};
 
+use crate::consensus;
 use crate::gate::{self, GateConfig, GateMode};
 use crate::tensors::RefineInput;
 use crate::{Refiner, Result};
@@ -71,7 +72,7 @@ pub fn check_keyframe_after(
 ) -> Result<(KeyframeCheck, TriMesh)> {
     let grid = refiner.config().grid;
     let (refined, consensus) = refiner.refine_with_consensus(input, &refiner.config().initialiser.config())?;
-    let judged = consensus.as_ref().map(|c| &c.mesh).unwrap_or_else(|| refined.mesh());
+    let judged = consensus::judged(&refined, consensus.as_ref());
     let transplanted = match previous {
         Some((other_initial, other_refined)) if other_initial.vertices.len() == input.initial.vertices.len() => {
             let t = probes::transplanted(input.initial, other_initial, other_refined)?;

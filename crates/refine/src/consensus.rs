@@ -18,9 +18,10 @@
 //! moves 42-47 % were harmful, among the 10 % least disputed 14-17 %, against a base rate of 27-32 %. The
 //! consensus mesh then passes the gate like any refinement ([`crate::Refiner::refine_gated`]).
 //!
-//! It costs a second forward, preparation and initial fit: the two keyframes run as one batch, about 2.1x
-//! the time of refine + gate on a 2-core CPU (`cargo bench -p terramesh-refine --bench refine -- gated_`:
-//! 138.5 ms against 64.5 ms for a 512 px keyframe). [`ConsensusConfig::off`] is the single forward.
+//! It costs a second forward, preparation and initial fit: the two keyframes run as one batch, about twice
+//! the time of refine + gate on a 2-core CPU (`cargo bench -p terramesh-refine --bench refine -- gated_`,
+//! 512 px keyframe: 138.5 ms against 64.5 ms on an Intel Xeon in f32; 44.5 ms against 23.2 ms on an AMD
+//! EPYC with the backbone in bfloat16, [`crate::compute`]). [`ConsensusConfig::off`] is the single forward.
 
 use serde::{Deserialize, Serialize};
 use terramesh_init::DepthMeasurement;
@@ -200,6 +201,11 @@ pub fn mirrored_back(mirrored: &TriMesh, like: &TriMesh, grid: usize) -> Result<
     }
     let v = (0..grid * grid).map(|i| MIRROR.point(mirrored.vertices[(i / grid) * grid + (grid - 1 - i % grid)])).collect();
     Ok(TriMesh::new(v, like.faces.clone())?)
+}
+
+/// The mesh the gate judges: the consensus mesh when there is one, else the refiner's own.
+pub fn judged<'a>(refined: &'a crate::Refined, consensus: Option<&'a Consensus>) -> &'a TriMesh {
+    consensus.map(|c| &c.mesh).unwrap_or_else(|| refined.mesh())
 }
 
 /// Combines the keyframe's refined mesh with the mirrored run's (`mirrored_refined`, over the mirrored

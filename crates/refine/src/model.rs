@@ -116,7 +116,7 @@ struct Frozen {
 }
 
 impl Frozen {
-    fn new(backbone: &ResNet18, stages: &[Stage], hidden: i64) -> Self {
+    fn new(backbone: &ResNet18, stages: &[Stage], hidden: i64, kind: Kind) -> Self {
         let _guard = tch::no_grad_guard();
         let mut first = 0;
         let project = STAGE_CHANNELS
@@ -124,20 +124,24 @@ impl Frozen {
             .map(|&c| {
                 let slices: Vec<Tensor> = stages.iter().map(|s| s.reduce.ws.detach().narrow(1, first, c)).collect();
                 first += c;
-                Tensor::cat(&slices, 0).view([-1, c, 1, 1]).contiguous()
+                Tensor::cat(&slices, 0).view([-1, c, 1, 1]).to_kind(kind).contiguous()
             })
             .collect();
         let bias = stages
             .iter()
             .map(|s| s.reduce.bs.as_ref().map(|b| b.detach().copy()).unwrap_or_else(|| s.reduce.ws.zeros_like().select(1, 0)))
             .collect();
-        Self { backbone: FrozenResNet18::new(backbone), project, bias, hidden }
+        Self { backbone: FrozenResNet18::new(backbone, kind), project, bias, hidden }
     }
 
-    /// The backbone's maps projected for every stage: per map `[batch, stages * hidden, H_l, W_l]`.
+    /// The backbone's maps projected for every stage (computed in the backbone's kind, returned in
+    /// f32): per map `[batch, stages * hidden, H_l, W_l]`.
     fn projected(&self, images: &Tensor) -> Vec<Tensor> {
         let maps = self.backbone.forward(images);
-        maps.iter().zip(&self.project).map(|(m, w)| m.conv2d(w, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)).collect()
+        maps.iter()
+            .zip(&self.project)
+            .map(|(m, w)| m.conv2d(w, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1).to_kind(Kind::Float))
+            .collect()
     }
 
     /// Stage `stage`'s reduce layer on the sampled features, before its ReLU: `[batch, vertices, hidden]`.
@@ -249,7 +253,18 @@ impl RefinerNet {
     /// rounding, faster). Weights changed afterwards are not seen until `freeze` is called again;
     /// `forward(_, true)` always runs the trainable backbone.
     pub fn freeze(&mut self) {
-        self.frozen = Some(Frozen::new(&self.backbone, &self.stages, self.config.hidden));
+        self.freeze_in(Kind::Float);
+    }
+
+    /// [`RefinerNet::freeze`] with the backbone and its projections computed in `kind` (`Kind::Float`,
+    /// or `Kind::BFloat16`: [`crate::compute`]); sampling and graph convolutions stay f32.
+    pub fn freeze_in(&mut self, kind: Kind) {
+        self.frozen = Some(Frozen::new(&self.backbone, &self.stages, self.config.hidden, kind));
+    }
+
+    /// The kind the frozen backbone runs in; `None` when not frozen.
+    pub fn frozen_kind(&self) -> Option<Kind> {
+        self.frozen.as_ref().map(|f| f.backbone.kind())
     }
 
     /// Whether [`RefinerNet::freeze`] was called.

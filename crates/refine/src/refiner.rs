@@ -10,6 +10,7 @@ use terramesh_init::{InitConfig, Initializer};
 use terramesh_mesh::TriMesh;
 
 use crate::checkpoint::{self, CheckpointMeta, Precision, TrainingInfo};
+use crate::compute::ComputePrecision;
 use crate::config::{ModelConfig, Offsets};
 use crate::consensus::{self, Consensus, ConsensusConfig, ConsensusMode, MirroredKeyframe};
 use crate::gate::{self, GateConfig, GateReport};
@@ -59,6 +60,8 @@ pub struct Refiner {
     training: Option<TrainingInfo>,
     gate: GateConfig,
     consensus: ConsensusConfig,
+    /// The arithmetic [`Refiner::freeze`] gives the backbone.
+    precision: ComputePrecision,
     /// The initialisers of the mirrored keyframes, per mirrored camera (their factorisations reused).
     mirrored_initialisers: Mutex<HashMap<train::CameraKey, Initializer>>,
 }
@@ -79,12 +82,14 @@ impl Refiner {
             training: None,
             gate: GateConfig::default(),
             consensus: ConsensusConfig::default(),
+            precision: ComputePrecision::default(),
             mirrored_initialisers: Mutex::new(HashMap::new()),
         })
     }
 
     /// Loads a checkpoint (`NAME.safetensors` + `NAME.json`; either path or the stem) onto `device`,
-    /// in f32 whatever the stored precision.
+    /// in f32 whatever the stored precision, frozen with [`ComputePrecision::Auto`] (bfloat16 backbone on
+    /// a CPU with native bfloat16, else f32; [`Refiner::with_precision`]).
     pub fn load(path: &Path, device: Device) -> Result<Self> {
         let (weights, json) = checkpoint::checkpoint_paths(path);
         let meta = CheckpointMeta::read(&json)?;
@@ -95,12 +100,30 @@ impl Refiner {
         Ok(refiner)
     }
 
-    /// Freezes the weights for inference ([`RefinerNet::freeze`]: batch norms folded into the
-    /// convolutions, channels-last; the same meshes up to float rounding, a faster forward). A loaded
-    /// refiner is frozen already; weights changed afterwards through [`Refiner::var_store`] are not
-    /// seen until this is called again.
+    /// Freezes the weights for inference ([`RefinerNet::freeze_in`]: batch norms folded into the
+    /// convolutions, channels-last, the backbone in the refiner's [`Refiner::precision`]; the same meshes
+    /// up to float rounding, a faster forward). A loaded refiner is frozen already; weights changed
+    /// afterwards through [`Refiner::var_store`] are not seen until this is called again.
     pub fn freeze(&mut self) {
-        self.net.freeze();
+        self.net.freeze_in(self.precision.kind_on(self.device()));
+    }
+
+    /// The same model frozen ([`Refiner::freeze`]) with its backbone in `precision`
+    /// ([`crate::compute`]).
+    pub fn with_precision(mut self, precision: ComputePrecision) -> Self {
+        self.precision = precision;
+        self.freeze();
+        self
+    }
+
+    /// The arithmetic asked for the backbone ([`Refiner::with_precision`]).
+    pub fn precision(&self) -> ComputePrecision {
+        self.precision
+    }
+
+    /// The kind the backbone runs in now: the frozen one's, else f32 (the trainable network).
+    pub fn backbone_kind(&self) -> tch::Kind {
+        self.net.frozen_kind().unwrap_or(tch::Kind::Float)
     }
 
     /// Writes the checkpoint `path` (both files, atomically; the JSON last) with weights in `precision`.
@@ -191,7 +214,7 @@ impl Refiner {
     /// `input.initial` was fitted with).
     pub fn refine_gated_with(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<Gated> {
         let (refined, consensus) = self.refine_with_consensus(input, init)?;
-        let judged = consensus.as_ref().map(|c| &c.mesh).unwrap_or_else(|| refined.mesh());
+        let judged = consensus::judged(&refined, consensus.as_ref());
         let (mesh, report) = gate::gate(input.initial, judged, input.camera, self.config().grid, input.sparse, &self.gate)?;
         Ok(Gated { refined, consensus, mesh, report })
     }

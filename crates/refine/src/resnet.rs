@@ -3,7 +3,7 @@
 //! channel count and the four stages' feature maps returned instead of class scores (paper eq. (9)).
 
 use tch::nn::{self, ModuleT};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 fn conv(p: nn::Path<'_>, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64) -> nn::Conv2D {
     nn::conv2d(p, c_in, c_out, k, nn::ConvConfig { stride, padding, bias: false, ..Default::default() })
@@ -106,7 +106,8 @@ fn channels_last(t: &Tensor) -> Tensor {
 }
 
 /// A convolution with the inference-mode batch norm after it folded in: w' = w γ / sqrt(σ² + ε),
-/// b' = β - μ γ / sqrt(σ² + ε), the weights channels-last.
+/// b' = β - μ γ / sqrt(σ² + ε) (folded in f32, then stored in the backbone's kind), the weights
+/// channels-last.
 #[derive(Debug)]
 struct Folded {
     w: Tensor,
@@ -116,14 +117,14 @@ struct Folded {
 }
 
 impl Folded {
-    fn new(conv: &nn::Conv2D, bn: &nn::BatchNorm, stride: i64, padding: i64) -> Self {
+    fn new(conv: &nn::Conv2D, bn: &nn::BatchNorm, stride: i64, padding: i64, kind: Kind) -> Self {
         let _guard = tch::no_grad_guard();
         let gamma = bn.ws.as_ref().map(|w| w.detach().copy()).unwrap_or_else(|| bn.running_var.ones_like());
         let beta = bn.bs.as_ref().map(|b| b.detach().copy()).unwrap_or_else(|| bn.running_mean.zeros_like());
         let scale = gamma / (&bn.running_var + BN_EPS).sqrt();
         let w = conv.ws.detach() * scale.view([-1, 1, 1, 1]);
         let b = beta - &bn.running_mean * &scale;
-        Self { w: channels_last(&w), b, stride, padding }
+        Self { w: channels_last(&w.to_kind(kind)), b: b.to_kind(kind), stride, padding }
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
@@ -140,17 +141,19 @@ struct FrozenBlock {
 
 /// [`ResNet18`] for inference only: every batch norm folded into its convolution and the weights laid
 /// out channels-last; the same feature maps as `ResNet18::forward(_, false)` up to float rounding, about
-/// a fifth faster on the CPU (docs/BENCHMARKS.md). It copies the weights: a later change to them (training)
-/// needs a new one.
+/// a fifth faster on the CPU (docs/BENCHMARKS.md), in f32 or bfloat16 ([`crate::compute`]). It copies the
+/// weights: a later change to them (training) needs a new one.
 #[derive(Debug)]
 pub struct FrozenResNet18 {
     conv1: Folded,
     layers: Vec<Vec<FrozenBlock>>,
+    kind: Kind,
 }
 
 impl FrozenResNet18 {
-    /// Freezes `net`'s current weights and batch-norm statistics.
-    pub fn new(net: &ResNet18) -> Self {
+    /// Freezes `net`'s current weights and batch-norm statistics, to run in `kind` (`Kind::Float` or
+    /// `Kind::BFloat16`).
+    pub fn new(net: &ResNet18, kind: Kind) -> Self {
         let layers = net
             .layers
             .iter()
@@ -158,20 +161,25 @@ impl FrozenResNet18 {
                 blocks
                     .iter()
                     .map(|b| FrozenBlock {
-                        conv1: Folded::new(&b.conv1, &b.bn1, b.stride, 1),
-                        conv2: Folded::new(&b.conv2, &b.bn2, 1, 1),
-                        downsample: b.downsample.as_ref().map(|(c, n)| Folded::new(c, n, b.stride, 0)),
+                        conv1: Folded::new(&b.conv1, &b.bn1, b.stride, 1, kind),
+                        conv2: Folded::new(&b.conv2, &b.bn2, 1, 1, kind),
+                        downsample: b.downsample.as_ref().map(|(c, n)| Folded::new(c, n, b.stride, 0, kind)),
                     })
                     .collect()
             })
             .collect();
-        Self { conv1: Folded::new(&net.conv1, &net.bn1, 2, 3), layers }
+        Self { conv1: Folded::new(&net.conv1, &net.bn1, 2, 3, kind), layers, kind }
+    }
+
+    /// The kind its convolutions run in.
+    pub fn kind(&self) -> Kind {
+        self.kind
     }
 
     /// As [`ResNet18::forward`] in inference mode (call under `tch::no_grad`); the maps come back
-    /// channels-last.
+    /// channels-last, in [`FrozenResNet18::kind`].
     pub fn forward(&self, images: &Tensor) -> [Tensor; 4] {
-        let mut x = self.conv1.forward(&channels_last(images)).relu_().max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
+        let mut x = self.conv1.forward(&channels_last(&images.to_kind(self.kind))).relu_().max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         let mut out: Vec<Tensor> = Vec::with_capacity(4);
         for blocks in &self.layers {
             for b in blocks {
@@ -192,7 +200,7 @@ impl FrozenResNet18 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Device, Kind};
+    use tch::Device;
 
     #[test]
     fn the_frozen_backbone_gives_the_inference_mode_maps() {
@@ -211,7 +219,7 @@ mod tests {
         }
         let x = Tensor::randn([2, 5, 64, 96], (Kind::Float, Device::Cpu));
         let want = net.forward(&x, false);
-        let got = FrozenResNet18::new(&net).forward(&x);
+        let got = FrozenResNet18::new(&net, Kind::Float).forward(&x);
         for (w, g) in want.iter().zip(&got) {
             assert_eq!(w.size(), g.size());
             let scale = w.abs().max().double_value(&[]);
@@ -219,11 +227,33 @@ mod tests {
             assert!(scale > 0.1 && err <= 1e-4 * scale, "max error {err} at scale {scale}");
         }
         // Frozen means a copy: changing the net afterwards leaves the frozen maps alone.
-        let frozen = FrozenResNet18::new(&net);
+        let frozen = FrozenResNet18::new(&net, Kind::Float);
         let before = frozen.forward(&x)[3].copy();
         for (_, mut t) in vs.variables() {
             t.copy_(&t.zeros_like());
         }
         assert_eq!(frozen.forward(&x)[3], before);
+    }
+
+    #[test]
+    fn the_bfloat16_backbone_gives_the_f32_maps_to_its_precision() {
+        let _guard = tch::no_grad_guard();
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = ResNet18::new(&vs.root(), 4);
+        let x = Tensor::randn([1, 4, 64, 64], (Kind::Float, Device::Cpu));
+        let want = FrozenResNet18::new(&net, Kind::Float).forward(&x);
+        let half = FrozenResNet18::new(&net, Kind::BFloat16);
+        assert_eq!(half.kind(), Kind::BFloat16);
+        for (w, g) in want.iter().zip(&half.forward(&x)) {
+            assert_eq!(g.kind(), Kind::BFloat16);
+            let g = g.to_kind(Kind::Float);
+            // Relative to the map's spread: bfloat16 keeps 8 mantissa bits, so about 0.4 % per value,
+            // growing a little through the 17 convolutions.
+            let spread = w.std(false).double_value(&[]);
+            let err = (w - &g).abs().mean(Kind::Float).double_value(&[]);
+            assert!(spread > 0.0 && err < 0.03 * spread, "mean error {err} against a spread of {spread}");
+            assert!(err > 0.0, "bfloat16 arithmetic rounds: the maps cannot be bit-equal");
+        }
     }
 }

@@ -13,7 +13,7 @@ use terramesh_data::Dataset;
 use terramesh_refine::train::{prepare_sample, refine_samples, score};
 use terramesh_init::{DepthMeasurement, Initializer};
 use terramesh_mesh::GridMesh;
-use terramesh_refine::{ConsensusConfig, ConsensusMode, RefineInput, Refiner, bundled_model, consensus};
+use terramesh_refine::{ComputePrecision, ConsensusConfig, ConsensusMode, RefineInput, Refiner, bundled_model, consensus};
 
 #[test]
 fn bundled_model_refines_held_out_keyframes_below_their_initial_l2() {
@@ -49,8 +49,8 @@ fn the_frozen_inference_path_gives_the_trainable_networks_meshes() {
     tch::set_num_threads(2);
     // A loaded refiner runs frozen (batch norms folded, channels-last, the reduce layers moved before
     // the sampling); the same weights in the trainable network give the same meshes up to rounding.
-    let frozen = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
-    assert!(frozen.net().is_frozen());
+    let frozen = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_precision(ComputePrecision::F32);
+    assert!(frozen.net().is_frozen() && frozen.backbone_kind() == tch::Kind::Float);
     let (weights, _) = terramesh_refine::checkpoint::checkpoint_paths(&bundled_model());
     let plain = Refiner::new(*frozen.config(), Device::Cpu, 0).unwrap();
     terramesh_refine::checkpoint::load_into(plain.var_store(), terramesh_refine::checkpoint::read_tensors(&weights).unwrap(), &weights).unwrap();
@@ -74,6 +74,47 @@ fn the_frozen_inference_path_gives_the_trainable_networks_meshes() {
     }
     assert!(moved > 0.05, "the model moves vertices (max {moved} m), so the comparison means something");
     assert!(worst < 1e-5, "frozen and trainable meshes differ by {worst} of the depth");
+}
+
+#[test]
+fn the_bfloat16_backbone_gives_the_f32_meshes_to_a_small_share_of_the_offsets() {
+    // What `ComputePrecision::Auto` picks on a CPU with native bfloat16 (every command's default there):
+    // the backbone and its projections in bfloat16, the rest in f32. Its meshes must stay within a small
+    // share of the refiner's own offsets of the f32 ones, and score the same l2 on the fixtures.
+    tch::set_num_threads(2);
+    let f32 = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_precision(ComputePrecision::F32);
+    let bf16 = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_precision(ComputePrecision::Bf16);
+    assert_eq!(bf16.backbone_kind(), tch::Kind::BFloat16);
+    assert_eq!(bf16.precision(), ComputePrecision::Bf16);
+    let auto = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
+    assert_eq!(auto.precision(), ComputePrecision::Auto);
+    let want = if terramesh_refine::compute::cpu_has_native_bf16() { tch::Kind::BFloat16 } else { tch::Kind::Float };
+    assert_eq!(auto.backbone_kind(), want, "Auto follows the CPU");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("test_data/keyframes");
+    let dataset = Dataset::open(&root, 100.0).unwrap();
+    let mut cache = HashMap::new();
+    let mut samples = Vec::new();
+    for seq in dataset.sequences("test").unwrap() {
+        for id in seq.frame_ids().unwrap() {
+            samples.push(prepare_sample(f32.config(), &seq.sample(&id, 1000, true).unwrap(), &mut cache).unwrap());
+        }
+    }
+    let a = refine_samples(&f32, &samples, 4).unwrap();
+    let b = refine_samples(&bf16, &samples, 4).unwrap();
+    let (mut gap, mut offset, mut worst) = (0f64, 0f64, 0f64);
+    for ((ma, mb), s) in a.iter().zip(&b).zip(&samples) {
+        for ((va, vb), v0) in ma.vertices.iter().zip(&mb.vertices).zip(&s.truth.initial.vertices) {
+            gap += (*va - *vb).length();
+            offset += (*va - *v0).length();
+            worst = worst.max((*va - *vb).length() / v0.z);
+        }
+    }
+    let l2_f32 = score(&samples, &a).unwrap().l2;
+    let l2_bf16 = score(&samples, &b).unwrap().l2;
+    eprintln!("bf16 against f32: mean vertex gap {:.2} % of the mean offset, worst {worst:.2e} of the depth; l2 {l2_bf16:.4} against {l2_f32:.4} m", 100.0 * gap / offset);
+    assert!(offset > 0.0 && gap < 0.05 * offset, "bf16 meshes {gap} m from f32 over offsets of {offset} m");
+    assert!(worst < 1e-2, "a bf16 vertex {worst} of its depth from the f32 one");
+    assert!((l2_bf16 - l2_f32).abs() < 0.01 * l2_f32, "l2 {l2_bf16} (bf16) against {l2_f32} (f32)");
 }
 
 #[test]

@@ -267,9 +267,9 @@ fn columns(a: &BenchArgs, ours: &SharedRefiner, device: Device, notes: &mut Vec<
     let mut out = vec![Column { key: "sdtri".into(), group: "", label: "SD-tri".into(), kind: Kind::Sdtri }];
     // Read once: a guard held by a temporary lives to the end of its statement, and a second lock in
     // the same statement would wait on it for ever.
-    let (gate, consensus) = {
+    let (gate, consensus, precision) = {
         let r = ours.lock();
-        (*r.gate(), *r.consensus())
+        (*r.gate(), *r.consensus(), r.precision())
     };
     for (grid, group) in [(24usize, "576 v:"), (32, "1024 v:")] {
         out.push(Column {
@@ -286,7 +286,8 @@ fn columns(a: &BenchArgs, ours: &SharedRefiner, device: Device, notes: &mut Vec<
                     Refiner::load(p, device)
                         .with_context(|| format!("loading the variant {}", p.display()))?
                         .with_gate(gate)?
-                        .with_consensus(consensus)?,
+                        .with_consensus(consensus)?
+                        .with_precision(precision),
                 ),
                 _ => None,
             };
@@ -736,7 +737,7 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
     let prepared = ours.prepare(&input)?;
     push(stage(
         "refine_forward_cpu",
-        &format!("refine forward, shipped model ({} px backbone), CPU", ours.config().backbone_px),
+        &format!("refine forward, shipped model ({} px backbone, {}), CPU", ours.config().backbone_px, ours.backbone_precision()),
         Some(150.0),
         time_runs(secs, || Ok(ours.forward_prepared(&[&prepared]).map(|_| ())?))?,
     ));
@@ -774,8 +775,12 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
     let consensus = ours.lock().consensus().mode;
     push(stage(
         "keyframe_total",
-        &format!("whole keyframe: robust init + prepare + refine (consensus {consensus}) + gate + map update, CPU"),
-        Some(250.0),
+        &format!(
+            "whole keyframe: robust init + prepare + refine (consensus {consensus}, {} backbone) + gate + map update, CPU",
+            ours.backbone_precision()
+        ),
+        // DESIGN.md's whole-keyframe budget (a drone takes a keyframe about every second).
+        Some(100.0),
         time_runs(secs, || {
             let initial = init.initialize(&sparse, &InitConfig::default())?.mesh;
             let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &sparse };

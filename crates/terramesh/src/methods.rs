@@ -178,11 +178,17 @@ pub struct ModelArgs {
     /// Mirror consensus before the gate: `mirror` refines each keyframe a second time mirrored
     /// left-right (in the same batch) and keeps each vertex's averaged offset where the two runs agree,
     /// less of it where they disagree by more than half the move, none from the whole move (a judge of a
-    /// move's direction, which the sparse depths cannot give; about 2.1x the refiner's time); `off` runs
+    /// move's direction, which the sparse depths cannot give; about twice the refiner's time); `off` runs
     /// the refiner once (`bench`: every refiner column alike; `off` with `--gate off` gives the paper's
     /// Table I; docs/MODEL.md).
     #[arg(long, default_value = "mirror", value_name = "MODE")]
     pub consensus: terramesh_refine::ConsensusMode,
+    /// Arithmetic of the refiner's ResNet-18 backbone: `auto` runs it in bfloat16 on a CPU with native
+    /// bfloat16 dot products (x86 AVX512-BF16: AMD Zen 4 and later, Intel Cooper Lake and Sapphire Rapids
+    /// and later; about 1.5x the forward's speed, the meshes within 1 % of the offsets of f32's) and in f32
+    /// elsewhere and on CUDA; `f32` always; `bf16` always (slow where the CPU emulates it).
+    #[arg(long, default_value = "auto", value_name = "P")]
+    pub precision: terramesh_refine::ComputePrecision,
 }
 
 /// `--device` values.
@@ -221,6 +227,7 @@ impl ModelArgs {
             gate: self.gate,
             gate_tolerance: self.gate_tolerance,
             consensus: self.consensus,
+            precision: self.precision,
         }
     }
 

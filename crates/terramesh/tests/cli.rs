@@ -264,6 +264,21 @@ fn reconstruct_with_an_image_refines_with_the_bundled_model() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("tolerance") && stderr.lines().count() == 1, "{stderr}");
     assert!(!bad.exists());
+    // The backbone's arithmetic: the note names it, f32 and bf16 give different meshes, the default is
+    // whichever of them this CPU runs (`auto`), and a name that is not one is refused.
+    let (o32, f32) = gated(&["--precision", "f32"], "p-f32.ply");
+    let (o16, bf16) = gated(&["--precision", "bf16"], "p-bf16.ply");
+    for (o, name) in [(&o32, "f32"), (&o16, "bf16")] {
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success() && stderr.contains(&format!("({name} backbone)")), "{stderr}");
+    }
+    assert_ne!(read(&f32), read(&bf16));
+    let auto = if terramesh_refine::compute::cpu_has_native_bf16() { &bf16 } else { &f32 };
+    assert_eq!(read(&default), read(auto));
+    let (o, bad) = gated(&["--precision", "half"], "p-bad.ply");
+    assert_eq!(o.status.code(), Some(2), "clap refuses an unknown value");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("auto, f32, bf16"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!bad.exists());
 }
 
 /// Every error names its cause once: no library message repeats the error it wraps, and the CLI's

@@ -65,7 +65,8 @@ class Refiner:
     do-no-harm gate (gate="per-vertex", "global" or "off"; gate_tolerance: its tolerance in noise units,
     None for the default 1), as every terramesh command's does, after the mirror consensus
     (consensus="mirror": each keyframe also refined mirrored left-right, offsets kept where the two runs
-    agree, about 2.1x the time; "off": one forward)."""
+    agree, about twice the time; "off": one forward). precision: the backbone's arithmetic, "auto" (bfloat16
+    on a CPU with native bfloat16, else f32), "f32" or "bf16"."""
 
     def __init__(
         self,
@@ -74,10 +75,14 @@ class Refiner:
         gate: Literal["per-vertex", "global", "off"] = "per-vertex",
         gate_tolerance: float | None = None,
         consensus: Literal["mirror", "off"] = "mirror",
+        precision: Literal["auto", "f32", "bf16"] = "auto",
     ) -> None: ...
     @property
     def grid(self) -> int:
         """Grid vertices per side of the meshes this model refines."""
+    @property
+    def backbone_precision(self) -> Literal["f32", "bf16"]:
+        """The arithmetic the backbone runs in (what precision resolved to)."""
     def refine(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> F64:
         """rgb (H, W, 3) uint8, sparse (H, W) float64 metres, V (grid**2, 3) float64 -> V (grid**2, 3) float64."""
 
