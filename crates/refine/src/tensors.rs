@@ -175,8 +175,16 @@ pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Prepared
         data[base * pixels..(base + 1) * pixels].iter_mut().zip(&gx).for_each(|(d, g)| *d = (gain * g) as f32);
         data[(base + 1) * pixels..(base + 2) * pixels].iter_mut().zip(&gy).for_each(|(d, g)| *d = (gain * g) as f32);
     }
-    let full = Tensor::from_slice(&data).view([1, channels as i64, h as i64, w as i64]);
-    let mut image = resample(&full, config.backbone_px)?.squeeze_dim(0);
+    let side = config.backbone_px as usize;
+    let mut image = match area_average(&data, channels, h, w, side) {
+        // An integer factor (512 -> 256, the shipped model's): the block average in place, without the
+        // full-resolution tensor (a third of the preparation's time in libtorch's pooling and the copy).
+        Some(pooled) => Tensor::from_slice(&pooled).view([channels as i64, side as i64, side as i64]),
+        None => {
+            let full = Tensor::from_slice(&data).view([1, channels as i64, h as i64, w as i64]);
+            resample(&full, config.backbone_px)?.squeeze_dim(0)
+        }
+    };
     let residuals = if extra.sparse_residual || extra.vertex_residuals {
         sparse_residuals(config, input, &rho, scale_m)
     } else {
@@ -278,6 +286,31 @@ pub fn luminance_gradients(rgb: &[[u8; 3]], w: usize, h: usize) -> (Vec<f64>, Ve
     (gx, gy)
 }
 
+/// `channels` planes of `h x w` (row-major, one after the other) averaged over `k x k` blocks to
+/// `side x side` when both sides are `side` times an integer `k > 1` ([`resample`]'s area average, row-major
+/// within each block); `None` for any other size.
+fn area_average(data: &[f32], channels: usize, h: usize, w: usize, side: usize) -> Option<Vec<f32>> {
+    if side == 0 || h % side != 0 || w % side != 0 || h / side != w / side || h == side {
+        return None;
+    }
+    let k = h / side;
+    let inv = 1.0 / (k * k) as f32;
+    let mut out = vec![0f32; channels * side * side];
+    for (plane, pooled) in data.chunks_exact(h * w).zip(out.chunks_exact_mut(side * side)) {
+        for (r, row_out) in pooled.chunks_exact_mut(side).enumerate() {
+            for (c, o) in row_out.iter_mut().enumerate() {
+                let mut sum = 0f32;
+                for dr in 0..k {
+                    let start = (r * k + dr) * w + c * k;
+                    sum += plane[start..start + k].iter().sum::<f32>();
+                }
+                *o = sum * inv;
+            }
+        }
+    }
+    Some(out)
+}
+
 /// Resamples `[1, C, H, W]` to `[1, C, side, side]` keeping pixel-centre alignment: an exact area
 /// average when both sides divide by `side`, bilinear (align_corners = false) otherwise.
 fn resample(image: &Tensor, side: i64) -> Result<Tensor> {
@@ -355,6 +388,23 @@ mod tests {
         }
         let (gx, gy) = luminance_gradients(&[[7, 7, 7]; 12], 4, 3);
         assert!(gx.iter().chain(&gy).all(|g| *g == 0.0));
+    }
+
+    #[test]
+    fn the_block_average_in_place_equals_the_tensor_resample() {
+        let (c, h, w) = (3usize, 12usize, 12usize);
+        let data: Vec<f32> = (0..c * h * w).map(|i| ((i * 7919) % 1000) as f32 / 37.0).collect();
+        let full = Tensor::from_slice(&data).view([1, c as i64, h as i64, w as i64]);
+        for side in [6usize, 4, 3, 1] {
+            let ours = area_average(&data, c, h, w, side).unwrap();
+            let theirs = Vec::<f32>::try_from(resample(&full, side as i64).unwrap().view([-1])).unwrap();
+            assert_eq!(ours.len(), theirs.len());
+            let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(worst < 1e-4, "side {side}: {worst}");
+        }
+        // Not an integer factor, not a downsampling, not square blocks: the tensor path.
+        assert!(area_average(&data, c, h, w, 5).is_none() && area_average(&data, c, h, w, 12).is_none());
+        assert!(area_average(&data[..c * 12 * 6], c, 12, 6, 3).is_none());
     }
 
     #[test]
