@@ -1,0 +1,135 @@
+"""The refiner on sparse depths made the way issue 19's real-data check makes them: 1000 image corners
+(Shi-Tomasi: the smaller eigenvalue of the 5 x 5 structure tensor of the luminance, at least 5 px apart),
+each given the ground-truth depth at its pixel with structured SfM-like errors (DESIGN.md "Real data": by
+distance to a depth edge of > 0.5 m per pixel, 0-2 / 2-5 / 5-10 / > 10 px, 28 / 20 / 18 / 7 % outliers of
+5-36 %, 91 % of them behind the surface, and median relative errors of 1.5 / 0.9 / 0.56 / 0.21 % on the
+rest), instead of the dataset's COLMAP points. Every keyframe of the split through the library's default
+path (robust initialiser, refiner with the mirror consensus and the gate), beside SD-tri, the refiner
+ungated and the same keyframes with the dataset's own noisy COLMAP points. Usage:
+
+    python crates/python/examples/corner_probe.py DATASET_ROOT [--split test-xd] [--seed 0] [--exact]
+        [--points 1000] [--depth-scale 100]
+
+Prints one line of mean l2 (metres) and one JSON line. Keyframes with no registered SfM pose (no COLMAP
+points to compare with) are left out.
+"""
+
+import argparse
+import json
+
+import numpy as np
+import terramesh as tm
+
+# (distance to a depth edge below, outlier share, median relative error of the inliers)
+BANDS = [(2, 0.28, 0.015), (5, 0.20, 0.009), (10, 0.18, 0.0056), (np.inf, 0.07, 0.0021)]
+
+
+def box_sum(a, r):
+    """Sum over the (2 r + 1)^2 window around each pixel, edges replicated."""
+    c = np.cumsum(np.cumsum(np.pad(a, ((r + 1, r), (r + 1, r)), mode="edge"), 0), 1)
+    return c[2 * r + 1:, 2 * r + 1:] - c[:-2 * r - 1, 2 * r + 1:] - c[2 * r + 1:, :-2 * r - 1] + c[:-2 * r - 1, :-2 * r - 1]
+
+
+def corners(rgb, n, min_dist=5):
+    """Row, column of the n strongest Shi-Tomasi corners of rgb (H, W, 3) uint8, at least min_dist apart."""
+    g = rgb.astype(np.float64) @ [0.299, 0.587, 0.114] / 255.0
+    p = np.pad(g, 1, mode="edge")
+    gx = (p[:-2, 2:] + 2 * p[1:-1, 2:] + p[2:, 2:]) - (p[:-2, :-2] + 2 * p[1:-1, :-2] + p[2:, :-2])
+    gy = (p[2:, :-2] + 2 * p[2:, 1:-1] + p[2:, 2:]) - (p[:-2, :-2] + 2 * p[:-2, 1:-1] + p[:-2, 2:])
+    a, b, c = box_sum(gx * gx, 2), box_sum(gx * gy, 2), box_sum(gy * gy, 2)
+    response = (a + c) / 2 - np.sqrt(((a - c) / 2) ** 2 + b ** 2)
+    h, w = g.shape
+    taken = np.zeros((h, w), bool)
+    out = []
+    for i in np.argsort(-response, axis=None, kind="stable"):
+        r, col = divmod(int(i), w)
+        if response[r, col] <= 0 or len(out) == n:
+            break
+        if not taken[r, col]:
+            out.append((r, col))
+            taken[max(0, r - min_dist):r + min_dist + 1, max(0, col - min_dist):col + min_dist + 1] = True
+    return out
+
+
+def edge_distance(depth, limit=11):
+    """Pixels (4-connected steps, capped at limit) to the nearest pixel whose depth steps > 0.5 m to a neighbour."""
+    h, w = depth.shape
+    d = np.pad(depth, 1, mode="edge")
+    edge = np.zeros((h, w), bool)
+    for dr, dc in [(0, 1), (1, 0), (0, -1), (-1, 0)]:
+        edge |= np.abs(depth - d[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]) > 0.5
+    dist = np.full((h, w), float(limit))
+    reached = edge
+    for k in range(limit):
+        dist[reached & (dist == limit)] = k
+        p = np.pad(reached, 1)
+        reached = reached | p[:-2, 1:-1] | p[2:, 1:-1] | p[1:-1, :-2] | p[1:-1, 2:]
+    return dist
+
+
+def corner_depths(rgb, depth, n, rng, exact):
+    """Sparse depth image (H, W) float64 metres: the ground truth at n corners, with SfM-like errors unless exact."""
+    to_edge = edge_distance(depth)
+    sparse = np.zeros_like(depth)
+    for r, c in corners(rgb, n):
+        z = depth[r, c]
+        if z <= 0:
+            continue
+        _, outliers, median = next(b for b in BANDS if to_edge[r, c] < b[0])
+        if exact:
+            rel = 0.0
+        elif rng.random() < outliers:
+            rel = rng.uniform(0.05, 0.36) * (1.0 if rng.random() < 0.91 else -1.0)
+        else:
+            rel = rng.normal(0.0, median / 0.6745)
+        sparse[r, c] = z * (1.0 + rel)
+    return sparse
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("data")
+    ap.add_argument("--split", default="test-xd")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--points", type=int, default=1000)
+    ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error")
+    ap.add_argument("--depth-scale", type=float, default=100.0)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    gated, ungated = tm.Refiner(device="cpu"), tm.Refiner(device="cpu", gate="off")
+    rows = []
+    for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
+        for fid in seq.ids():
+            kf = seq.keyframe(fid, points=args.points, noisy=True)
+            rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
+            sparse = corner_depths(rgb, depth, args.points, rng, args.exact)
+            if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:
+                continue
+            l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]
+            v0, f = tm.initialize(sparse, cam, grid=gated.grid)
+            vs, fs = tm.sd_tri(sparse, cam)
+            w0, _ = tm.initialize(colmap, cam, grid=gated.grid)
+            rows.append([
+                l2(v0, f), l2(gated.refine(rgb, sparse, cam, v0), f), l2(ungated.refine(rgb, sparse, cam, v0), f), l2(vs, fs),
+                l2(w0, f), l2(gated.refine(rgb, colmap, cam, w0), f),
+            ])
+    r = np.array(rows)
+    m = r.mean(0)
+    pct = lambda a, b: 100.0 * (a / b - 1.0)
+    summary = {
+        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "precision": gated.backbone_precision,
+        "init": m[0], "refined_gated": m[1], "refined_ungated": m[2], "sdtri": m[3],
+        "harmed_gated": float(np.mean(r[:, 1] > 1.05 * r[:, 0])), "harmed_ungated": float(np.mean(r[:, 2] > 1.05 * r[:, 0])),
+        "better_gated": int(np.sum(r[:, 1] < r[:, 0])), "colmap_init": m[4], "colmap_refined_gated": m[5],
+    }
+    print(
+        f"{len(r)} keyframes, corner depths{' (exact)' if args.exact else ''}: init {m[0]:.3f}, refined {m[1]:.3f} ({pct(m[1], m[0]):+.1f} %), "
+        f"ungated {m[2]:.3f} ({pct(m[2], m[0]):+.1f} %), SD-tri {m[3]:.3f}; harmed {100 * summary['harmed_gated']:.1f} % "
+        f"(ungated {100 * summary['harmed_ungated']:.1f} %), better than init {summary['better_gated']} of {len(r)} | "
+        f"COLMAP points: init {m[4]:.3f}, refined {m[5]:.3f} ({pct(m[5], m[4]):+.1f} %)"
+    )
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
