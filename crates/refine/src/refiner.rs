@@ -233,7 +233,8 @@ impl Refiner {
             Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine(input)?, None)),
             Err(e) => return Err(e),
         };
-        let mut both = self.refine_batch(&[*input, mirrored.input()])?;
+        let (own, other) = tensors::prepare_with_mirror(self.config(), input, &mirrored.input())?;
+        let mut both = self.refined_from(&[*input, mirrored.input()], &[&own, &other])?;
         let mirrored_refined = both.pop().expect("two inputs give two outputs");
         let refined = both.pop().expect("two inputs give two outputs");
         let along_ray = self.config().offsets == Offsets::AlongRay;
@@ -259,7 +260,12 @@ impl Refiner {
     pub fn refine_batch(&self, inputs: &[RefineInput<'_>]) -> Result<Vec<Refined>> {
         let prepared = inputs.iter().map(|i| self.prepare(i)).collect::<Result<Vec<_>>>()?;
         let refs: Vec<&PreparedInput> = prepared.iter().collect();
-        let stages = self.forward_prepared(&refs)?;
+        self.refined_from(inputs, &refs)
+    }
+
+    /// One forward of `prepared` (prepared from `inputs`, in order), as meshes with the inputs' faces.
+    fn refined_from(&self, inputs: &[RefineInput<'_>], prepared: &[&PreparedInput]) -> Result<Vec<Refined>> {
+        let stages = self.forward_prepared(prepared)?;
         inputs
             .iter()
             .enumerate()

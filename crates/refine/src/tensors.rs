@@ -120,10 +120,33 @@ pub fn mean_depth(vertices: &[DVec3]) -> Result<f64> {
 /// `backbone_px` (area average for integer factors, antialiased bilinear with pixel-centre alignment
 /// otherwise).
 pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<PreparedInput> {
+    check_input(config, input)?;
+    prepare_from(config, input, image_planes(config, input)?)
+}
+
+/// [`prepare`] of a keyframe and of its mirror image ([`crate::consensus::MirroredKeyframe`]'s input):
+/// the mirror's RGB, EDT and gradient planes are the keyframe's mirrored (what [`prepare`] computes for
+/// it, to float rounding in the vertical gradient's sums), only what depends on its own initial mesh is
+/// computed again.
+pub fn prepare_with_mirror(config: &ModelConfig, input: &RefineInput<'_>, mirrored: &RefineInput<'_>) -> Result<(PreparedInput, PreparedInput)> {
+    check_input(config, input)?;
+    check_input(config, mirrored)?;
+    if (mirrored.camera.width, mirrored.camera.height) != (input.camera.width, input.camera.height) {
+        return Err(RefineError::BadInput(format!(
+            "a {} x {} mirror of a {} x {} keyframe",
+            mirrored.camera.width, mirrored.camera.height, input.camera.width, input.camera.height
+        )));
+    }
+    let planes = image_planes(config, input)?;
+    let flipped = planes.mirrored(config, input.camera.width as usize, input.camera.height as usize);
+    Ok((prepare_from(config, input, planes)?, prepare_from(config, mirrored, flipped)?))
+}
+
+/// The input's sizes against its camera and the model's grid.
+fn check_input(config: &ModelConfig, input: &RefineInput<'_>) -> Result<()> {
     let camera = input.camera;
     let (w, h) = (camera.width as usize, camera.height as usize);
-    let pixels = w * h;
-    if input.rgb.len() != pixels || input.sparse_mask.len() != pixels {
+    if input.rgb.len() != w * h || input.sparse_mask.len() != w * h {
         return Err(RefineError::BadInput(format!(
             "{} RGB pixels and {} mask pixels for a {w} x {h} camera",
             input.rgb.len(),
@@ -138,26 +161,30 @@ pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Prepared
             config.vertices()
         )));
     }
-    let scale_m = mean_depth(&input.initial.vertices)?;
-    let extra = config.extra;
+    Ok(())
+}
+
+/// A keyframe's full-resolution backbone planes that do not depend on its initial mesh: RGB, the EDT
+/// of the sparse mask, the luminance gradients, with the rendered-depth plane left zero; `planes * H * W`,
+/// row-major. The residual channel is built at the backbone's resolution after the resampling.
+struct ImagePlanes {
+    data: Vec<f32>,
+    planes: usize,
+}
+
+/// Index of the rendered-depth plane, when the model reads it.
+const RD_PLANE: usize = 3;
+
+fn image_planes(config: &ModelConfig, input: &RefineInput<'_>) -> Result<ImagePlanes> {
+    let camera = input.camera;
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let pixels = w * h;
     let base = config.channels.count() as usize;
-    // Full-resolution channels: the variant's, then the luminance gradients; the residual channel is
-    // built at the backbone's resolution and appended after the resampling.
-    let channels = base + 2 * usize::from(extra.image_gradients);
-    let mut data = vec![0f32; channels * pixels];
+    let planes = base + 2 * usize::from(config.extra.image_gradients);
+    let mut data = vec![0f32; planes * pixels];
     for (i, p) in input.rgb.iter().enumerate() {
         for c in 0..3 {
             data[c * pixels + i] = p[c] as f32 / 255.0;
-        }
-    }
-    let needs_rho = matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) || extra.sparse_residual || extra.vertex_residuals;
-    let rho = if needs_rho { terramesh_render::render_depth(input.initial, camera)? } else { Vec::new() };
-    if matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) {
-        let gain = config.normalisation.rd_gain;
-        for (i, &r) in rho.iter().enumerate() {
-            if r > 0.0 && r.is_finite() {
-                data[3 * pixels + i] = (gain * (r / scale_m - 1.0)) as f32;
-            }
         }
     }
     if config.channels == Channels::RgbRdEdt {
@@ -169,11 +196,49 @@ pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Prepared
             data[4 * pixels + i] = (e * factor).min(n.edt_clamp) as f32;
         }
     }
-    if extra.image_gradients {
+    if config.extra.image_gradients {
         let gain = config.normalisation.gradient_gain;
         let (gx, gy) = luminance_gradients(input.rgb, w, h);
         data[base * pixels..(base + 1) * pixels].iter_mut().zip(&gx).for_each(|(d, g)| *d = (gain * g) as f32);
         data[(base + 1) * pixels..(base + 2) * pixels].iter_mut().zip(&gy).for_each(|(d, g)| *d = (gain * g) as f32);
+    }
+    Ok(ImagePlanes { data, planes })
+}
+
+impl ImagePlanes {
+    /// The planes of the keyframe mirrored left-right: every row of every plane reversed, the horizontal
+    /// gradient negated (the Sobel x kernel is odd under the mirror, the y kernel even, the EDT of a
+    /// mirrored mask the mirrored EDT).
+    fn mirrored(&self, config: &ModelConfig, w: usize, h: usize) -> Self {
+        let gx_plane = config.extra.image_gradients.then(|| config.channels.count() as usize);
+        let mut data = vec![0f32; self.data.len()];
+        for (k, (from, to)) in self.data.chunks_exact(w * h).zip(data.chunks_exact_mut(w * h)).enumerate() {
+            let sign = if Some(k) == gx_plane { -1.0 } else { 1.0 };
+            for (row_from, row_to) in from.chunks_exact(w).zip(to.chunks_exact_mut(w)) {
+                row_to.iter_mut().zip(row_from.iter().rev()).for_each(|(t, f)| *t = sign * f);
+            }
+        }
+        Self { data, planes: self.planes }
+    }
+}
+
+/// [`prepare`] from the keyframe's image planes: the rendered depth of its initial mesh, the resampling,
+/// the residual inputs.
+fn prepare_from(config: &ModelConfig, input: &RefineInput<'_>, planes: ImagePlanes) -> Result<PreparedInput> {
+    let camera = input.camera;
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let pixels = w * h;
+    let scale_m = mean_depth(&input.initial.vertices)?;
+    let extra = config.extra;
+    let ImagePlanes { mut data, planes: channels } = planes;
+    let needs_rho = matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) || extra.sparse_residual || extra.vertex_residuals;
+    let rho = if needs_rho { terramesh_render::render_depth(input.initial, camera)? } else { Vec::new() };
+    if matches!(config.channels, Channels::RgbRd | Channels::RgbRdEdt) {
+        let gain = config.normalisation.rd_gain;
+        let plane = &mut data[RD_PLANE * pixels..(RD_PLANE + 1) * pixels];
+        for (d, &r) in plane.iter_mut().zip(&rho) {
+            *d = if r > 0.0 && r.is_finite() { (gain * (r / scale_m - 1.0)) as f32 } else { 0.0 };
+        }
     }
     let side = config.backbone_px as usize;
     let mut image = match area_average(&data, channels, h, w, side) {
@@ -290,7 +355,7 @@ pub fn luminance_gradients(rgb: &[[u8; 3]], w: usize, h: usize) -> (Vec<f64>, Ve
 /// `side x side` when both sides are `side` times an integer `k > 1` ([`resample`]'s area average, row-major
 /// within each block); `None` for any other size.
 fn area_average(data: &[f32], channels: usize, h: usize, w: usize, side: usize) -> Option<Vec<f32>> {
-    if side == 0 || h % side != 0 || w % side != 0 || h / side != w / side || h == side {
+    if side == 0 || !h.is_multiple_of(side) || !w.is_multiple_of(side) || h / side != w / side || h == side {
         return None;
     }
     let k = h / side;
@@ -388,6 +453,41 @@ mod tests {
         }
         let (gx, gy) = luminance_gradients(&[[7, 7, 7]; 12], 4, 3);
         assert!(gx.iter().chain(&gy).all(|g| *g == 0.0));
+    }
+
+    #[test]
+    fn the_mirror_prepared_from_the_keyframes_planes_equals_its_own_preparation() {
+        use terramesh_init::{DepthMeasurement, InitConfig, Initializer};
+        let config = ModelConfig::transfer();
+        let camera = Camera::new(128.0, 128.0, 60.0, 66.0, 128, 128).unwrap();
+        let rgb: Vec<[u8; 3]> = (0..128 * 128u32).map(|i| [(i * 37 % 251) as u8, (i * 11 % 199) as u8, (i / 128 * 2) as u8]).collect();
+        let sparse: Vec<DepthMeasurement> = (0..300usize)
+            .map(|k| DepthMeasurement::at_pixel(k * 53 % 128, k * 29 % 128, 55.0 + (k % 17) as f64 * 0.4))
+            .collect();
+        let mut mask = vec![false; 128 * 128];
+        sparse.iter().for_each(|m| mask[m.uv().y as usize * 128 + m.uv().x as usize] = true);
+        let grid = terramesh_mesh::GridMesh::new(config.grid, 128, 128).unwrap();
+        let initial = Initializer::new(grid.clone(), camera).unwrap().initialize(&sparse, &InitConfig::default()).unwrap().mesh;
+        let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &sparse };
+        let mirrored = crate::consensus::MirroredKeyframe::new(&input, |c, s| {
+            Ok(Initializer::new(terramesh_mesh::GridMesh::new(config.grid, 128, 128)?, *c)?.initialize(s, &InitConfig::default())?.mesh)
+        })
+        .unwrap();
+        let (own, other) = prepare_with_mirror(&config, &input, &mirrored.input()).unwrap();
+        let (want_own, want_other) = (prepare(&config, &input).unwrap(), prepare(&config, &mirrored.input()).unwrap());
+        for (got, want) in [(&own, &want_own), (&other, &want_other)] {
+            assert_eq!(got.image.size(), want.image.size());
+            let worst = (&got.image - &want.image).abs().max().double_value(&[]);
+            assert!(worst < 1e-6, "backbone input {worst} from the separate preparation");
+            assert_eq!(got.vertices_norm, want.vertices_norm);
+            assert_eq!(got.vertex_features, want.vertex_features);
+            assert_eq!((got.intrinsics_norm, got.scale_m), (want.intrinsics_norm, want.scale_m));
+        }
+        // The mirror is a different input (the gradient and residual planes are not symmetric here).
+        assert!((&own.image - &other.image).abs().max().double_value(&[]) > 0.1);
+        let small = Camera::new(64.0, 64.0, 32.0, 32.0, 64, 64).unwrap();
+        let wrong = RefineInput { camera: &small, rgb: &rgb[..64 * 64], sparse_mask: &mask[..64 * 64], ..input };
+        assert!(prepare_with_mirror(&config, &input, &wrong).is_err());
     }
 
     #[test]
