@@ -88,7 +88,7 @@ impl ModelSource {
         let refiner = Refiner::load(&path, device)
             .and_then(|r| r.with_gate(self.gate_config()))
             .and_then(|r| r.with_consensus(self.consensus_config()))
-            .map(|r| if r.precision() == self.precision { r } else { r.with_precision(self.precision) })
+            .map(|r| r.with_precision(self.precision))
             .map_err(|error| PipelineError::LoadModel { path, error })?;
         Ok(SharedRefiner::new(refiner))
     }

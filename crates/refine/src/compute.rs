@@ -2,11 +2,13 @@
 //!
 //! The ResNet-18 is nearly all of a forward pass on the CPU (docs/MODEL.md). CPUs with native
 //! bfloat16 dot products (x86 `avx512_bf16`: AMD Zen 4 and later, Intel Cooper Lake, Sapphire Rapids and
-//! later) run its convolutions in bfloat16 about 1.8x as fast as in f32 through oneDNN; without them
+//! later) run its convolutions in bfloat16 about 1.7x as fast as in f32 through oneDNN; without them
 //! libtorch emulates bfloat16 and is slower than f32. bfloat16 keeps f32's range with an 8-bit mantissa:
 //! the backbone's maps and their projections are computed in it and everything after them (bilinear
-//! sampling, graph convolutions, offsets) stays f32, so a mesh moves by well under a millimetre per
-//! 100 m of depth (`crates/refine/tests/bundled.rs`). Training always runs in f32.
+//! sampling, graph convolutions, offsets) stays f32. On the bundled test's keyframes the vertices sit
+//! 0.5 % of the mean offset from f32's (the worst 0.4 % of its depth) and the l2 agrees to 1 mm
+//! (`crates/refine/tests/bundled.rs`; docs/MODEL.md: every split's l2 within 2 mm). Training always
+//! runs in f32.
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind};

@@ -109,10 +109,12 @@ impl Refiner {
     }
 
     /// The same model frozen ([`Refiner::freeze`]) with its backbone in `precision`
-    /// ([`crate::compute`]).
+    /// ([`crate::compute`]); a refiner frozen in that precision already is returned as it is.
     pub fn with_precision(mut self, precision: ComputePrecision) -> Self {
-        self.precision = precision;
-        self.freeze();
+        if precision != self.precision || !self.net.is_frozen() {
+            self.precision = precision;
+            self.freeze();
+        }
         self
     }
 

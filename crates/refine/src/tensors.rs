@@ -138,7 +138,7 @@ pub fn prepare_with_mirror(config: &ModelConfig, input: &RefineInput<'_>, mirror
         )));
     }
     let planes = image_planes(config, input)?;
-    let flipped = planes.mirrored(config, input.camera.width as usize, input.camera.height as usize);
+    let flipped = planes.mirrored(config, input.camera.width, input.camera.height);
     Ok((prepare_from(config, input, planes)?, prepare_from(config, mirrored, flipped)?))
 }
 
@@ -209,14 +209,15 @@ impl ImagePlanes {
     /// The planes of the keyframe mirrored left-right: every row of every plane reversed, the horizontal
     /// gradient negated (the Sobel x kernel is odd under the mirror, the y kernel even, the EDT of a
     /// mirrored mask the mirrored EDT).
-    fn mirrored(&self, config: &ModelConfig, w: usize, h: usize) -> Self {
+    fn mirrored(&self, config: &ModelConfig, width: u32, height: u32) -> Self {
         let gx_plane = config.extra.image_gradients.then(|| config.channels.count() as usize);
-        let mut data = vec![0f32; self.data.len()];
-        for (k, (from, to)) in self.data.chunks_exact(w * h).zip(data.chunks_exact_mut(w * h)).enumerate() {
-            let sign = if Some(k) == gx_plane { -1.0 } else { 1.0 };
-            for (row_from, row_to) in from.chunks_exact(w).zip(to.chunks_exact_mut(w)) {
-                row_to.iter_mut().zip(row_from.iter().rev()).for_each(|(t, f)| *t = sign * f);
+        let mut data = Vec::with_capacity(self.data.len());
+        for (k, plane) in self.data.chunks_exact(width as usize * height as usize).enumerate() {
+            let mut flipped = crate::consensus::MIRROR.image(plane, width, height);
+            if Some(k) == gx_plane {
+                flipped.iter_mut().for_each(|g| *g = -*g);
             }
+            data.extend(flipped);
         }
         Self { data, planes: self.planes }
     }
