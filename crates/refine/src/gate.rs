@@ -23,8 +23,8 @@
 //! along rays). In `Global` mode the keyframe's decision is the only one. The tolerance is in units of the
 //! noise (a mean cost increase of 0.5 is a mesh about one sigma further from the points).
 //!
-//! The defaults, t = 1 per vertex and 0.35 t = 0.35 for the keyframe, were chosen with the bundled model
-//! and the probes of `checks::probes` on the cross-domain validation splits (xd 512 and seed-4 val-xd:
+//! The defaults, t = 1 per vertex and 0.35 t = 0.35 for the keyframe, were chosen with an earlier bundled
+//! model (docs/MODEL.md has the current one's checks behind them) and the probes of `checks::probes` on the cross-domain validation splits (xd 512 and seed-4 val-xd:
 //! campus worlds under appearance families training never saw, 512 and 256 px) by one rule: keep at
 //! least the protection of the earlier default (per vertex alone at t = 0.5) against offsets that do not
 //! fit the keyframe (another keyframe's, transplanted: mean l2 and keyframes harmed), and within that keep
