@@ -708,7 +708,8 @@ pub struct SequenceTiming {
 pub struct GenReport {
     /// The manifest as written.
     pub manifest: Manifest,
-    /// Per-sequence timings (also written to `timing.json`).
+    /// Per-sequence timings of this run. `timing.json` holds the same, except for sequences this run
+    /// found complete: for those it keeps the timings of the run that generated them.
     pub timing: Vec<SequenceTiming>,
 }
 
@@ -813,6 +814,12 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
     let mut realism: BTreeMap<String, RealismAccumulator> = BTreeMap::new();
     let mut by_group: BTreeMap<String, BTreeMap<usize, Vec<(f64, f64)>>> = BTreeMap::new();
     let mut timing = Vec::new();
+    // `timing.json` keeps, per sequence, the timings of the last run that generated any of its files: a
+    // re-run that finds a sequence complete must not replace how long it took with zeros.
+    let timing_path = out_dir.join("timing.json");
+    let earlier: Vec<SequenceTiming> =
+        std::fs::read(&timing_path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+    let mut recorded = Vec::new();
     let mut all_pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
     for plan in config.planned() {
         let (entry, t, pairs, seq_realism) = generate_sequence(config, &plan, out_dir, progress)?;
@@ -824,6 +831,8 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
             std::fs::remove_file(&sheet).map_err(|e| SynthError::io(&sheet, e))?;
         }
         manifest.sequences.push(entry);
+        let did_work = t.rendered > 0 || t.sparse_written > 0;
+        recorded.push(earlier.iter().find(|e| !did_work && e.name == t.name).cloned().unwrap_or_else(|| t.clone()));
         timing.push(t);
         progress.sequence_done(&plan.name);
         let group = format!("{}/{}", plan.split, plan.camera.model_name());
@@ -842,7 +851,7 @@ pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progr
         manifest.hole_fraction = manifest.sequences.iter().map(|s| s.hole_fraction * s.frames as f64).sum::<f64>() / frames.max(1) as f64;
         // Written after every sequence so an interrupted run still documents what exists.
         write_json(&out_dir.join("manifest.json"), &manifest)?;
-        write_json(&out_dir.join("timing.json"), &timing)?;
+        write_json(&timing_path, &recorded)?;
     }
     // The SfM work folders are removed sequence by sequence; drop their (now empty) parents too.
     let work = out_dir.join(".work");

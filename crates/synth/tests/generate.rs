@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use terramesh_synth::generate::{GenConfig, Preset, SplitSpec, read_manifest};
+use terramesh_synth::generate::{GenConfig, Preset, SequenceTiming, SplitSpec, read_manifest};
 use terramesh_data::layout::Dataset;
 use terramesh_synth::trajectory::TrajectorySpec;
 use terramesh_synth::{NoProgress, generate_dataset};
@@ -70,9 +70,16 @@ fn generation_is_reproducible_complete_and_resumable() {
     // Re-running does nothing; losing one image re-renders exactly that frame, identically.
     let again = generate_dataset(&cfg, a.path(), &NoProgress).unwrap();
     assert_eq!(again.timing.iter().map(|t| t.rendered + t.sparse_written).sum::<usize>(), 0);
+    // ... and timing.json still says what generating the sequences took, not the empty re-run.
+    let recorded = |dir: &Path| -> Vec<usize> {
+        let t: Vec<SequenceTiming> = serde_json::from_slice(&std::fs::read(dir.join("timing.json")).unwrap()).unwrap();
+        t.iter().map(|t| t.rendered).collect()
+    };
+    assert_eq!(recorded(a.path()), vec![6, 6]);
     std::fs::remove_file(a.path().join(img)).unwrap();
     let again = generate_dataset(&cfg, a.path(), &NoProgress).unwrap();
     assert_eq!(again.timing.iter().map(|t| t.rendered).collect::<Vec<_>>(), vec![1, 0]);
+    assert_eq!(recorded(a.path()), vec![1, 6], "the re-rendered sequence's timings are this run's, the other's kept");
     assert_eq!(files(a.path()), fa);
 
     // A changed parameter invalidates what depends on it: more sparse points rewrite the sparse depth
