@@ -24,15 +24,15 @@
 //! noise (a mean cost increase of 0.5 is a mesh about one sigma further from the points).
 //!
 //! The defaults, t = 1 per vertex and 0.35 t = 0.35 for the keyframe, were chosen with an earlier bundled
-//! model (docs/MODEL.md has the current one's checks behind them) and the probes of `checks::probes` on the cross-domain validation splits (xd 512 and seed-4 val-xd:
-//! campus worlds under appearance families training never saw, 512 and 256 px) by one rule: keep at
-//! least the protection of the earlier default (per vertex alone at t = 0.5) against offsets that do not
-//! fit the keyframe (another keyframe's, transplanted: mean l2 and keyframes harmed), and within that keep
-//! the most of the refiner's gain. The keyframe's decision is what stops transplanted offsets; the
-//! per-vertex one is looser than before because its rejections of the refiner's own moves were no better
-//! than chance (next paragraph). On the test splits the refiner keeps 5-15 % more of its gain than under
-//! the earlier default while transplanted offsets harm fewer keyframes (`examples/gate_sweep.rs`; the
-//! numbers are in docs/MODEL.md).
+//! model (docs/MODEL.md has the current one's checks behind them) and the probes of `checks::probes` on the
+//! cross-domain validation splits (xd 512 and seed-4 val-xd: campus worlds under appearance families training
+//! never saw, 512 and 256 px) by one rule: keep at least the protection of the earlier default (per vertex
+//! alone at t = 0.5) against offsets that do not fit the keyframe (another keyframe's, transplanted: mean l2
+//! and keyframes harmed), and within that keep the most of the refiner's gain. The keyframe's decision is
+//! what stops transplanted offsets; the per-vertex one is looser than before because its rejections of the
+//! refiner's own moves were no better than chance (next paragraph). On the test splits the refiner keeps
+//! 5-15 % more of its gain than under the earlier default while transplanted offsets harm fewer keyframes
+//! (`examples/gate_sweep.rs`; the numbers are in docs/MODEL.md).
 //!
 //! What it cannot do: tell a right move from a wrong one where the sparse depths are. The initial mesh is
 //! a robust fit to those same depths, so a vertex moved either way from it looks further from them; the
