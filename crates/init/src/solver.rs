@@ -80,6 +80,12 @@ pub struct InitDiagnostics {
     pub reference_depth_m: f64,
     /// Vertices whose solved depth left [min / 4, 4 max] of the measured depths and was clamped to it.
     pub clamped_vertices: usize,
+    /// The fit's effective number of parameters, when asked for ([`Initializer::initialize_with_dof`]):
+    /// the trace of the final solve's hat matrix, which maps the measured inverse depths to the fitted ones
+    /// (the IRLS weights of that solve held fixed). A least-squares fit with p effective parameters to n
+    /// measurements leaves residuals whose mean square is about (1 - p / n) times the noise's, so the fit
+    /// looks closer to its own measurements than the true surface does, by more the fewer the measurements.
+    pub effective_dof: Option<f64>,
 }
 
 /// An initialised mesh with its vertex depths and diagnostics.
@@ -468,7 +474,21 @@ impl Initializer {
 
     /// Initialises the mesh from sparse depths (eq. (8)); invalid measurements are skipped and counted.
     pub fn initialize(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
-        self.run(sparse, config, Assembly::Cached)
+        self.run(sparse, config, Assembly::Cached, 0)
+    }
+
+    /// [`Initializer::initialize`], and the fit's effective number of parameters
+    /// ([`InitDiagnostics::effective_dof`]): the trace of the hat matrix, estimated from `probes` random
+    /// sign vectors (Hutchinson's estimator, fixed seed: the same input gives the same estimate; each probe
+    /// is one more solve with the final factorisation, all of them in one blocked solve), or computed
+    /// exactly, one unit vector per measurement, when `probes` is at least the number of measurements used.
+    /// The relative standard deviation of the estimate is at most sqrt(2 / (probes p)): 2 % for 16 probes
+    /// and p = 300.
+    pub fn initialize_with_dof(&mut self, sparse: &[DepthMeasurement], config: &InitConfig, probes: usize) -> Result<InitResult> {
+        if probes == 0 {
+            return Err(InitError::BadConfig { field: "probes", value: 0.0, rule: ">= 1" });
+        }
+        self.run(sparse, config, Assembly::Cached, probes)
     }
 
     /// The same computation the way the original code solved it: the stacked least-squares system
@@ -476,16 +496,16 @@ impl Initializer {
     /// Householder QR. Gives the same mesh as [`Initializer::initialize`] to rounding; it exists as the
     /// timing reference of `terramesh bench` (O(rows x vertices²) instead of a sparse factorisation).
     pub fn initialize_dense_reference(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
-        self.run(sparse, config, Assembly::Dense)
+        self.run(sparse, config, Assembly::Dense, 0)
     }
 
     /// The same computation with a fresh symbolic factorisation of each frame's own normal matrix, assembled
     /// independently from triplets: the slow reference that the cached path is checked against.
     pub fn initialize_uncached(&mut self, sparse: &[DepthMeasurement], config: &InitConfig) -> Result<InitResult> {
-        self.run(sparse, config, Assembly::Fresh)
+        self.run(sparse, config, Assembly::Fresh, 0)
     }
 
-    fn run(&mut self, sparse: &[DepthMeasurement], config: &InitConfig, assembly: Assembly) -> Result<InitResult> {
+    fn run(&mut self, sparse: &[DepthMeasurement], config: &InitConfig, assembly: Assembly, dof_probes: usize) -> Result<InitResult> {
         config.validate()?;
         let system = &*self.system;
         let ws = &mut self.ws;
@@ -585,6 +605,11 @@ impl Initializer {
             }
         }
 
+        // The hat matrix of the final solve, in its symmetric form S = C^(1/2) B M⁻¹ Bᵀ C^(1/2) (C the data
+        // rows' weights a_k s_k², B their barycentric rows, M the factorised normal matrix): trace(S) is the
+        // fit's effective number of parameters.
+        let effective_dof = (dof_probes > 0 && assembly == Assembly::Cached).then(|| hat_trace(system, ws, dof_probes));
+
         let mut clamped_vertices = 0;
         let depths_m: Vec<f64> = system
             .slot_of
@@ -634,9 +659,56 @@ impl Initializer {
                 laplacian_weight: lambda,
                 reference_depth_m: z0,
                 clamped_vertices,
+                effective_dof,
             },
         })
     }
+}
+
+/// The trace of the final solve's hat matrix (see [`InitDiagnostics::effective_dof`]), from the factor left in
+/// `ws.l_values` by the last cached solve and the data weights it was assembled with: exactly, from one unit
+/// vector per data row, when `probes` >= the number of rows, else Hutchinson's estimate from `probes`
+/// Rademacher vectors z (E[zᵀ S z] = trace S; zᵀ S z = vᵀ M⁻¹ v for v = Bᵀ C^(1/2) z).
+fn hat_trace(system: &GridSystem, ws: &mut Workspace, probes: usize) -> f64 {
+    let (n, m) = (system.n(), ws.rows.len());
+    let exact = probes >= m;
+    let k = if exact { m } else { probes };
+    let root_c: Vec<f64> = ws.rows.iter().zip(&ws.data_weight).map(|(r, &a)| (a.max(0.0)).sqrt() * r.scale).collect();
+    // Deterministic signs: splitmix64 from a fixed seed.
+    let mut state = 0x7e44_a3d1_5b2c_9f01u64;
+    let mut sign = move || {
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut x = state;
+        x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        if (x ^ (x >> 31)) & 1 == 0 { 1.0 } else { -1.0 }
+    };
+    let mut v = faer::Mat::<f64>::zeros(n, k);
+    for (row, (r, &c)) in ws.rows.iter().zip(&root_c).enumerate() {
+        let mut add = |j: usize, z: f64| {
+            for (&vertex, &b) in r.vertices.iter().zip(&r.barycentric) {
+                v[(vertex as usize, j)] += z * c * b;
+            }
+        };
+        if exact {
+            add(row, 1.0);
+        } else {
+            for j in 0..k {
+                add(j, sign());
+            }
+        }
+    }
+    let mut u = v.clone();
+    let llt = faer::sparse::linalg::cholesky::LltRef::new(&system.symbolic, &ws.l_values);
+    let mut mem = MemBuffer::new(system.symbolic.solve_in_place_scratch::<f64>(k, Par::Seq));
+    llt.solve_in_place_with_conj(Conj::No, u.as_mut(), Par::Seq, MemStack::new(&mut mem));
+    let mut sum = 0.0;
+    for j in 0..k {
+        for i in 0..n {
+            sum += v[(i, j)] * u[(i, j)];
+        }
+    }
+    if exact { sum } else { sum / k as f64 }
 }
 
 /// The robust penalties of one frame, in squared-equivalent form, and their IRLS weights.

@@ -301,3 +301,52 @@ fn initializers_can_move_between_threads() {
     let results: Vec<Vec<f64>> = handles.into_iter().map(|h| h.join().unwrap()).collect();
     assert_eq!(results[0], results[1]);
 }
+
+/// The hat matrix's trace is the sum of the fit's sensitivities d(fitted 1 / d_k) / d(measured 1 / d_k):
+/// for the linear fit (squared terms, inverse-depth units) each of those is a finite difference of two
+/// solves, which checks the exact trace independently of how it is computed; Hutchinson's estimate lies
+/// within its error of it, and the fit's freedom per measurement grows as the measurements get fewer.
+#[test]
+fn the_effective_dof_is_the_sum_of_the_fits_own_sensitivities() {
+    let scene = SyntheticScene::city(camera(), 100.0, 6, 3);
+    let sparse = scene.sample(60, &NoiseModel::sfm_like(), 4);
+    let mut init = initializer(8);
+    let config = InitConfig::original();
+    let fitted_inv = |init: &mut Initializer, pts: &[DepthMeasurement], k: usize| {
+        let r = init.initialize(pts, &config).unwrap();
+        1.0 / interpolate_depth(init.grid(), &r.depths_m, pts[k].uv()).unwrap()
+    };
+    let mut by_differences = 0.0;
+    for k in 0..sparse.len() {
+        let h = 1e-6 / sparse[k].depth_m;
+        let mut up = sparse.clone();
+        up[k].depth_m = 1.0 / (1.0 / sparse[k].depth_m + h);
+        let mut down = sparse.clone();
+        down[k].depth_m = 1.0 / (1.0 / sparse[k].depth_m - h);
+        by_differences += (fitted_inv(&mut init, &up, k) - fitted_inv(&mut init, &down, k)) / (2.0 * h);
+    }
+    let exact = init.initialize_with_dof(&sparse, &config, sparse.len()).unwrap().diagnostics.effective_dof.unwrap();
+    assert!((exact - by_differences).abs() < 1e-4 * by_differences, "exact {exact}, finite differences {by_differences}");
+    assert!(exact > 3.0 && exact < 60.0, "{exact}");
+    // The plain initialiser does not compute it.
+    assert_eq!(init.initialize(&sparse, &config).unwrap().diagnostics.effective_dof, None);
+    assert!(init.initialize_with_dof(&sparse, &config, 0).is_err());
+
+    // Hutchinson's estimate on the default (robust) fit, 1000 and 500 measurements on a 32 x 32 grid,
+    // against the exact trace of the same final solve.
+    let mut init = initializer(32);
+    let mut per_point = Vec::new();
+    for count in [1000, 500] {
+        let pts = scene.sample(count, &NoiseModel::sfm_like(), 5);
+        let cfg = InitConfig::default();
+        let exact = init.initialize_with_dof(&pts, &cfg, pts.len()).unwrap().diagnostics.effective_dof.unwrap();
+        let estimate = init.initialize_with_dof(&pts, &cfg, 32).unwrap().diagnostics.effective_dof.unwrap();
+        let again = init.initialize_with_dof(&pts, &cfg, 32).unwrap().diagnostics.effective_dof.unwrap();
+        assert_eq!(estimate, again, "seeded: the same input gives the same estimate");
+        // sqrt(2 / (32 p)) is at most 4.5 % for p >= 30: four of those.
+        assert!((estimate - exact).abs() < 0.18 * exact, "{count} points: estimate {estimate}, exact {exact}");
+        assert!(exact > 10.0 && exact < 0.9 * count as f64, "{count} points: {exact}");
+        per_point.push(exact / count as f64);
+    }
+    assert!(per_point[1] > 1.2 * per_point[0], "freedom per measurement, 1000 then 500 points: {per_point:?}");
+}
