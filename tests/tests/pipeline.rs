@@ -416,7 +416,7 @@ fn bench_times_every_stage_and_the_references() {
     let r = read_json(&out.join("results.json"));
     let stages = r["timings"].as_array().unwrap();
     for key in [
-        "sdtri", "init_least_squares", "init_original", "init_robust", "ref_dense_lstsq", "ref_adam_100", "render_depth",
+        "sdtri", "init_least_squares", "init_original", "init_robust", "init_robust_dof", "ref_dense_lstsq", "ref_adam_100", "render_depth",
         "render_backward", "chamfer_10k", "edt", "refine_forward_cpu", "refine_forward_paper_cpu", "map_update", "keyframe_total",
     ] {
         let st = stages.iter().find(|s| s["key"] == key).unwrap_or_else(|| panic!("no stage {key}"));

@@ -172,6 +172,18 @@ impl SharedRefiner {
         Ok(self.lock().refine_gated_with(input, init)?)
     }
 
+    /// [`Refiner::refine_gated_fitted`]: as `refine_gated_with`, the initial fit's effective number of
+    /// parameters given.
+    pub fn refine_gated_fitted(&self, input: &RefineInput<'_>, init: &terramesh_init::InitConfig, fit_dof: Option<f64>) -> Result<terramesh_refine::Gated> {
+        Ok(self.lock().refine_gated_fitted(input, init, fit_dof)?)
+    }
+
+    /// Whether the model's gate reads the initial fit's effective number of parameters
+    /// ([`terramesh_refine::GateConfig::needs_fit_dof`]).
+    pub fn gate_needs_fit_dof(&self) -> bool {
+        self.lock().gate().needs_fit_dof()
+    }
+
     /// [`Refiner::prepare`].
     pub fn prepare(&self, input: &RefineInput<'_>) -> Result<PreparedInput> {
         Ok(self.lock().prepare(input)?)

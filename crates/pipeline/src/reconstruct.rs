@@ -77,10 +77,16 @@ impl Reconstructor {
         if let Some(refiner) = &self.refiner {
             let rgb = rgb.ok_or(PipelineError::NoImage)?;
             let init = self.initializer.as_mut().expect("refine has an initialiser");
-            let initial = init.initialize(measurements, &self.config)?;
+            // The gate allows for the fit's advantage at its own sparse depths: its effective number of
+            // parameters comes with the fit (a few more solves), not from a refit.
+            let initial = if refiner.gate_needs_fit_dof() {
+                init.initialize_with_dof(measurements, &self.config, terramesh_refine::DOF_PROBES)?
+            } else {
+                init.initialize(measurements, &self.config)?
+            };
             let mask = measurement_mask(measurements, &self.camera);
             let input = RefineInput { camera: &self.camera, rgb, initial: &initial.mesh, sparse_mask: &mask, sparse: measurements };
-            let gated = refiner.refine_gated_with(&input, &self.config)?;
+            let gated = refiner.refine_gated_fitted(&input, &self.config, initial.diagnostics.effective_dof)?;
             let moved = gated
                 .mesh
                 .vertices
@@ -117,5 +123,35 @@ impl Reconstructor {
                 Ok(Reconstruction { used: d.measurements_used, mesh: r.mesh, note })
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{DeviceChoice, ModelSource};
+    use terramesh_init::synthetic::{NoiseModel, SyntheticScene};
+
+    /// The pipeline gives the gate the effective number of parameters of its own fit, and the mesh is the
+    /// one the refiner's refitting path gives (same estimate, nothing refitted); the report carries it.
+    #[test]
+    fn a_refined_keyframe_is_gated_with_its_own_fits_effective_dof() {
+        let source = ModelSource { path: Some(terramesh_refine::bundled_model()), device: DeviceChoice::Cpu, ..Default::default() };
+        let refiner = source.load().unwrap();
+        let camera = Camera::new(512.0, 512.0, 256.0, 256.0, 512, 512).unwrap();
+        let scene = SyntheticScene::city(camera, 65.0, 8, 2);
+        let meas = scene.sample(500, &NoiseModel::sfm_like(), 3);
+        let rgb: Vec<[u8; 3]> = scene.depth_image().iter().map(|d| [(d * 3.0) as u8, 90, (255.0 - d * 2.0) as u8]).collect();
+        let mut rec = Reconstructor::new(Method::Refine, &InitOptions::default(), camera, Some(refiner.clone())).unwrap();
+        let out = rec.reconstruct_keyframe(&meas, Some(&rgb)).unwrap();
+        assert!(out.note.contains("allowance"), "{}", out.note);
+        let config = InitConfig::default();
+        let mut init = Initializer::new(GridMesh::new(refiner.config().grid, 512, 512).unwrap(), camera).unwrap();
+        let initial = init.initialize(&meas, &config).unwrap().mesh;
+        let mask = measurement_mask(&meas, &camera);
+        let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &meas };
+        let refit = refiner.refine_gated_with(&input, &config).unwrap();
+        assert!(refit.report.fit_dof.is_some_and(|p| p > 10.0 && p < 500.0), "{:?}", refit.report.fit_dof);
+        assert_eq!(out.mesh, refit.mesh);
     }
 }

@@ -48,7 +48,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         oracles.push(probes::oracle(initial, &s.camera, grid, &s.depth.depth_m)?);
     }
     let base = GateConfig::default();
-    let mut settings = vec![("default".to_string(), base)];
+    let mut settings = vec![("default".to_string(), base), ("no allowance for the fit's advantage".to_string(), GateConfig { fit_allowance: 0.0, ..base })];
     for t in [0.1, 0.25, 0.5, 1.0, 2.0] {
         settings.push((format!("tolerance {t}"), GateConfig { tolerance: t, ..base }));
     }
@@ -68,7 +68,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     settings.push(("cap 3, slope 0.2".into(), GateConfig { cap: 3.0, tail_slope: 0.2, ..base }));
     settings.push(("min points 8".into(), GateConfig { min_points: 8, ..base }));
-    let probe_rows = probe_table(&frames, &refined, &oracles, grid, &settings)?;
+    // The initial fits' effective numbers of parameters, for the gate's allowance.
+    let mut fit_dofs = Vec::new();
+    for (s, meas, initial) in &frames {
+        let mask = s.sparse.mask();
+        let input = RefineInput { camera: &s.camera, rgb: &s.rgb.pixels, initial, sparse_mask: &mask, sparse: meas };
+        fit_dofs.push(refiner.fit_dof(&input, &refiner.config().initialiser.config())?);
+    }
+    let probe_rows = probe_table(&frames, &refined, &oracles, &fit_dofs, grid, &settings)?;
     println!("| setting | initial | refined | gated | global | kept | harmed refined / gated / global |");
     println!("|---|---|---|---|---|---|---|");
     for (name, cfg) in settings {
@@ -97,7 +104,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 type Frame = (terramesh_data::Sample, Vec<terramesh_init::DepthMeasurement>, TriMesh);
 
 /// One line per setting (and one ungated) of the probe table.
-fn probe_table(frames: &[Frame], refined: &[TriMesh], oracles: &[TriMesh], grid: usize, settings: &[(String, GateConfig)]) -> Result<Vec<String>, Box<dyn std::error::Error>> {
+fn probe_table(
+    frames: &[Frame],
+    refined: &[TriMesh],
+    oracles: &[TriMesh],
+    fit_dofs: &[Option<f64>],
+    grid: usize,
+    settings: &[(String, GateConfig)],
+) -> Result<Vec<String>, Box<dyn std::error::Error>> {
     let n = frames.len();
     let l2 = |m: &TriMesh, s: &terramesh_data::Sample| terramesh_loss::l2(m, &s.camera, &s.depth.depth_m).map(|l| l.value).unwrap_or(f64::NAN);
     let mut probe_meshes = Vec::new();
@@ -121,7 +135,7 @@ fn probe_table(frames: &[Frame], refined: &[TriMesh], oracles: &[TriMesh], grid:
                 let (mesh, weight) = match cfg {
                     None => (probe_meshes[k][p].clone(), 1.0),
                     Some(c) => {
-                        let (m, r) = terramesh_refine::gate::gate(initial, &probe_meshes[k][p], &s.camera, grid, meas, &c)?;
+                        let (m, r) = terramesh_refine::gate::gate_fitted(initial, &probe_meshes[k][p], &s.camera, grid, meas, fit_dofs[k], &c)?;
                         (m, r.mean_weight())
                     }
                 };
@@ -137,7 +151,7 @@ fn probe_table(frames: &[Frame], refined: &[TriMesh], oracles: &[TriMesh], grid:
         for (k, (s, meas, initial)) in frames.iter().enumerate() {
             let weights = match cfg {
                 None => vec![1.0; initial.vertices.len()],
-                Some(c) => terramesh_refine::gate::gate(initial, &refined[k], &s.camera, grid, meas, &c)?.1.weights,
+                Some(c) => terramesh_refine::gate::gate_fitted(initial, &refined[k], &s.camera, grid, meas, fit_dofs[k], &c)?.1.weights,
             };
             for (i, v) in initial.vertices.iter().enumerate() {
                 // The truth at the vertex's pixel is the oracle's depth there (the initial one over holes).

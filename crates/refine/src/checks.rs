@@ -73,15 +73,16 @@ pub fn check_keyframe_after(
     let grid = refiner.config().grid;
     let (refined, consensus) = refiner.refine_with_consensus(input, &refiner.config().initialiser.config())?;
     let judged = consensus::judged(&refined, consensus.as_ref());
+    let fit_dof = if gate_config.needs_fit_dof() { refiner.fit_dof(input, &refiner.config().initialiser.config())? } else { None };
     let transplanted = match previous {
         Some((other_initial, other_refined)) if other_initial.vertices.len() == input.initial.vertices.len() => {
             let t = probes::transplanted(input.initial, other_initial, other_refined)?;
-            let (gated, _) = gate::gate(input.initial, &t, input.camera, grid, input.sparse, &GateConfig { mode: GateMode::PerVertex, ..*gate_config })?;
+            let (gated, _) = gate::gate_fitted(input.initial, &t, input.camera, grid, input.sparse, fit_dof, &GateConfig { mode: GateMode::PerVertex, ..*gate_config })?;
             l2(&gated, input, depth_m)?
         }
         _ => f64::NAN,
     };
-    let gated = |mode| gate::gate(input.initial, judged, input.camera, grid, input.sparse, &GateConfig { mode, ..*gate_config });
+    let gated = |mode| gate::gate_fitted(input.initial, judged, input.camera, grid, input.sparse, fit_dof, &GateConfig { mode, ..*gate_config });
     let (per_vertex, report) = gated(GateMode::PerVertex)?;
     let (global, _) = gated(GateMode::Global)?;
     let black = vec![[0u8; 3]; input.rgb.len()];

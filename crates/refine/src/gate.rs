@@ -34,6 +34,23 @@
 //! 5-15 % more of its gain than under the earlier default while transplanted offsets harm fewer keyframes
 //! (`examples/gate_sweep.rs`; the numbers are in docs/MODEL.md).
 //!
+//! The fit's advantage. The initial mesh is a fit to these same sparse depths: with p effective parameters
+//! over n depths (the trace of its hat matrix, [`terramesh_init::InitDiagnostics::effective_dof`]) its
+//! residuals there have about (1 - p / n) times the noise's mean square, so the true surface costs about a =
+//! 0.5 (p / n) / (1 - p / n) (s / sigma)² more per sparse depth than the fit (s the initial mesh's own noise
+//! scale). On the model's 32 x 32 grid p is 140-250 whatever n, so p / n is about 0.16 at 1000 depths and
+//! 0.33 at 500, and the grid at the ground truth costs about 0.45 more than the initial mesh at 1000 and 0.80
+//! at 500 (xd 512 val-xd): at 500 depths the gate without this kept 11 % of the truth's offsets (the
+//! ground-truth grid's) and 31 % of the refiner's. Both decisions therefore accept max(a - a_0, 0) more
+//! (`fit_allowance` = 1 times a, less `fit_advantage_included` = a_0 = 0.2): the tolerances were chosen at
+//! 1000 depths, where a is 0.16-0.39, so only the advantage beyond that is new: the gate at 1000 depths is nearly
+//! what it was, at 2000 unchanged. Less a, the cost increase of transplanted offsets is about 0.5 at 500, 1000 and
+//! 2000 depths alike, which is why the protection holds at fewer depths. a_0 was chosen on the two validation
+//! splits with the keyframe tolerance (0.3 or 0.35) by the earlier rule, protection at 1000 depths as before,
+//! the most gain at 500 and 1000 without losing any at 2000 (`examples/gate_dof.rs`). The refiner computes p
+//! with [`terramesh_init::Initializer::initialize_with_dof`] (32 probes, 0.7 ms on 1000 depths), from the
+//! caller's fit ([`crate::Refiner::refine_gated_fitted`], as the pipeline does) or a refit.
+//!
 //! What it cannot do: tell a right move from a wrong one where the sparse depths are. The initial mesh is
 //! a robust fit to those same depths, so a vertex moved either way from it looks further from them; the
 //! gate limits how far the refiner moves near sparse depths rather than judging the direction (the refiner's
@@ -102,10 +119,31 @@ pub struct GateConfig {
     /// Smallest noise scale sigma, relative inverse depth (a noiseless keyframe would otherwise make
     /// rounding decide).
     pub sigma_floor: f64,
+    /// How much of the initial mesh's advantage at its own sparse depths to allow for (0: none). The
+    /// initial mesh is fitted to these same sparse depths: with p effective parameters over n of them (the
+    /// trace of its hat matrix, [`terramesh_init::InitDiagnostics::effective_dof`]) its residuals have about
+    /// (1 - p / n) times the noise's mean square, so the true surface costs about
+    /// a = 0.5 (p / n) / (1 - p / n) (s / sigma)² more per sparse depth than the fit does (s the initial
+    /// mesh's own noise scale). Both decisions accept max(`fit_allowance` x a - `fit_advantage_included`, 0)
+    /// on top of their tolerance. Used only where the fit's p is given ([`gate_fitted`]).
+    #[serde(default = "default_fit_allowance")]
+    pub fit_allowance: f64,
+    /// The part of the fit's advantage the tolerances already allow for: they were chosen at 1000 sparse
+    /// depths, where a is about 0.2-0.3 (module docs).
+    #[serde(default = "default_fit_advantage_included")]
+    pub fit_advantage_included: f64,
 }
 
 fn default_keyframe_share() -> f64 {
     0.35
+}
+
+fn default_fit_allowance() -> f64 {
+    1.0
+}
+
+fn default_fit_advantage_included() -> f64 {
+    0.2
 }
 
 impl Default for GateConfig {
@@ -120,6 +158,8 @@ impl Default for GateConfig {
             cap: 4.0,
             tail_slope: 0.1,
             sigma_floor: 1e-3,
+            fit_allowance: default_fit_allowance(),
+            fit_advantage_included: default_fit_advantage_included(),
         }
     }
 }
@@ -128,6 +168,12 @@ impl GateConfig {
     /// The gate switched off.
     pub fn off() -> Self {
         Self { mode: GateMode::Off, ..Self::default() }
+    }
+
+    /// Whether gating with this configuration reads the initial fit's effective number of parameters
+    /// (an allowance for it, and a gate that is on).
+    pub fn needs_fit_dof(&self) -> bool {
+        self.mode != GateMode::Off && self.fit_allowance > 0.0
     }
 
     /// Checks every field.
@@ -143,6 +189,11 @@ impl GateConfig {
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(RefineError::bad(name, v, "must be finite and > 0"));
+            }
+        }
+        for (name, v) in [("gate fit_allowance", self.fit_allowance), ("gate fit_advantage_included", self.fit_advantage_included)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(RefineError::bad(name, v, "must be finite and >= 0"));
             }
         }
         if self.min_points == 0 {
@@ -171,6 +222,13 @@ pub struct GateReport {
     pub weights: Vec<f64>,
     /// Vertices that decided on their own sparse depths (the others took the global weight).
     pub local_vertices: usize,
+    /// The initial fit's effective number of parameters, when given.
+    #[serde(default)]
+    pub fit_dof: Option<f64>,
+    /// The cost increase per sparse depth allowed for the fit's advantage (max(`fit_allowance` x a -
+    /// `fit_advantage_included`, 0); 0 without the fit's p).
+    #[serde(default)]
+    pub allowance: f64,
 }
 
 impl GateReport {
@@ -182,7 +240,7 @@ impl GateReport {
     /// One line for the CLI.
     pub fn summary(&self) -> String {
         format!(
-            "gate {}: kept {:.0} % of the offsets (global weight {:.2}, {} of {} vertices decided locally, {} sparse depths, sigma {:.2} %, cost {:.3} -> {:.3})",
+            "gate {}: kept {:.0} % of the offsets (global weight {:.2}, {} of {} vertices decided locally, {} sparse depths, sigma {:.2} %, cost {:.3} -> {:.3}, allowance {:.3})",
             self.mode,
             100.0 * self.mean_weight(),
             self.global_weight,
@@ -191,7 +249,8 @@ impl GateReport {
             self.points,
             100.0 * self.sigma,
             self.cost_initial,
-            self.cost_refined
+            self.cost_refined,
+            self.allowance
         )
     }
 }
@@ -275,12 +334,28 @@ fn residuals(depth: &[f64], points: &[(usize, f64)]) -> Vec<Option<f64>> {
 /// Gates `refined` (same vertex count and order as `initial`, an `n x n` grid mesh over `camera`'s image)
 /// against the sparse depths `points`: the gated mesh (the initial mesh's faces) and what was decided. With
 /// [`GateMode::Off`] or without a usable sparse depth the refined mesh comes back unchanged, weight 1.
+/// Without the initial fit's effective number of parameters: no allowance for it ([`gate_fitted`]).
 pub fn gate(
     initial: &TriMesh,
     refined: &TriMesh,
     camera: &Camera,
     grid: usize,
     points: &[DepthMeasurement],
+    config: &GateConfig,
+) -> Result<(TriMesh, GateReport)> {
+    gate_fitted(initial, refined, camera, grid, points, None, config)
+}
+
+/// [`gate`], told the initial mesh's effective number of parameters `fit_dof` as fitted to `points`
+/// ([`terramesh_init::Initializer::initialize_with_dof`]), so that both decisions allow for the fit's
+/// advantage at its own sparse depths ([`GateConfig::fit_allowance`]).
+pub fn gate_fitted(
+    initial: &TriMesh,
+    refined: &TriMesh,
+    camera: &Camera,
+    grid: usize,
+    points: &[DepthMeasurement],
+    fit_dof: Option<f64>,
     config: &GateConfig,
 ) -> Result<(TriMesh, GateReport)> {
     config.validate()?;
@@ -311,6 +386,8 @@ pub fn gate(
         global_weight: 1.0,
         weights: vec![1.0; nv],
         local_vertices: 0,
+        fit_dof,
+        allowance: 0.0,
     };
     if config.mode == GateMode::Off || usable.is_empty() {
         return Ok((refined.clone(), unchanged(config.mode)));
@@ -336,10 +413,20 @@ pub fn gate(
     let n = usable.len() as f64;
     let cost_initial = c_init.iter().sum::<f64>() / n;
     let cost_refined = c_ref.iter().sum::<f64>() / n;
-    let global_weight = weight_of(cost_refined - cost_initial, config.keyframe_share * config.tolerance);
+    // The fit's advantage at its own sparse depths: the true surface's expected extra cost per depth.
+    let allowance = match fit_dof {
+        Some(p) if config.fit_allowance > 0.0 && p.is_finite() && p > 0.0 => {
+            let h = (p / n).min(0.9);
+            let mut own: Vec<f64> = r_init.iter().flatten().map(|r| r.abs()).collect();
+            let s = (lower_quartile(&mut own).unwrap_or(0.0) / LOWER_QUARTILE_OF_ABS_NORMAL).max(config.sigma_floor);
+            (config.fit_allowance * 0.5 * h / (1.0 - h) * (s / sigma).powi(2) - config.fit_advantage_included).max(0.0)
+        }
+        _ => 0.0,
+    };
+    let global_weight = weight_of(cost_refined - cost_initial - allowance, config.keyframe_share * config.tolerance);
     // Per vertex: its neighbourhood's decision at t (the keyframe's at t where it has too few points),
     // times the keyframe's decision.
-    let fallback = weight_of(cost_refined - cost_initial, config.tolerance);
+    let fallback = weight_of(cost_refined - cost_initial - allowance, config.tolerance);
     let mut weights = vec![if config.mode == GateMode::PerVertex { fallback * global_weight } else { global_weight }; nv];
     let mut local_vertices = 0;
     if config.mode == GateMode::PerVertex {
@@ -357,7 +444,7 @@ pub fn gate(
         }
         for i in 0..nv {
             if count[i] >= config.min_points {
-                weights[i] = weight_of(sum[i] / count[i] as f64, config.tolerance) * global_weight;
+                weights[i] = weight_of(sum[i] / count[i] as f64 - allowance, config.tolerance) * global_weight;
                 local_vertices += 1;
             }
         }
@@ -381,6 +468,8 @@ pub fn gate(
             global_weight,
             weights,
             local_vertices,
+            fit_dof,
+            allowance,
         },
     ))
 }
@@ -509,6 +598,52 @@ mod tests {
         let (_, same) = gate(&init, &init, &camera(), N, &pts, &GateConfig::default()).unwrap();
         assert!(same.weights.iter().all(|&w| w == 1.0), "an unchanged mesh is never rejected");
         assert_eq!(same.cost_initial, same.cost_refined);
+    }
+
+    #[test]
+    fn the_allowance_for_the_fit_keeps_the_truth_that_few_sparse_depths_would_reject() {
+        // Smooth hills, 200 sparse depths with 1 % noise on a 16 x 16 grid: the initial mesh, fitted to
+        // them, has many parameters per depth (p / n about 0.28, as at 500 depths on the model's grid) and
+        // hugs the noise, so the true surface costs more at those depths than the fit does. Without the
+        // allowance the keyframe decision scales the truth itself down; with it (the default) the truth is
+        // kept whole and a surface 3 % off still rejected.
+        let hills = |u: f64, v: f64| 60.0 + 4.0 * (u / 20.0).sin() + 3.0 * (v / 25.0).cos();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let pts: Vec<DepthMeasurement> = (0..200)
+            .map(|_| {
+                let c = Camera::pixel_center(rng.random_range(0..PX as usize), rng.random_range(0..PX as usize));
+                DepthMeasurement::new(c.x, c.y, hills(c.x, c.y) * (1.0 + 0.017 * (rng.random::<f64>() * 2.0 - 1.0)))
+            })
+            .collect();
+        let mut init = terramesh_init::Initializer::new(GridMesh::new(N, PX, PX).unwrap(), camera()).unwrap();
+        let fit = init.initialize_with_dof(&pts, &terramesh_init::InitConfig::default(), pts.len()).unwrap();
+        let p = fit.diagnostics.effective_dof.unwrap();
+        let truth = lifted(|_, u, v| hills(u, v));
+        let off = lifted(|_, u, v| 1.03 * hills(u, v));
+        let judge = |mesh: &TriMesh, fit_dof: Option<f64>, config: GateConfig| {
+            gate_fitted(&fit.mesh, mesh, &camera(), N, &pts, fit_dof, &config).unwrap().1
+        };
+        let default = GateConfig::default();
+        let plain = judge(&truth, Some(p), GateConfig { fit_allowance: 0.0, ..default });
+        let allowed = judge(&truth, Some(p), default);
+        let full = judge(&truth, Some(p), GateConfig { fit_advantage_included: 0.0, ..default });
+        let unknown = judge(&truth, None, default);
+        let far = judge(&off, Some(p), default);
+        assert!(p / pts.len() as f64 > 0.25, "p = {p} for {} depths", pts.len());
+        assert_eq!(plain.allowance, 0.0);
+        assert!(plain.global_weight < 0.8, "{}", plain.summary());
+        // a = 0.5 (p / n) / (1 - p / n) (s / sigma)², less the 0.2 the tolerances include.
+        assert!(full.allowance > 0.3, "{}", full.summary());
+        assert!((allowed.allowance - (full.allowance - 0.2)).abs() < 1e-12, "{} vs {}", allowed.allowance, full.allowance);
+        assert!(allowed.global_weight > 0.95 && allowed.mean_weight() > 0.95, "{}", allowed.summary());
+        assert_eq!(allowed.fit_dof, Some(p));
+        assert_eq!(unknown.allowance, 0.0, "without the fit's p no allowance");
+        assert_eq!(unknown.global_weight, plain.global_weight);
+        assert_eq!(far.global_weight, 0.0, "{}", far.summary());
+        for bad in [GateConfig { fit_allowance: -1.0, ..default }, GateConfig { fit_advantage_included: f64::NAN, ..default }] {
+            assert!(bad.validate().is_err());
+        }
+        assert!(!GateConfig { fit_allowance: 0.0, ..default }.needs_fit_dof() && !GateConfig::off().needs_fit_dof() && default.needs_fit_dof());
     }
 
     #[test]

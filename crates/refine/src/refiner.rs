@@ -33,8 +33,12 @@ impl Refined {
     }
 }
 
-/// How many mirrored cameras' initialisers a refiner keeps.
-const MIRRORED_INITIALISERS: usize = 8;
+/// How many cameras' initialisers a refiner keeps (the keyframes' own and their mirror images').
+const CACHED_INITIALISERS: usize = 8;
+
+/// Random probes of the initial fit's effective number of parameters for the gate (Hutchinson's
+/// estimator: at most 2.5 % relative standard deviation for p >= 100).
+pub const DOF_PROBES: usize = 32;
 
 /// A keyframe refined (with the mirror consensus, [`crate::consensus`], unless it is off) and then gated
 /// against its sparse depths ([`crate::gate`]).
@@ -62,8 +66,9 @@ pub struct Refiner {
     consensus: ConsensusConfig,
     /// The arithmetic [`Refiner::freeze`] gives the backbone.
     precision: ComputePrecision,
-    /// The initialisers of the mirrored keyframes, per mirrored camera (their factorisations reused).
-    mirrored_initialisers: Mutex<HashMap<train::CameraKey, Initializer>>,
+    /// Initialisers per camera (their factorisations reused): the mirrored keyframes' and the refits that
+    /// give the gate the initial fit's effective number of parameters.
+    initialisers: Mutex<HashMap<train::CameraKey, Initializer>>,
 }
 
 impl Refiner {
@@ -83,7 +88,7 @@ impl Refiner {
             gate: GateConfig::default(),
             consensus: ConsensusConfig::default(),
             precision: ComputePrecision::default(),
-            mirrored_initialisers: Mutex::new(HashMap::new()),
+            initialisers: Mutex::new(HashMap::new()),
         })
     }
 
@@ -214,11 +219,45 @@ impl Refiner {
 
     /// [`Refiner::refine_gated`], the mirrored keyframe's initial mesh fitted with `init` (the options
     /// `input.initial` was fitted with).
+    /// The gate's allowance for the initial fit's advantage ([`GateConfig::fit_allowance`]) takes the
+    /// fit's effective number of parameters from a refit ([`Refiner::fit_dof`]);
+    /// [`Refiner::refine_gated_fitted`] takes it from the caller's fit.
     pub fn refine_gated_with(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<Gated> {
+        let fit_dof = if self.gate.needs_fit_dof() { self.fit_dof(input, init)? } else { None };
+        self.refine_gated_fitted(input, init, fit_dof)
+    }
+
+    /// [`Refiner::refine_gated_with`], told the effective number of parameters of the fit that gave
+    /// `input.initial` ([`terramesh_init::Initializer::initialize_with_dof`] with [`DOF_PROBES`] probes;
+    /// `None`: no allowance for the fit's advantage), so that nothing is refitted.
+    pub fn refine_gated_fitted(&self, input: &RefineInput<'_>, init: &InitConfig, fit_dof: Option<f64>) -> Result<Gated> {
         let (refined, consensus) = self.refine_with_consensus(input, init)?;
         let judged = consensus::judged(&refined, consensus.as_ref());
-        let (mesh, report) = gate::gate(input.initial, judged, input.camera, self.config().grid, input.sparse, &self.gate)?;
+        let (mesh, report) = gate::gate_fitted(input.initial, judged, input.camera, self.config().grid, input.sparse, fit_dof, &self.gate)?;
         Ok(Gated { refined, consensus, mesh, report })
+    }
+
+    /// The effective number of parameters of the initial mesh fitted with `init` to `input.sparse` (the
+    /// gate's allowance for the fit's advantage at its own sparse depths, [`GateConfig::dof_allowance`]):
+    /// refitted with this refiner's initialiser for the camera, [`DOF_PROBES`] probes; `None` without a
+    /// usable sparse depth. A refit of what the caller fitted, about 3 ms for 1000 depths on a 32 x 32 grid.
+    pub fn fit_dof(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<Option<f64>> {
+        match self.with_initialiser(input.camera, |i| Ok(i.initialize_with_dof(input.sparse, init, DOF_PROBES)?)) {
+            Ok(fit) => Ok(fit.diagnostics.effective_dof),
+            Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Runs `f` with the cached initialiser of `camera` (the refiner's grid).
+    fn with_initialiser<T>(&self, camera: &terramesh_mesh::Camera, f: impl FnOnce(&mut Initializer) -> Result<T>) -> Result<T> {
+        let mut cache = self.initialisers.lock().unwrap_or_else(|e| e.into_inner());
+        // Bounded: a flight whose intrinsics change per image (self-calibrated per frame) must not keep a
+        // factorisation per frame.
+        if cache.len() >= CACHED_INITIALISERS && !cache.contains_key(&train::camera_key(camera)) {
+            cache.clear();
+        }
+        f(train::cached_initialiser(&mut cache, self.config().grid, camera)?)
     }
 
     /// The refiner's own stages on the keyframe and, unless the consensus is off, the mirror consensus
@@ -246,16 +285,7 @@ impl Refiner {
 
     /// The keyframe mirrored left-right, its initial mesh fitted with `init` to the mirrored sparse depths.
     pub fn mirror(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<MirroredKeyframe> {
-        let grid = self.config().grid;
-        MirroredKeyframe::new(input, |camera, sparse| {
-            let mut cache = self.mirrored_initialisers.lock().unwrap_or_else(|e| e.into_inner());
-            // Bounded: a flight whose intrinsics change per image (self-calibrated per frame) must not
-            // keep a factorisation per frame.
-            if cache.len() >= MIRRORED_INITIALISERS && !cache.contains_key(&train::camera_key(camera)) {
-                cache.clear();
-            }
-            Ok(train::cached_initialiser(&mut cache, grid, camera)?.initialize(sparse, init)?.mesh)
-        })
+        MirroredKeyframe::new(input, |camera, sparse| self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh)))
     }
 
     /// Refines keyframes in one batch (any mix of cameras; inference batch norms). Deterministic on CPU.

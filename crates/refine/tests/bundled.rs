@@ -160,7 +160,11 @@ fn the_mirror_consensus_combines_the_keyframe_and_its_mirror_image_and_keeps_the
             // Off: one run, its own mesh gated.
             let plain = single.refine_gated(&input).unwrap();
             assert!(plain.consensus.is_none());
-            let (own_gated, _) = terramesh_refine::gate::gate(&initial, plain.refined.mesh(), &c, grid, &meas, single.gate()).unwrap();
+            // ... behind the gate told the initial fit's effective number of parameters.
+            let fit_dof = single.fit_dof(&input, &init_config).unwrap();
+            assert!(fit_dof.is_some_and(|p| p > 10.0 && p < meas.len() as f64), "{fit_dof:?}");
+            assert_eq!(plain.report.fit_dof, fit_dof);
+            let (own_gated, _) = terramesh_refine::gate::gate_fitted(&initial, plain.refined.mesh(), &c, grid, &meas, fit_dof, single.gate()).unwrap();
             assert_eq!(own_gated, plain.mesh);
             let l2 = |m: &terramesh_mesh::TriMesh| terramesh_loss::l2(m, &c, &s.depth.depth_m).unwrap().value;
             l_init += l2(&initial);

@@ -668,6 +668,12 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
         push(stage(key, what, budget, time_runs(secs, || Ok(init.initialize(&sparse, &config).map(|_| ())?))?));
     }
     push(stage(
+        "init_robust_dof",
+        "init, robust default + its effective number of parameters (32 probes, for the gate)",
+        None,
+        time_runs(secs, || Ok(init.initialize_with_dof(&sparse, &InitConfig::default(), terramesh_refine::DOF_PROBES).map(|_| ())?))?,
+    ));
+    push(stage(
         "ref_dense_lstsq",
         "reference: original code's dense least squares ([B; L] by QR)",
         None,
@@ -776,15 +782,16 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
     push(stage(
         "keyframe_total",
         &format!(
-            "whole keyframe: robust init + prepare + refine (consensus {consensus}, {} backbone) + gate + map update, CPU",
+            "whole keyframe: robust init (with its effective number of parameters) + prepare + refine (consensus {consensus}, {} backbone) + gate + map update, CPU",
             ours.backbone_precision()
         ),
         // DESIGN.md's whole-keyframe budget (a drone takes a keyframe about every second).
         Some(100.0),
         time_runs(secs, || {
-            let initial = init.initialize(&sparse, &InitConfig::default())?.mesh;
-            let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &sparse };
-            let gated = ours.refine_gated(&input)?;
+            // As the pipeline runs a keyframe: the fit gives the gate its effective number of parameters.
+            let fit = init.initialize_with_dof(&sparse, &InitConfig::default(), terramesh_refine::DOF_PROBES)?;
+            let input = RefineInput { camera: &camera, rgb: &rgb, initial: &fit.mesh, sparse_mask: &mask, sparse: &sparse };
+            let gated = ours.refine_gated_fitted(&input, &InitConfig::default(), fit.diagnostics.effective_dof)?;
             map.insert(&gated.mesh, &look_down)?;
             Ok(())
         })?,
