@@ -170,7 +170,9 @@ pub struct ModelArgs {
     /// offset while the refined mesh's mean robust cost against the sparse depths around it is at most t
     /// above the initial mesh's, none from 2 t (a cost increase of 0.5 is a mesh about one sigma further
     /// from the points), and every vertex is scaled by the same decision over the whole keyframe at
-    /// 0.35 t (`global`: that decision alone). Smaller trusts the model less; with exact (noiseless)
+    /// 0.35 t (`global`: that decision alone). Both allow for the initial mesh being fitted to those same
+    /// depths (its advantage there, from the fit's effective number of parameters, beyond what t
+    /// includes: most with few sparse depths). Smaller trusts the model less; with exact (noiseless)
     /// sparse depths, whose noise unit is tiny, 2 keeps more of the refiner's gain [default: 1, chosen
     /// with the bundled model on generated cross-domain keyframes at 256 and 512 px; docs/MODEL.md].
     #[arg(long, value_name = "T")]
