@@ -44,6 +44,12 @@ fn bench_init(c: &mut Criterion) {
         group.bench_with_input(BenchmarkId::new("irls_default", &id), &sparse, |b, s| {
             b.iter(|| black_box(init.initialize(s, &robust).expect("init")))
         });
+        // The same fit and its effective number of parameters (the gate's allowance), 8 / 32 probes.
+        for probes in [8, 32] {
+            group.bench_with_input(BenchmarkId::new(format!("irls_default_dof{probes}"), &id), &sparse, |b, s| {
+                b.iter(|| black_box(init.initialize_with_dof(s, &robust, probes).expect("init")))
+            });
+        }
         for (name, options) in [
             ("least_squares_amd", SolverOptions { ordering: FillOrdering::Amd, ..SolverOptions::default() }),
             (
