@@ -134,6 +134,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for t in [1.5, 2.0, 3.0] {
         settings.push((format!("per vertex {t}"), GateConfig { tolerance: t, keyframe_share: 0.35 / t, ..base }));
     }
+    // Which decision holds the refiner back: the keyframe's alone, the per-vertex one alone.
+    settings.push(("keyframe decision alone (global)".into(), GateConfig { mode: terramesh_refine::GateMode::Global, ..base }));
+    settings.push(("per-vertex decision alone".into(), GateConfig { keyframe_share: 1e3, ..base }));
     // The noise scale's floor (relative inverse depth), which decides with exact sparse depths.
     for floor in [2e-3, 3e-3, 5e-3] {
         settings.push((format!("sigma floor {floor}"), GateConfig { sigma_floor: floor, ..base }));
