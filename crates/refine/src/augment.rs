@@ -403,8 +403,8 @@ impl SparseAugment {
 }
 
 /// The raised surface under a randomly chosen sparse depth, as a pixel mask: the 4-connected patch of
-/// ground-truth depths that each differ from a neighbour by less than [`STRUCTURE_STEP`], grown from a
-/// sparse depth whose true depth lies at least [`STRUCTURE_MIN_RISE`] above the frame's median. `None`
+/// ground-truth depths that each differ from a neighbour by less than `STRUCTURE_STEP`, grown from a
+/// sparse depth whose true depth lies at least `STRUCTURE_MIN_RISE` above the frame's median. `None`
 /// when no sparse depth is that high or the patch is too small (clutter) or too large (terrain).
 pub fn structure_patch(depth: &DepthImage, sparse: &SparseDepthImage, rng: &mut ChaCha8Rng) -> Option<Vec<bool>> {
     let (w, h) = (depth.width as usize, depth.height as usize);
