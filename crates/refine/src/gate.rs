@@ -43,13 +43,13 @@
 //! at 500 (xd 512 val-xd): at 500 depths the gate without this kept 11 % of the truth's offsets (the
 //! ground-truth grid's) and 31 % of the refiner's. Both decisions therefore accept max(a - a_0, 0) more
 //! (`fit_allowance` = 1 times a, less `fit_advantage_included` = a_0 = 0.2): the tolerances were chosen at
-//! 1000 depths, where a is 0.16-0.39, so only the advantage beyond that is new: the gate at 1000 depths is nearly
-//! what it was, at 2000 unchanged. Less a, the cost increase of transplanted offsets is about 0.5 at 500, 1000 and
-//! 2000 depths alike, which is why the protection holds at fewer depths. a_0 was chosen on the two validation
-//! splits with the keyframe tolerance (0.3 or 0.35) by the earlier rule, protection at 1000 depths as before,
-//! the most gain at 500 and 1000 without losing any at 2000 (`examples/gate_dof.rs`). The refiner computes p
-//! with [`terramesh_init::Initializer::initialize_with_dof`] (32 probes, 0.7 ms on 1000 depths), from the
-//! caller's fit ([`crate::Refiner::refine_gated_fitted`], as the pipeline does) or a refit.
+//! 1000 depths, where a is 0.16-0.39, so only the advantage beyond that is new: the gate at 1000 depths is
+//! nearly what it was, at 2000 unchanged. Less a, the cost increase of transplanted offsets is about 0.5 at
+//! 500, 1000 and 2000 depths alike, which is why the protection holds at fewer depths. a_0 was chosen on the
+//! two validation splits with the keyframe tolerance (0.3 or 0.35) by the earlier rule, protection at 1000
+//! depths as before, the most gain at 500 and 1000 without losing any at 2000 (`examples/gate_dof.rs`). The
+//! refiner computes p with [`terramesh_init::Initializer::initialize_with_dof`] (32 probes, 0.7 ms on 1000
+//! depths), from the caller's fit ([`crate::Refiner::refine_gated_fitted`], as the pipeline does) or a refit.
 //!
 //! What it cannot do: tell a right move from a wrong one where the sparse depths are. The initial mesh is
 //! a robust fit to those same depths, so a vertex moved either way from it looks further from them; the
@@ -129,7 +129,7 @@ pub struct GateConfig {
     #[serde(default = "default_fit_allowance")]
     pub fit_allowance: f64,
     /// The part of the fit's advantage the tolerances already allow for: they were chosen at 1000 sparse
-    /// depths, where a is about 0.2-0.3 (module docs).
+    /// depths, where a is 0.16-0.39 (module docs).
     #[serde(default = "default_fit_advantage_included")]
     pub fit_advantage_included: f64,
 }
@@ -319,6 +319,11 @@ fn lower_quartile(values: &mut [f64]) -> Option<f64> {
     Some(*m)
 }
 
+/// A robust noise scale from absolute residuals: their lower quartile over that of |N(0, 1)|, floored.
+fn noise_scale(abs: &mut [f64], floor: f64) -> f64 {
+    (lower_quartile(abs).unwrap_or(0.0) / LOWER_QUARTILE_OF_ABS_NORMAL).max(floor)
+}
+
 /// The relative inverse-depth residual z_s / z_mesh - 1 of every sparse depth against a depth image
 /// (`None` where the image is 0: the mesh does not cover that pixel).
 fn residuals(depth: &[f64], points: &[(usize, f64)]) -> Vec<Option<f64>> {
@@ -406,7 +411,7 @@ pub fn gate_fitted(
             (None, None) => None,
         })
         .collect();
-    let sigma = (lower_quartile(&mut abs).unwrap_or(0.0) / LOWER_QUARTILE_OF_ABS_NORMAL).max(config.sigma_floor);
+    let sigma = noise_scale(&mut abs, config.sigma_floor);
     let cost = |r: &Option<f64>| capped_huber(r.unwrap_or(1.0) / sigma, config.huber_k, config.cap, config.tail_slope);
     let c_init: Vec<f64> = r_init.iter().map(cost).collect();
     let c_ref: Vec<f64> = r_ref.iter().map(cost).collect();
@@ -418,7 +423,7 @@ pub fn gate_fitted(
         Some(p) if config.fit_allowance > 0.0 && p.is_finite() && p > 0.0 => {
             let h = (p / n).min(0.9);
             let mut own: Vec<f64> = r_init.iter().flatten().map(|r| r.abs()).collect();
-            let s = (lower_quartile(&mut own).unwrap_or(0.0) / LOWER_QUARTILE_OF_ABS_NORMAL).max(config.sigma_floor);
+            let s = noise_scale(&mut own, config.sigma_floor);
             (config.fit_allowance * 0.5 * h / (1.0 - h) * (s / sigma).powi(2) - config.fit_advantage_included).max(0.0)
         }
         _ => 0.0,
