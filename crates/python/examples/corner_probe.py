@@ -8,7 +8,7 @@ path (robust initialiser, refiner with the mirror consensus and the gate), besid
 ungated and the same keyframes with the dataset's own noisy COLMAP points. Usage:
 
     python crates/python/examples/corner_probe.py DATASET_ROOT [--split test-xd] [--seed 0] [--exact]
-        [--points 1000] [--depth-scale 100]
+        [--points 1000] [--colmap-points N] [--depth-scale 100]
 
 Prints one line of mean l2 (metres) and one JSON line. Keyframes with no registered SfM pose (no COLMAP
 points to compare with) are left out.
@@ -92,6 +92,7 @@ def main():
     ap.add_argument("--split", default="test-xd")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--points", type=int, default=1000)
+    ap.add_argument("--colmap-points", type=int, help="the dataset's Pcds_N to read [default: --points]")
     ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error")
     ap.add_argument("--depth-scale", type=float, default=100.0)
     args = ap.parse_args()
@@ -100,7 +101,7 @@ def main():
     rows = []
     for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
         for fid in seq.ids():
-            kf = seq.keyframe(fid, points=args.points, noisy=True)
+            kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=True)
             rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
             sparse = corner_depths(rgb, depth, args.points, rng, args.exact)
             if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:

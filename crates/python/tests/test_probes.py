@@ -1,0 +1,98 @@
+"""The building blocks of the refiner probes in crates/python/examples (corner_probe.py, appearance_probe.py):
+the corner depths they make, the image changes towards real capture and the image statistics DESIGN.md
+compares, each against a value worked out by hand on a small synthetic image."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import appearance_probe as ap  # noqa: E402
+import corner_probe as cp  # noqa: E402
+
+
+def checkerboard(h=64, w=64, cell=8):
+    """A grey checkerboard (corners where four cells meet) with a coloured tint, uint8."""
+    r, c = np.mgrid[0:h, 0:w]
+    v = np.where(((r // cell) + (c // cell)) % 2 == 0, 200, 60)
+    return np.stack([v, (v * 0.8).astype(int), (v * 0.5).astype(int)], axis=2).astype(np.uint8)
+
+
+def test_corners_are_where_four_cells_meet_and_kept_apart():
+    pts = cp.corners(checkerboard(), 20, min_dist=5)
+    assert len(pts) == 20
+    for r, c in pts:
+        # A corner of the board lies at a multiple of 8 between pixels: each corner is within 2 px of one.
+        assert min(r % 8, 8 - r % 8) <= 2 and min(c % 8, 8 - c % 8) <= 2
+    for i, a in enumerate(pts):
+        for b in pts[i + 1:]:
+            assert max(abs(a[0] - b[0]), abs(a[1] - b[1])) > 5
+
+
+def test_exact_corner_depths_are_the_truth_and_noisy_ones_have_the_bands_outliers():
+    rgb = checkerboard(128, 128, 8)
+    depth = np.full((128, 128), 60.0)
+    exact = cp.corner_depths(rgb, depth, 200, np.random.default_rng(0), exact=True)
+    assert np.count_nonzero(exact) > 100
+    assert np.all(exact[exact > 0] == 60.0)
+    # Flat depth: no depth edge, every point in the > 10 px band (7 % outliers, median error 0.21 %).
+    rels = []
+    for seed in range(10):
+        noisy = cp.corner_depths(rgb, depth, 200, np.random.default_rng(seed), exact=False)
+        rels.append(noisy[noisy > 0] / 60.0 - 1.0)
+    rel = np.concatenate(rels)
+    outliers = np.abs(rel) > 0.05
+    assert 0.04 < outliers.mean() < 0.10
+    assert np.mean(rel[outliers] > 0) > 0.8  # behind the surface: deeper
+    assert 0.0015 < np.median(np.abs(rel[~outliers])) < 0.0028
+
+
+def test_edge_distance_counts_steps_to_a_depth_jump():
+    depth = np.full((20, 20), 50.0)
+    depth[:, 10:] = 60.0
+    d = cp.edge_distance(depth, limit=11)
+    assert d[5, 9] == 0 and d[5, 10] == 0
+    assert d[5, 6] == 3 and d[5, 15] == 5
+    assert d[5, 0] == 9
+
+
+def test_image_stats_follow_designs_definitions():
+    # A horizontal grey ramp of 0.01 per pixel: central-difference gradient 0.01 everywhere inside, no
+    # Laplacian, no saturation; the darkest fifth (value < 0.2) is dark.
+    h, w = 16, 100
+    g = np.tile(np.arange(w) / 100.0, (h, 1))
+    rgb = np.rint(np.repeat(g[..., None], 3, axis=2) * 255).astype(np.uint8)
+    dark, med, p90, lap, sat = ap.image_stats(rgb)
+    assert med == pytest.approx(0.01, abs=0.002) and p90 == pytest.approx(0.01, abs=0.003)
+    assert lap < 0.005 and sat == 0.0
+    # Pixels without data (black) are left out: column 0 is black, and 0.2 * 255 rounds to 51.
+    assert dark == pytest.approx(np.mean((rgb[..., 0] < 51)[rgb[..., 0] > 0]), abs=1e-12)
+    assert np.all(np.isnan(ap.image_stats(np.zeros((8, 8, 3), np.uint8))))  # no pixel with data
+
+
+def test_the_image_changes_move_the_statistics_the_way_they_are_named():
+    rgb = checkerboard()
+    rgb[:4, :4] = 0  # a hole
+    rng = lambda: np.random.default_rng(3)
+    base = ap.image_stats(rgb)
+    out = {n: ap.variant(n, rgb, rng()) for n in ["none", "shadow", "bright", "desat", "sat", "sharp", "noise", "jpeg", "real", "black"]}
+    assert np.array_equal(out["none"], rgb)
+    for n, img in out.items():
+        assert img.dtype == np.uint8 and img.shape == rgb.shape
+        assert np.all(img[:4, :4] == 0), n  # holes stay holes
+    assert np.array_equal(ap.variant("noise", rgb, rng()), out["noise"])  # seeded
+    stats = {n: ap.image_stats(img) for n, img in out.items() if n != "black"}
+    # The tone curve darkens: the 60-grey cells (value 0.235) fall below 0.2 (0.235^1.6 = 0.099).
+    assert base[0] == 0.0 and stats["shadow"][0] > 0.45
+    # Most pixels of the board are inside a cell (no gradient): the 90th percentile sees its edges.
+    assert stats["bright"][2] > base[2] * 1.1
+    # Half the chroma about the grey level: HSV saturation 0.5 -> 0.27 on the lit cells.
+    assert base[4] * 0.4 < stats["desat"][4] < base[4] * 0.65
+    assert stats["sat"][4] > base[4] * 1.3
+    assert stats["sharp"][3] > base[3] * 1.3
+    assert np.all(out["black"] == 0)
+    # The tone curve keeps hue: channel ratios of a lit pixel stay.
+    p, q = rgb[10, 10].astype(float), out["shadow"][10, 10].astype(float)
+    assert q[1] / q[0] == pytest.approx(p[1] / p[0], abs=0.03)
