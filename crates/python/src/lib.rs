@@ -316,29 +316,94 @@ impl PyRefiner {
     /// rgb: (H, W, 3) uint8; sparse: (H, W) float64 metres, 0 = none (its pixels are the distance
     /// transform's mask); V: (grid * grid, 3) float64 camera frame. Returns V (grid * grid, 3) float64.
     fn refine<'py>(&self, py: Python<'py>, rgb: PyReadonlyArray3<'py, u8>, sparse: PyReadonlyArray2<'py, f64>, camera: &PyCamera, v: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let (w, h, rgb) = rgb_pixels(&rgb)?;
+        let out = self.gated(py, &rgb, &sparse, camera, &v)?;
+        Ok(mesh_arrays(py, &out.mesh).0)
+    }
+
+    /// [`refine`](Self::refine), and what decided the mesh: returns (V, report), V as `refine`'s and
+    /// report a dict: "ungated" (the mesh the gate judged: the mirror consensus', else the refiner's own,
+    /// V (grid * grid, 3)); "gate": mode, points (sparse depths scored), sigma (the noise scale, relative
+    /// inverse depth), cost_initial / cost_refined (mean capped Huber cost per sparse depth), allowance
+    /// (for the initial fit's advantage), fit_dof (its effective number of parameters), global_weight (the
+    /// keyframe's decision), weights ((grid * grid,) float64: each vertex's kept share of its offset, so
+    /// V = V0 + weights (ungated - V0)), mean_weight, local_vertices, summary (the line `terramesh
+    /// reconstruct` prints); "consensus" (None with consensus="off"): weights ((grid * grid,)),
+    /// mean_weight, mean_disagreement_m, mean_move_m, summary. On real data, mean_weight says how much of
+    /// the refiner the sparse depths let through.
+    fn refine_with_report<'py>(
+        &self,
+        py: Python<'py>,
+        rgb: PyReadonlyArray3<'py, u8>,
+        sparse: PyReadonlyArray2<'py, f64>,
+        camera: &PyCamera,
+        v: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, pyo3::types::PyDict>)> {
+        let out = self.gated(py, &rgb, &sparse, camera, &v)?;
+        let report = pyo3::types::PyDict::new(py);
+        let judged = terramesh_refine::consensus::judged(&out.refined, out.consensus.as_ref());
+        report.set_item("ungated", mesh_arrays(py, judged).0)?;
+        let g = &out.report;
+        let gate = pyo3::types::PyDict::new(py);
+        gate.set_item("mode", g.mode.name())?;
+        gate.set_item("points", g.points)?;
+        gate.set_item("sigma", g.sigma)?;
+        gate.set_item("cost_initial", g.cost_initial)?;
+        gate.set_item("cost_refined", g.cost_refined)?;
+        gate.set_item("allowance", g.allowance)?;
+        gate.set_item("fit_dof", g.fit_dof)?;
+        gate.set_item("global_weight", g.global_weight)?;
+        gate.set_item("weights", g.weights.clone().into_pyarray(py))?;
+        gate.set_item("mean_weight", g.mean_weight())?;
+        gate.set_item("local_vertices", g.local_vertices)?;
+        gate.set_item("summary", g.summary())?;
+        report.set_item("gate", gate)?;
+        match &out.consensus {
+            Some(c) => {
+                let d = pyo3::types::PyDict::new(py);
+                d.set_item("weights", c.report.weights.clone().into_pyarray(py))?;
+                d.set_item("mean_weight", c.report.mean_weight())?;
+                d.set_item("mean_disagreement_m", c.report.mean_disagreement_m)?;
+                d.set_item("mean_move_m", c.report.mean_move_m)?;
+                d.set_item("summary", c.report.summary())?;
+                report.set_item("consensus", d)?;
+            }
+            None => report.set_item("consensus", py.None())?,
+        }
+        Ok((mesh_arrays(py, &out.mesh).0, report))
+    }
+}
+
+impl PyRefiner {
+    /// The checked inputs of `refine` through the refiner, its consensus and its gate.
+    fn gated(
+        &self,
+        py: Python<'_>,
+        rgb: &PyReadonlyArray3<'_, u8>,
+        sparse: &PyReadonlyArray2<'_, f64>,
+        camera: &PyCamera,
+        v: &PyReadonlyArray2<'_, f64>,
+    ) -> PyResult<terramesh_refine::Gated> {
+        let (w, h, rgb) = rgb_pixels(rgb)?;
         let camera = camera.inner;
         if (w, h) != (camera.width, camera.height) {
             return Err(PyValueError::new_err(format!("rgb is {w} x {h} but the camera is {} x {}", camera.width, camera.height)));
         }
-        let image = depth_image(&sparse, "sparse")?;
-        let verts = vertices(&v)?;
+        let image = depth_image(sparse, "sparse")?;
+        let verts = vertices(v)?;
         let grid = self.inner.config().grid;
         if verts.len() != grid * grid {
             return Err(PyValueError::new_err(format!("V has {} vertices but this model refines {grid} x {grid} grids", verts.len())));
         }
         let refiner = self.inner.clone();
-        let out = py
-            .detach(move || -> terramesh_pipeline::Result<TriMesh> {
-                let faces = GridMesh::new(grid, camera.width, camera.height).map_err(terramesh_pipeline::PipelineError::from)?.faces().to_vec();
-                let initial = TriMesh::new(verts, faces)?;
-                let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
-                let mask = terramesh_pipeline::measurement_mask(&measurements, &camera);
-                let input = terramesh_refine::RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
-                Ok(refiner.refine_gated(&input)?.mesh)
-            })
-            .map_err(err)?;
-        Ok(mesh_arrays(py, &out).0)
+        py.detach(move || -> terramesh_pipeline::Result<terramesh_refine::Gated> {
+            let faces = GridMesh::new(grid, camera.width, camera.height).map_err(terramesh_pipeline::PipelineError::from)?.faces().to_vec();
+            let initial = TriMesh::new(verts, faces)?;
+            let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
+            let mask = terramesh_pipeline::measurement_mask(&measurements, &camera);
+            let input = terramesh_refine::RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
+            refiner.refine_gated(&input)
+        })
+        .map_err(err)
     }
 }
 

@@ -145,6 +145,35 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
         tm.Refiner(device="cpu", precision="half")
 
 
+def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
+    seq, fid, kf = frame(data)
+    refiner = tm.Refiner(device="cpu")
+    v0, _ = tm.initialize(kf["sparse"], kf["camera"], grid=refiner.grid)
+    v, report = refiner.refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert np.array_equal(v, refiner.refine(kf["rgb"], kf["sparse"], kf["camera"], v0))
+    gate, cons = report["gate"], report["consensus"]
+    n = refiner.grid**2
+    assert gate["mode"] == "per-vertex" and gate["points"] == np.count_nonzero(kf["sparse"])
+    assert gate["weights"].shape == (n,) and np.all((gate["weights"] >= 0) & (gate["weights"] <= 1))
+    assert gate["mean_weight"] == pytest.approx(gate["weights"].mean(), abs=1e-12)
+    assert 0 <= gate["global_weight"] <= 1 and gate["sigma"] > 0 and gate["fit_dof"] > 0 and gate["allowance"] >= 0
+    # The gated mesh is the initial one plus each vertex's kept share of the offsets the gate judged.
+    u = report["ungated"]
+    assert u.shape == (n, 3) and not np.array_equal(u, v0)
+    assert np.allclose(v, v0 + gate["weights"][:, None] * (u - v0), rtol=0, atol=1e-9)
+    # The mesh judged is the consensus': the refiner with the gate off gives it.
+    assert np.array_equal(u, tm.Refiner(device="cpu", gate="off").refine(kf["rgb"], kf["sparse"], kf["camera"], v0))
+    assert cons["weights"].shape == (n,) and 0 <= cons["mean_weight"] <= 1 and cons["mean_move_m"] > 0
+    # The summaries are the lines `terramesh reconstruct` prints for the same keyframe.
+    out = cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--out", tmp_path / "m.obj")
+    assert gate["summary"] in out.stdout + out.stderr and cons["summary"] in out.stdout + out.stderr
+    # Without the consensus there is none to report, and with the gate off every offset is kept.
+    _, single = tm.Refiner(device="cpu", consensus="off").refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert single["consensus"] is None
+    v_off, off = tm.Refiner(device="cpu", gate="off").refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert off["gate"]["mode"] == "off" and np.all(off["gate"]["weights"] == 1) and np.array_equal(v_off, off["ungated"])
+
+
 def map_cli(data, seq_dir, out, fusion="robust", method="init"):
     cli("map", seq_dir, "--out", out, "--clean", "--points", POINTS, "--method", method, "--fusion", fusion, "--resolution", 1.0, "--grid", 12)
 

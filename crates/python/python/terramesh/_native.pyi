@@ -2,7 +2,7 @@
 
 from os import PathLike
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -85,6 +85,11 @@ class Refiner:
         """The arithmetic the backbone runs in (what precision resolved to)."""
     def refine(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> F64:
         """rgb (H, W, 3) uint8, sparse (H, W) float64 metres, V (grid**2, 3) float64 -> V (grid**2, 3) float64."""
+    def refine_with_report(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> tuple[F64, dict[str, Any]]:
+        """refine's V and what decided it: {"ungated": V the gate judged, "gate": {mode, points, sigma,
+        cost_initial, cost_refined, allowance, fit_dof, global_weight, weights (grid**2,), mean_weight,
+        local_vertices, summary}, "consensus": None or {weights (grid**2,), mean_weight,
+        mean_disagreement_m, mean_move_m, summary}}; V = V0 + gate["weights"][:, None] * (ungated - V0)."""
 
 class Map:
     """The global map: keyframe meshes fused into a tiled DSM with variance."""
