@@ -9,8 +9,9 @@ variant (corners of the original image, one seeded draw per keyframe), so only t
 sees changes. For each variant: the image statistics DESIGN.md compares (dark share, median /
 90th-percentile grey-level gradient, mean absolute Laplacian, saturation; the mean over keyframes), the
 mean l2 of the default path (robust initialiser, mirror consensus, gate) and of the refiner ungated, the
-change against the initial mesh, the share of keyframes harmed (> 5 % worse than their initial mesh)
-and, for the original and `real` images, the same with the image mirrored left-right (image use). Usage:
+change against the initial mesh, the share of the offsets the gate kept, the share of keyframes harmed
+(> 5 % worse than their initial mesh) and, for the original and `real` images, the same with the image
+mirrored left-right (image use). Usage:
 
     python crates/python/examples/appearance_probe.py DATASET_ROOT [--split test-xd] [--seed 0]
         [--points 1000] [--colmap-points N] [--exact] [--depth-scale 100] [--variants none,shadow,...]
@@ -124,7 +125,7 @@ def main():
     args = ap.parse_args()
     names = args.variants.split(",")
     mirrored = [n for n in names if n in ("none", "real")]
-    gated, ungated = tm.Refiner(device="cpu"), tm.Refiner(device="cpu", gate="off")
+    refiner = tm.Refiner(device="cpu")
     rows, stats = [], {n: [] for n in names}
     for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
         for fid in seq.ids():
@@ -136,37 +137,43 @@ def main():
             if np.count_nonzero(sparse) < 50:
                 continue
             l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]
-            v0, f = tm.initialize(sparse, cam, grid=gated.grid)
+            v0, f = tm.initialize(sparse, cam, grid=refiner.grid)
+
+            def run(img):
+                """(gated l2, ungated l2, share of the offsets the gate kept) from one refinement."""
+                v, report = refiner.refine_with_report(img, sparse, cam, v0)
+                return l2(v, f), l2(report["ungated"], f), report["gate"]["mean_weight"]
+
             row = {"init": l2(v0, f), "sdtri": l2(*tm.sd_tri(sparse, cam))}
             for n in names:
                 img = variant(n, rgb, np.random.default_rng([args.seed, len(rows), 1]))
                 stats[n].append(image_stats(img))
-                row[n] = (l2(gated.refine(img, sparse, cam, v0), f), l2(ungated.refine(img, sparse, cam, v0), f))
+                row[n] = run(img)
                 if n in mirrored:
                     m = np.ascontiguousarray(img[:, ::-1])
-                    row[n + "/mirrored"] = (l2(gated.refine(m, sparse, cam, v0), f), l2(ungated.refine(m, sparse, cam, v0), f))
+                    row[n + "/mirrored"] = run(m)
             rows.append(row)
     if not rows:
         raise SystemExit("no keyframe with enough corner depths")
     init = np.array([r["init"] for r in rows])
     out = {"keyframes": len(rows), "split": args.split, "seed": args.seed, "exact": args.exact, "points": args.points,
-           "precision": gated.backbone_precision, "init": init.mean(), "sdtri": float(np.mean([r["sdtri"] for r in rows])),
+           "precision": refiner.backbone_precision, "init": init.mean(), "sdtri": float(np.mean([r["sdtri"] for r in rows])),
            "variants": {}}
     pct = lambda a, b: 100.0 * (a / b - 1.0)
     print(f"{len(rows)} keyframes of {args.split}, corner depths{' (exact)' if args.exact else ''}: "
           f"init {init.mean():.3f}, SD-tri {out['sdtri']:.3f}")
-    print("| image | dark | gradient median / p90 | abs Laplacian | saturation | gated (vs init) | harmed | ungated (vs init) | harmed |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| image | dark | gradient median / p90 | abs Laplacian | saturation | gated (vs init) | kept | harmed | ungated (vs init) | harmed |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for key in [k for n in names for k in ([n] + ([n + "/mirrored"] if n in mirrored else []))]:
         v = np.array([r[key] for r in rows])
-        g, u = v[:, 0], v[:, 1]
+        g, u, kept = v[:, 0], v[:, 1], v[:, 2]
         s = np.mean(stats[key.split("/")[0]], axis=0)
-        out["variants"][key] = {"gated": g.mean(), "ungated": u.mean(), "harmed_gated": float(np.mean(g > 1.05 * init)),
+        out["variants"][key] = {"gated": g.mean(), "ungated": u.mean(), "kept": kept.mean(), "harmed_gated": float(np.mean(g > 1.05 * init)),
                                 "harmed_ungated": float(np.mean(u > 1.05 * init)), "better_gated": int(np.sum(g < init)),
                                 **{k: (None if np.isnan(x) else x) for k, x in zip(
                                     ["dark", "gradient_median", "gradient_p90", "abs_laplacian", "saturation"], s)}}
         stat = f"{100 * s[0]:.1f} % | {s[1]:.3f} / {s[2]:.3f} | {s[3]:.3f} | {s[4]:.2f}"
-        print(f"| {key} | {stat} | {g.mean():.3f} ({pct(g.mean(), init.mean()):+.1f} %) | {100 * np.mean(g > 1.05 * init):.1f} % "
+        print(f"| {key} | {stat} | {g.mean():.3f} ({pct(g.mean(), init.mean()):+.1f} %) | {100 * kept.mean():.0f} % | {100 * np.mean(g > 1.05 * init):.1f} % "
               f"| {u.mean():.3f} ({pct(u.mean(), init.mean()):+.1f} %) | {100 * np.mean(u > 1.05 * init):.1f} % |")
     print(json.dumps(out))
 

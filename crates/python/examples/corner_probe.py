@@ -97,7 +97,7 @@ def main():
     ap.add_argument("--depth-scale", type=float, default=100.0)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
-    gated, ungated = tm.Refiner(device="cpu"), tm.Refiner(device="cpu", gate="off")
+    gated = tm.Refiner(device="cpu")
     rows = []
     for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
         for fid in seq.ids():
@@ -110,9 +110,10 @@ def main():
             v0, f = tm.initialize(sparse, cam, grid=gated.grid)
             vs, fs = tm.sd_tri(sparse, cam)
             w0, _ = tm.initialize(colmap, cam, grid=gated.grid)
+            v, report = gated.refine_with_report(rgb, sparse, cam, v0)
             rows.append([
-                l2(v0, f), l2(gated.refine(rgb, sparse, cam, v0), f), l2(ungated.refine(rgb, sparse, cam, v0), f), l2(vs, fs),
-                l2(w0, f), l2(gated.refine(rgb, colmap, cam, w0), f),
+                l2(v0, f), l2(v, f), l2(report["ungated"], f), l2(vs, fs),
+                l2(w0, f), l2(gated.refine(rgb, colmap, cam, w0), f), report["gate"]["mean_weight"],
             ])
     r = np.array(rows)
     m = r.mean(0)
@@ -121,12 +122,13 @@ def main():
         "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "precision": gated.backbone_precision,
         "init": m[0], "refined_gated": m[1], "refined_ungated": m[2], "sdtri": m[3],
         "harmed_gated": float(np.mean(r[:, 1] > 1.05 * r[:, 0])), "harmed_ungated": float(np.mean(r[:, 2] > 1.05 * r[:, 0])),
-        "better_gated": int(np.sum(r[:, 1] < r[:, 0])), "colmap_init": m[4], "colmap_refined_gated": m[5],
+        "better_gated": int(np.sum(r[:, 1] < r[:, 0])), "kept": m[6], "colmap_init": m[4], "colmap_refined_gated": m[5],
     }
     print(
         f"{len(r)} keyframes, corner depths{' (exact)' if args.exact else ''}: init {m[0]:.3f}, refined {m[1]:.3f} ({pct(m[1], m[0]):+.1f} %), "
         f"ungated {m[2]:.3f} ({pct(m[2], m[0]):+.1f} %), SD-tri {m[3]:.3f}; harmed {100 * summary['harmed_gated']:.1f} % "
-        f"(ungated {100 * summary['harmed_ungated']:.1f} %), better than init {summary['better_gated']} of {len(r)} | "
+        f"(ungated {100 * summary['harmed_ungated']:.1f} %), better than init {summary['better_gated']} of {len(r)}, "
+        f"offsets kept {100 * m[6]:.0f} % | "
         f"COLMAP points: init {m[4]:.3f}, refined {m[5]:.3f} ({pct(m[5], m[4]):+.1f} %)"
     )
     print(json.dumps(summary))
