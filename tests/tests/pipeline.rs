@@ -128,6 +128,18 @@ fn map_beats_a_flat_plane_and_writes_every_product() {
         assert!(mae.is_finite() && rmse >= mae, "{fusion}: MAE {mae}, RMSE {rmse}");
         assert!(mae < flat, "{fusion}: map MAE {mae} m is no better than a flat plane's {flat} m");
         assert!(coverage > 0.5, "{fusion}: coverage {coverage}");
+        // The default method with images and the bundled model is the refiner: the report says how much
+        // of it the gate let through, per keyframe and over the sequence.
+        assert_eq!(report["method"], "refine");
+        let r = &report["refiner"];
+        let per: Vec<f64> = r["per_keyframe"].as_array().unwrap().iter().map(|k| k["kept"].as_f64().unwrap()).collect();
+        assert_eq!((r["keyframes"].as_u64(), per.len()), (Some(9), 9));
+        assert!(per.iter().all(|k| (0.0..=1.0).contains(k)), "{per:?}");
+        let mean = per.iter().sum::<f64>() / 9.0;
+        assert!((r["mean_kept"].as_f64().unwrap() - mean).abs() < 1e-12);
+        assert_eq!(r["mostly_rejected"].as_array().unwrap().len(), per.iter().filter(|k| **k < 0.5).count());
+        assert!(r["per_keyframe"][0]["id"].is_string() && r["per_keyframe"][0]["sigma"].as_f64().unwrap() > 0.0);
+        assert!(log.contains("refiner's offsets kept"), "{log}");
         for f in ["dsm.tif", "variance.tif", "dsm.json", "dsm.glb", "merged.glb", "orthophoto.png", "hillshade.png", "report.json"] {
             assert!(out_dir.join(f).is_file(), "{fusion}: {f} missing");
         }
@@ -466,6 +478,8 @@ fn a_killed_map_never_leaves_a_corrupt_output_and_a_rerun_completes() {
     ok(&Command::new(bin).args(args(&reference)).output().unwrap(), "map");
     let run_s = t.elapsed().as_secs_f64();
     let expected = products(&reference);
+    // The initialiser alone: no refiner to report on.
+    assert!(read_json(&reference.join("report.json")).get("refiner").is_none());
 
     let out = dir.path().join("out/map");
     let kill_after = |fraction: f64| {

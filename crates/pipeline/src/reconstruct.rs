@@ -15,6 +15,27 @@ pub struct Reconstruction {
     pub used: usize,
     /// One line of diagnostics.
     pub note: String,
+    /// What the mirror consensus and the do-no-harm gate let through of the refiner (`None` for the
+    /// other methods).
+    pub refiner: Option<RefinerDecision>,
+}
+
+/// How much of the learned refiner one keyframe's mesh holds: the do-no-harm gate's and the mirror
+/// consensus' decisions, in numbers (a report on real data says whether the refiner was used at all).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RefinerDecision {
+    /// Share of the (consensus) offsets the gate kept, the mean over the vertices (1 = all).
+    pub kept: f64,
+    /// The keyframe's own decision (the weight every vertex's was multiplied by).
+    pub global_weight: f64,
+    /// The gate's noise scale, relative inverse depth.
+    pub sigma: f64,
+    /// The cost increase per sparse depth allowed for the initial fit's advantage.
+    pub allowance: f64,
+    /// Share of the averaged offsets the mirror consensus kept (`None` with the consensus off).
+    pub consensus_kept: Option<f64>,
+    /// Mean distance of the final mesh's vertices from the initial mesh's, metres.
+    pub mean_offset_m: f64,
 }
 
 /// One method bound to one camera; the initialiser's symbolic factorisation is reused across calls.
@@ -103,13 +124,21 @@ impl Reconstructor {
                 refiner.backbone_precision(),
                 gated.report.summary()
             );
-            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: gated.mesh, note });
+            let decision = RefinerDecision {
+                kept: gated.report.mean_weight(),
+                global_weight: gated.report.global_weight,
+                sigma: gated.report.sigma,
+                allowance: gated.report.allowance,
+                consensus_kept: gated.consensus.as_ref().map(|c| c.report.mean_weight()),
+                mean_offset_m: moved,
+            };
+            return Ok(Reconstruction { used: initial.diagnostics.measurements_used, mesh: gated.mesh, note, refiner: Some(decision) });
         }
         match &mut self.initializer {
             None => {
                 let r = sd_tri(measurements, &self.camera)?;
                 let d = &r.diagnostics;
-                Ok(Reconstruction { used: r.mesh.vertices.len(), mesh: r.mesh, note: format!("{d:?}") })
+                Ok(Reconstruction { used: r.mesh.vertices.len(), mesh: r.mesh, note: format!("{d:?}"), refiner: None })
             }
             Some(init) => {
                 let r = init.initialize(measurements, &self.config)?;
@@ -120,7 +149,7 @@ impl Reconstructor {
                     d.iterations,
                     d.median_abs_residual_m
                 );
-                Ok(Reconstruction { used: d.measurements_used, mesh: r.mesh, note })
+                Ok(Reconstruction { used: d.measurements_used, mesh: r.mesh, note, refiner: None })
             }
         }
     }
@@ -153,5 +182,15 @@ mod tests {
         let refit = refiner.refine_gated_with(&input, &config).unwrap();
         assert!(refit.report.fit_dof.is_some_and(|p| p > 10.0 && p < 500.0), "{:?}", refit.report.fit_dof);
         assert_eq!(out.mesh, refit.mesh);
+        // The decision in numbers is the gate's and the consensus' own.
+        let d = out.refiner.expect("a refined keyframe reports its decision");
+        assert_eq!(d.kept, refit.report.mean_weight());
+        assert_eq!((d.global_weight, d.sigma, d.allowance), (refit.report.global_weight, refit.report.sigma, refit.report.allowance));
+        assert_eq!(d.consensus_kept, refit.consensus.as_ref().map(|c| c.report.mean_weight()));
+        let moved = out.mesh.vertices.iter().zip(&initial.vertices).map(|(a, b)| (*a - *b).length()).sum::<f64>() / initial.vertices.len() as f64;
+        assert!((d.mean_offset_m - moved).abs() < 1e-12 && moved > 0.0);
+        assert!(d.kept > 0.0 && d.kept <= 1.0);
+        let mut plain = Reconstructor::new(Method::Init, &InitOptions::default(), camera, None).unwrap();
+        assert!(plain.reconstruct_keyframe(&meas, None).unwrap().refiner.is_none());
     }
 }

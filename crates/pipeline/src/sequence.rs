@@ -10,7 +10,7 @@ use terramesh_map::{Fusion, InsertStats, Map, MapConfig};
 use terramesh_mesh::io::RgbTexture;
 use terramesh_mesh::{Camera, Pose};
 
-use crate::{InitOptions, Method, PipelineError, Reconstructor, Result, SharedRefiner, measurements};
+use crate::{InitOptions, Method, PipelineError, Reconstructor, RefinerDecision, Result, SharedRefiner, measurements};
 
 /// Everything that decides a map besides its keyframes.
 #[derive(Clone, Debug, PartialEq)]
@@ -155,12 +155,13 @@ pub struct Mapper {
     reconstructor: Option<Reconstructor>,
     update_s: f64,
     next_key: u32,
+    decisions: Vec<(String, RefinerDecision)>,
 }
 
 impl Mapper {
     /// A mapper with no map yet; `refiner` is needed by [`Method::Refine`].
     pub fn new(options: MapOptions, refiner: Option<SharedRefiner>) -> Self {
-        Self { options, refiner, map: None, reconstructor: None, update_s: 0.0, next_key: 0 }
+        Self { options, refiner, map: None, reconstructor: None, update_s: 0.0, next_key: 0, decisions: Vec::new() }
     }
 
     /// Reconstructs `keyframe` and fuses it with the next key (0, 1, 2 ... in the order keyframes are
@@ -212,7 +213,16 @@ impl Mapper {
             .insert_keyed(key, &rec.mesh, &keyframe.world_from_camera, Some((&camera, &image)))
             .map_err(|error| PipelineError::Fusing { path: keyframe.cams_path.clone(), error })?;
         self.update_s += t.elapsed().as_secs_f64();
+        if let Some(d) = rec.refiner {
+            self.decisions.push((keyframe.id.clone(), d));
+        }
         Ok(KeyframeOutcome::Fused(stats))
+    }
+
+    /// What the refiner's consensus and gate decided for each fused keyframe, by keyframe id, in the
+    /// order they were added (empty unless the method is [`Method::Refine`]).
+    pub fn refiner_decisions(&self) -> &[(String, RefinerDecision)] {
+        &self.decisions
     }
 
     /// The map so far (`None` until a keyframe was fused).
@@ -255,6 +265,9 @@ pub struct Mapped {
     pub skipped: Vec<String>,
     /// Seconds spent in map updates.
     pub update_s: f64,
+    /// The refiner's decision for each fused keyframe ([`Mapper::refiner_decisions`]; ids named as
+    /// `skipped` names them).
+    pub refiner: Vec<(String, RefinerDecision)>,
 }
 
 /// Maps every keyframe of `seq` in order; fails when none could be fused.
@@ -268,12 +281,17 @@ pub fn map_sequence(seq: &OpenedSequence, options: &MapOptions, refiner: Option<
 pub fn map_sequences(seqs: &[OpenedSequence], options: &MapOptions, refiner: Option<SharedRefiner>, progress: &dyn MapProgress) -> Result<Mapped> {
     let mut mapper = Mapper::new(options.clone(), refiner);
     let mut skipped = Vec::new();
+    let mut decided = Vec::new();
     for seq in seqs {
         for id in seq.ids() {
             let keyframe = seq.keyframe(id)?;
+            let name = if seqs.len() > 1 { format!("{}/{id}", seq.sequence().name()) } else { id.clone() };
+            let before = mapper.refiner_decisions().len();
             if let KeyframeOutcome::Skipped(message) = mapper.add(&keyframe)? {
                 progress.skipped(id, &message);
-                skipped.push(if seqs.len() > 1 { format!("{}/{id}", seq.sequence().name()) } else { id.clone() });
+                skipped.push(name);
+            } else if let Some((_, d)) = mapper.refiner_decisions().get(before) {
+                decided.push((name, *d));
             }
             progress.keyframe_done();
         }
@@ -281,7 +299,7 @@ pub fn map_sequences(seqs: &[OpenedSequence], options: &MapOptions, refiner: Opt
     let update_s = mapper.update_seconds();
     let dir = seqs.first().map(OpenedSequence::sparse_dir).unwrap_or_default();
     let map = mapper.into_map().ok_or(PipelineError::NothingToMap { dir })?;
-    Ok(Mapped { map, skipped, update_s })
+    Ok(Mapped { map, skipped, update_s, refiner: decided })
 }
 
 #[cfg(test)]

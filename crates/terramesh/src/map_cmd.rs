@@ -154,12 +154,57 @@ struct Report {
     frames_per_second: f64,
     map_update_ms_mean: f64,
     dsm_error: Option<DsmError>,
+    /// What the learned refiner's mirror consensus and do-no-harm gate let through (method `refine`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    refiner: Option<RefinerSummary>,
     /// How the world frame was put on the Earth (a real flight's GPS alignment), when it was.
     georeference: Option<terramesh_ingest::GeorefSidecar>,
     /// Every input's georeference, in input order, when several were fused (the first is `georeference`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     flights: Vec<terramesh_ingest::GeorefSidecar>,
     files: Vec<String>,
+}
+
+/// `report.json`'s `refiner`: how much of the learned refiner the fused meshes hold.
+#[derive(serde::Serialize)]
+struct RefinerSummary {
+    /// Refined keyframes.
+    keyframes: usize,
+    /// Mean over the keyframes of the share of offsets the gate kept.
+    mean_kept: f64,
+    /// The smallest keyframe share.
+    min_kept: f64,
+    /// Keyframes whose gate kept under half of the offsets (the sparse depths disagreed with the
+    /// refiner: those meshes are mostly the initial ones).
+    mostly_rejected: Vec<String>,
+    /// Mean vertex distance of the final meshes from the initial ones, metres.
+    mean_offset_m: f64,
+    /// Every keyframe's decision, by keyframe id.
+    per_keyframe: Vec<KeyframeDecision>,
+}
+
+#[derive(serde::Serialize)]
+struct KeyframeDecision {
+    id: String,
+    #[serde(flatten)]
+    decision: terramesh_pipeline::RefinerDecision,
+}
+
+impl RefinerSummary {
+    fn of(decisions: Vec<(String, terramesh_pipeline::RefinerDecision)>) -> Option<Self> {
+        if decisions.is_empty() {
+            return None;
+        }
+        let n = decisions.len() as f64;
+        Some(Self {
+            keyframes: decisions.len(),
+            mean_kept: decisions.iter().map(|(_, d)| d.kept).sum::<f64>() / n,
+            min_kept: decisions.iter().map(|(_, d)| d.kept).fold(f64::INFINITY, f64::min),
+            mostly_rejected: decisions.iter().filter(|(_, d)| d.kept < 0.5).map(|(id, _)| id.clone()).collect(),
+            mean_offset_m: decisions.iter().map(|(_, d)| d.mean_offset_m).sum::<f64>() / n,
+            per_keyframe: decisions.into_iter().map(|(id, decision)| KeyframeDecision { id, decision }).collect(),
+        })
+    }
 }
 
 /// Removes a partial output folder unless the map completed.
@@ -304,7 +349,7 @@ pub fn run(a: MapArgs) -> Result<()> {
     let bar = Bar(bar);
     let mapped = map_sequences(&seqs, &options, refiner, &bar);
     bar.0.finish_and_clear();
-    let Mapped { map, skipped, update_s } = mapped?;
+    let Mapped { map, skipped, update_s, refiner: decisions } = mapped?;
     let seq = seqs[0].sequence();
     let fused_s = started.elapsed().as_secs_f64();
     let export = write_outputs(&map, &tmp, &ExportOptions { preview: a.preview, merged_mesh: !a.no_merged_mesh, cog: a.ingest.cog }, &terramesh_map::NoProgress)?;
@@ -329,6 +374,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         frames_per_second: n_ids as f64 / fused_s,
         map_update_ms_mean: 1e3 * update_s / fused.max(1) as f64,
         dsm_error,
+        refiner: RefinerSummary::of(decisions),
         georeference: input.georef.clone(),
         flights: if inputs.len() > 1 { inputs.iter().filter_map(|p| p.georef.clone()).collect() } else { Vec::new() },
         files: export.files.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect(),
@@ -352,8 +398,17 @@ pub fn run(a: MapArgs) -> Result<()> {
         ),
         None => String::new(),
     };
+    let kept = match &report.refiner {
+        Some(r) => format!(
+            ", refiner's offsets kept {:.0} % (least {:.0} %, {} keyframes under half)",
+            100.0 * r.mean_kept,
+            100.0 * r.min_kept,
+            r.mostly_rejected.len()
+        ),
+        None => String::new(),
+    };
     eprintln!(
-        "map: {fused} keyframes ({method}, {} fusion, {} m cells, {} tiles) in {fused_s:.2} s = {:.1} keyframes/s, map update {:.2} ms{error} -> {}",
+        "map: {fused} keyframes ({method}, {} fusion, {} m cells, {} tiles) in {fused_s:.2} s = {:.1} keyframes/s, map update {:.2} ms{kept}{error} -> {}",
         report.fusion,
         report.resolution_m,
         report.tiles,
