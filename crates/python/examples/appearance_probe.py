@@ -19,7 +19,6 @@ mirrored left-right (image use). Usage:
 Prints a table (markdown) and one JSON line.
 """
 
-import argparse
 import io
 import json
 import os
@@ -30,7 +29,7 @@ import terramesh as tm
 from PIL import Image
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from corner_probe import corner_depths  # noqa: E402
+from corner_probe import arguments, corner_depths  # noqa: E402
 
 GREY = np.array([0.299, 0.587, 0.114])
 
@@ -113,14 +112,7 @@ def image_stats(rgb):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data")
-    ap.add_argument("--split", default="test-xd")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--points", type=int, default=1000)
-    ap.add_argument("--colmap-points", type=int, help="the dataset's Pcds_N to read [default: --points]")
-    ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error")
-    ap.add_argument("--depth-scale", type=float, default=100.0)
+    ap = arguments(__doc__)
     ap.add_argument("--variants", default="none,shadow,bright,desat,sat,sharp,noise,jpeg,real,black")
     args = ap.parse_args()
     names = args.variants.split(",")

@@ -86,8 +86,9 @@ def corner_depths(rgb, depth, n, rng, exact):
     return sparse
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def arguments(doc):
+    """The probes' shared command line: DATA, the split, the corner depths' seed, count and errors."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("data")
     ap.add_argument("--split", default="test-xd")
     ap.add_argument("--seed", type=int, default=0)
@@ -95,7 +96,11 @@ def main():
     ap.add_argument("--colmap-points", type=int, help="the dataset's Pcds_N to read [default: --points]")
     ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error")
     ap.add_argument("--depth-scale", type=float, default=100.0)
-    args = ap.parse_args()
+    return ap
+
+
+def main():
+    args = arguments(__doc__).parse_args()
     rng = np.random.default_rng(args.seed)
     gated = tm.Refiner(device="cpu")
     rows = []
