@@ -320,7 +320,7 @@ impl PyRefiner {
         Ok(mesh_arrays(py, &out.mesh).0)
     }
 
-    /// [`refine`](Self::refine), and what decided the mesh: returns (V, report), V as `refine`'s and
+    /// `refine`, and what decided the mesh: returns (V, report), V as `refine`'s and
     /// report a dict: "ungated" (the mesh the gate judged: the mirror consensus', else the refiner's own,
     /// V (grid * grid, 3)); "gate": mode, points (sparse depths scored), sigma (the noise scale, relative
     /// inverse depth), cost_initial / cost_refined (mean capped Huber cost per sparse depth), allowance
