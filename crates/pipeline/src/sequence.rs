@@ -155,13 +155,13 @@ pub struct Mapper {
     reconstructor: Option<Reconstructor>,
     update_s: f64,
     next_key: u32,
-    decisions: Vec<(String, RefinerDecision)>,
+    last_decision: Option<RefinerDecision>,
 }
 
 impl Mapper {
     /// A mapper with no map yet; `refiner` is needed by [`Method::Refine`].
     pub fn new(options: MapOptions, refiner: Option<SharedRefiner>) -> Self {
-        Self { options, refiner, map: None, reconstructor: None, update_s: 0.0, next_key: 0, decisions: Vec::new() }
+        Self { options, refiner, map: None, reconstructor: None, update_s: 0.0, next_key: 0, last_decision: None }
     }
 
     /// Reconstructs `keyframe` and fuses it with the next key (0, 1, 2 ... in the order keyframes are
@@ -175,6 +175,7 @@ impl Mapper {
     /// Reconstructs `keyframe` and fuses it with `key`, its place in the delivery order of every
     /// keyframe of the map (so that maps of parts of the keyframes merge into the map of all of them).
     pub fn add_keyed(&mut self, key: u32, keyframe: &Keyframe) -> Result<KeyframeOutcome> {
+        self.last_decision = None;
         let camera = keyframe.camera;
         if self.reconstructor.as_ref().is_none_or(|r| *r.camera() != camera) {
             self.reconstructor = Some(Reconstructor::new(self.options.method, &self.options.init, camera, self.refiner.clone())?);
@@ -213,16 +214,14 @@ impl Mapper {
             .insert_keyed(key, &rec.mesh, &keyframe.world_from_camera, Some((&camera, &image)))
             .map_err(|error| PipelineError::Fusing { path: keyframe.cams_path.clone(), error })?;
         self.update_s += t.elapsed().as_secs_f64();
-        if let Some(d) = rec.refiner {
-            self.decisions.push((keyframe.id.clone(), d));
-        }
+        self.last_decision = rec.refiner;
         Ok(KeyframeOutcome::Fused(stats))
     }
 
-    /// What the refiner's consensus and gate decided for each fused keyframe, by keyframe id, in the
-    /// order they were added (empty unless the method is [`Method::Refine`]).
-    pub fn refiner_decisions(&self) -> &[(String, RefinerDecision)] {
-        &self.decisions
+    /// What the refiner's consensus and gate decided for the keyframe the last `add` fused (`None`
+    /// after a skipped keyframe, and unless the method is [`Method::Refine`]).
+    pub fn last_refiner_decision(&self) -> Option<RefinerDecision> {
+        self.last_decision
     }
 
     /// The map so far (`None` until a keyframe was fused).
@@ -265,7 +264,7 @@ pub struct Mapped {
     pub skipped: Vec<String>,
     /// Seconds spent in map updates.
     pub update_s: f64,
-    /// The refiner's decision for each fused keyframe ([`Mapper::refiner_decisions`]; ids named as
+    /// The refiner's decision for each fused keyframe ([`Mapper::last_refiner_decision`]; ids named as
     /// `skipped` names them).
     pub refiner: Vec<(String, RefinerDecision)>,
 }
@@ -286,12 +285,11 @@ pub fn map_sequences(seqs: &[OpenedSequence], options: &MapOptions, refiner: Opt
         for id in seq.ids() {
             let keyframe = seq.keyframe(id)?;
             let name = if seqs.len() > 1 { format!("{}/{id}", seq.sequence().name()) } else { id.clone() };
-            let before = mapper.refiner_decisions().len();
             if let KeyframeOutcome::Skipped(message) = mapper.add(&keyframe)? {
                 progress.skipped(id, &message);
                 skipped.push(name);
-            } else if let Some((_, d)) = mapper.refiner_decisions().get(before) {
-                decided.push((name, *d));
+            } else if let Some(d) = mapper.last_refiner_decision() {
+                decided.push((name, d));
             }
             progress.keyframe_done();
         }

@@ -57,7 +57,7 @@ def jpeg(x, quality):
 
 
 def to_u8(x):
-    return np.clip(np.rint(np.clip(x, 0.0, 1.0) * 255.0), 0, 255).astype(np.uint8)
+    return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def variant(name, rgb, rng):
