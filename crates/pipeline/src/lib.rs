@@ -17,7 +17,7 @@ mod sequence;
 pub use error::{PipelineError, Result};
 pub use method::{DataLossKind, InitOptions, Method, measurement_mask, measurements};
 pub use model::{DeviceChoice, ModelSource, SharedRefiner, check_model_file, default_method};
-pub use reconstruct::{Reconstruction, Reconstructor, RefinerDecision};
+pub use reconstruct::{KeyframeDecision, Reconstruction, Reconstructor, RefinerDecision, RefinerSummary};
 pub use sequence::{
     Keyframe, KeyframeOutcome, MapOptions, MapProgress, Mapped, Mapper, NoMapProgress, OpenedSequence, default_resolution,
     map_sequence, map_sequences, resolution_for,

@@ -38,6 +38,54 @@ pub struct RefinerDecision {
     pub mean_offset_m: f64,
 }
 
+/// A map's refiner decisions in short: how much of the learned refiner its fused meshes hold
+/// (`terramesh map`'s and the distributed map's `report.json` `refiner`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RefinerSummary {
+    /// Refined keyframes.
+    pub keyframes: usize,
+    /// Mean over the keyframes of the share of offsets the gate kept.
+    pub mean_kept: f64,
+    /// The smallest keyframe share.
+    pub min_kept: f64,
+    /// Keyframes whose gate kept under half of the offsets (the sparse depths disagreed with the
+    /// refiner: those meshes are mostly the initial ones).
+    pub mostly_rejected: Vec<String>,
+    /// Mean vertex distance of the final meshes from the initial ones, metres.
+    pub mean_offset_m: f64,
+    /// Every keyframe's decision, in the order given.
+    pub per_keyframe: Vec<KeyframeDecision>,
+}
+
+/// One keyframe's entry in a [`RefinerSummary`].
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct KeyframeDecision {
+    /// The keyframe's name (its id, `SEQ/ID` in a map of several sequences).
+    pub id: String,
+    /// What the consensus and the gate decided for it.
+    #[serde(flatten)]
+    pub decision: RefinerDecision,
+}
+
+impl RefinerSummary {
+    /// The summary of `decisions` (keyframe name, decision); `None` when there are none (a map that was
+    /// not refined).
+    pub fn of(decisions: Vec<(String, RefinerDecision)>) -> Option<Self> {
+        if decisions.is_empty() {
+            return None;
+        }
+        let n = decisions.len() as f64;
+        Some(Self {
+            keyframes: decisions.len(),
+            mean_kept: decisions.iter().map(|(_, d)| d.kept).sum::<f64>() / n,
+            min_kept: decisions.iter().map(|(_, d)| d.kept).fold(f64::INFINITY, f64::min),
+            mostly_rejected: decisions.iter().filter(|(_, d)| d.kept < 0.5).map(|(id, _)| id.clone()).collect(),
+            mean_offset_m: decisions.iter().map(|(_, d)| d.mean_offset_m).sum::<f64>() / n,
+            per_keyframe: decisions.into_iter().map(|(id, decision)| KeyframeDecision { id, decision }).collect(),
+        })
+    }
+}
+
 /// One method bound to one camera; the initialiser's symbolic factorisation is reused across calls.
 pub struct Reconstructor {
     method: Method,
@@ -192,5 +240,30 @@ mod tests {
         assert!(d.kept > 0.0 && d.kept <= 1.0);
         let mut plain = Reconstructor::new(Method::Init, &InitOptions::default(), camera, None).unwrap();
         assert!(plain.reconstruct_keyframe(&meas, None).unwrap().refiner.is_none());
+    }
+
+    /// The summary's numbers are those of its decisions; none gives none; each entry flattens the decision
+    /// beside its id (report.json's shape) and reads back unchanged.
+    #[test]
+    fn a_refiner_summary_is_its_decisions_in_short() {
+        let d = |kept: f64, moved: f64| RefinerDecision {
+            kept,
+            global_weight: kept,
+            sigma: 0.008,
+            allowance: 0.2,
+            consensus_kept: Some(0.9),
+            mean_offset_m: moved,
+        };
+        assert!(RefinerSummary::of(Vec::new()).is_none());
+        let s = RefinerSummary::of(vec![("0000".into(), d(0.9, 0.4)), ("0001".into(), d(0.3, 0.1)), ("0002".into(), d(0.6, 0.1))]).unwrap();
+        assert_eq!(s.keyframes, 3);
+        assert!((s.mean_kept - 0.6).abs() < 1e-12 && s.min_kept == 0.3);
+        assert!((s.mean_offset_m - 0.2).abs() < 1e-12);
+        assert_eq!(s.mostly_rejected, vec!["0001".to_string()]);
+        assert_eq!(s.per_keyframe[2].id, "0002");
+        let json = serde_json::to_value(&s).unwrap();
+        assert_eq!(json["per_keyframe"][1]["kept"], 0.3);
+        assert_eq!(json["per_keyframe"][1]["id"], "0001");
+        assert_eq!(serde_json::from_value::<RefinerSummary>(json).unwrap(), s);
     }
 }

@@ -663,11 +663,74 @@ impl PyKeyframeMapper {
         .map_err(err)
     }
 
+    /// What the refiner's mirror consensus and do-no-harm gate decided for the keyframe the last `add`
+    /// fused: a dict (kept, global_weight, sigma, allowance, consensus_kept, mean_offset_m, as in
+    /// `terramesh map`'s report.json), None after a skipped keyframe and unless the method is "refine".
+    fn refiner_decision<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, pyo3::types::PyDict>>> {
+        self.inner.as_ref().and_then(Mapper::last_refiner_decision).map(|d| decision_dict(py, &d)).transpose()
+    }
+
     /// The map of the keyframes fused so far (None when none was); the mapper starts a new one after.
     fn take_map(&mut self) -> Option<PyMap> {
         let old = self.inner.replace(Mapper::new(self.options.clone(), self.refiner.clone()))?;
         old.into_map().map(|inner| PyMap { inner })
     }
+}
+
+/// One keyframe's refiner decision as the dict `KeyframeMapper.refiner_decision` returns.
+fn decision_dict<'py>(py: Python<'py>, d: &terramesh_pipeline::RefinerDecision) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let out = pyo3::types::PyDict::new(py);
+    out.set_item("kept", d.kept)?;
+    out.set_item("global_weight", d.global_weight)?;
+    out.set_item("sigma", d.sigma)?;
+    out.set_item("allowance", d.allowance)?;
+    out.set_item("consensus_kept", d.consensus_kept)?;
+    out.set_item("mean_offset_m", d.mean_offset_m)?;
+    Ok(out)
+}
+
+/// The decision a `decision_dict` holds (every key required).
+fn decision_of(d: &Bound<'_, pyo3::types::PyDict>) -> PyResult<terramesh_pipeline::RefinerDecision> {
+    let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
+        d.get_item(key)?.ok_or_else(|| PyValueError::new_err(format!("a refiner decision needs `{key}`")))
+    };
+    Ok(terramesh_pipeline::RefinerDecision {
+        kept: get("kept")?.extract()?,
+        global_weight: get("global_weight")?.extract()?,
+        sigma: get("sigma")?.extract()?,
+        allowance: get("allowance")?.extract()?,
+        consensus_kept: get("consensus_kept")?.extract()?,
+        mean_offset_m: get("mean_offset_m")?.extract()?,
+    })
+}
+
+/// The summary of a map's refiner decisions, `terramesh map`'s report.json `refiner`: keyframes,
+/// mean_kept, min_kept, mostly_rejected (names of the keyframes the gate kept under half of),
+/// mean_offset_m and per_keyframe (each decision with its "id"). decisions: (name, the dict
+/// `KeyframeMapper.refiner_decision` returned) in map order. None when there are none.
+#[pyfunction]
+fn refiner_summary<'py>(py: Python<'py>, decisions: Vec<(String, Bound<'py, pyo3::types::PyDict>)>) -> PyResult<Option<Bound<'py, pyo3::types::PyDict>>> {
+    let decisions = decisions.iter().map(|(id, d)| Ok((id.clone(), decision_of(d)?))).collect::<PyResult<Vec<_>>>()?;
+    let Some(s) = terramesh_pipeline::RefinerSummary::of(decisions) else {
+        return Ok(None);
+    };
+    let out = pyo3::types::PyDict::new(py);
+    out.set_item("keyframes", s.keyframes)?;
+    out.set_item("mean_kept", s.mean_kept)?;
+    out.set_item("min_kept", s.min_kept)?;
+    out.set_item("mostly_rejected", s.mostly_rejected)?;
+    out.set_item("mean_offset_m", s.mean_offset_m)?;
+    let per = s
+        .per_keyframe
+        .iter()
+        .map(|k| {
+            let d = decision_dict(py, &k.decision)?;
+            d.set_item("id", &k.id)?;
+            Ok(d)
+        })
+        .collect::<PyResult<Vec<_>>>()?;
+    out.set_item("per_keyframe", per)?;
+    Ok(Some(out))
 }
 
 /// A sequence folder in the TerrainMesh layout (`Cams/`, `Images/`, `Depths/`, `Pcds_N/` ...), depth
@@ -770,5 +833,6 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_depth_py, m)?)?;
     m.add_function(wrap_pyfunction!(l2, m)?)?;
     m.add_function(wrap_pyfunction!(l3, m)?)?;
+    m.add_function(wrap_pyfunction!(refiner_summary, m)?)?;
     Ok(())
 }

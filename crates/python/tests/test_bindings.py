@@ -174,6 +174,34 @@ def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
     assert off["gate"]["mode"] == "off" and np.all(off["gate"]["weights"] == 1) and np.array_equal(v_off, off["ungated"])
 
 
+def test_the_keyframe_mapper_reports_the_refiners_decision(data):
+    seq, fid, kf = frame(data)
+    refiner = tm.Refiner(device="cpu")
+    m = tm.KeyframeMapper("refine", refiner=refiner, keep_merged_mesh=False)
+    assert m.refiner_decision() is None
+    assert m.add(seq.path, fid, 0, data.scale, POINTS, False) is None
+    d = m.refiner_decision()
+    # The same keyframe through the refiner directly: the gate's and the consensus' own shares.
+    v0, _ = tm.initialize(kf["sparse"], kf["camera"], grid=refiner.grid)
+    v, report = refiner.refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert d["kept"] == pytest.approx(report["gate"]["mean_weight"], abs=1e-9)
+    assert d["consensus_kept"] == pytest.approx(report["consensus"]["mean_weight"], abs=1e-9)
+    assert (d["global_weight"], d["sigma"], d["allowance"]) == pytest.approx((report["gate"]["global_weight"], report["gate"]["sigma"], report["gate"]["allowance"]), abs=1e-9)
+    assert d["mean_offset_m"] == pytest.approx(np.linalg.norm(v - v0, axis=1).mean(), abs=1e-9)
+    # The summary of decisions is report.json's refiner: means, the least, the keyframes kept under half.
+    low = dict(d, kept=0.25)
+    s = tm.refiner_summary([("a", d), ("b", low)])
+    assert s["keyframes"] == 2 and s["mostly_rejected"] == ["b"] and s["min_kept"] == 0.25
+    assert s["mean_kept"] == pytest.approx((d["kept"] + 0.25) / 2, abs=1e-12)
+    assert [k["id"] for k in s["per_keyframe"]] == ["a", "b"] and s["per_keyframe"][1] == dict(low, id="b")
+    assert tm.refiner_summary([]) is None
+    with pytest.raises(ValueError, match="sigma"):
+        tm.refiner_summary([("a", {k: x for k, x in d.items() if k != "sigma"})])
+    # The initialiser's mapper decides nothing.
+    init = tm.KeyframeMapper("init", keep_merged_mesh=False)
+    assert init.add(seq.path, fid, 0, data.scale, POINTS, False) is None and init.refiner_decision() is None
+
+
 def map_cli(data, seq_dir, out, fusion="robust", method="init"):
     cli("map", seq_dir, "--out", out, "--clean", "--points", POINTS, "--method", method, "--fusion", fusion, "--resolution", 1.0, "--grid", 12)
 

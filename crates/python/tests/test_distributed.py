@@ -2,6 +2,7 @@
 127.0.0.1 only, started and stopped here): the DSM of several sequences is byte-identical to the
 single-process map of the same keyframes, also when the worker node is killed mid-run."""
 
+import json
 import os
 import sys
 
@@ -64,6 +65,9 @@ def test_one_sequence_equals_terramesh_map(cluster, data, tmp_path):
     summary = distributed.map_sequences([seq], tmp_path / "ray", block_tiles=1, points=POINTS, clean=True)
     assert summary["fused"] == summary["keyframes"] == 4
     assert summary["mosaic"] == "cog"
+    # The initialiser's map holds no refiner; report.json is the summary returned.
+    assert summary["method"] == "init" and summary["refiner"] is None
+    assert json.loads((tmp_path / "ray" / "report.json").read_text()) == json.loads(json.dumps(summary))
     same_dsm(ref, tmp_path / "ray")
 
 
@@ -107,7 +111,21 @@ def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_
         cli("map", *seq, "--out", tmp_path / f"cli-{name}", *args, *gate, "--no-merged-mesh")
         cli("map", *seq, "--out", tmp_path / f"ray-{name}", *args, *gate, "--ray", cluster.address)
         assert dsm_gap(tmp_path / f"cli-{name}", tmp_path / f"ray-{name}") < 1e-3, name
+        # Both report how much of the refiner the map holds, keyframe by keyframe, the same decisions.
+        ours, theirs = (json.loads((tmp_path / f"{k}-{name}" / "report.json").read_text())["refiner"] for k in ("cli", "ray"))
+        assert [k["id"] for k in ours["per_keyframe"]] == [k["id"] for k in theirs["per_keyframe"]] == tm.Sequence(seq[0], data.scale).ids()
+        for a, b in zip(ours["per_keyframe"], theirs["per_keyframe"]):
+            assert abs(a["kept"] - b["kept"]) < 1e-3 and abs(a["mean_offset_m"] - b["mean_offset_m"]) < 1e-3, (a, b)
+        assert ours["mostly_rejected"] == theirs["mostly_rejected"]
+        assert abs(ours["mean_kept"] - theirs["mean_kept"]) < 1e-3
+    report = lambda name: json.loads((tmp_path / f"ray-{name}" / "report.json").read_text())["refiner"]
+    assert report("off")["mean_kept"] == 1.0 and report("tight")["mean_kept"] < 1.0
     assert dsm_gap(tmp_path / "ray-off", tmp_path / "ray-tight") > 1e-2
+    # Run again into the same folder: every batch is reused from its partials, decisions included.
+    again = cli("map", *seq, "--out", tmp_path / "ray-tight", *args, "--gate-tolerance", "0.01", "--ray", cluster.address)
+    assert "refiner's offsets kept" in again.stderr, again.stderr
+    summary = json.loads((tmp_path / "ray-tight" / "report.json").read_text())
+    assert summary["batches_reused"] == summary["batches"] and summary["refiner"] == report("tight")
     # A bad tolerance is one error line before any work, and no output.
     bad = cli("map", *seq, "--out", tmp_path / "bad", *args, "--gate-tolerance", "0", "--ray", cluster.address, ok=False)
     assert bad.returncode != 0 and "tolerance" in bad.stderr, bad.stderr

@@ -23,8 +23,9 @@ pub struct MapArgs {
     pub seq: Vec<PathBuf>,
     /// Map on the Ray cluster at ADDRESS (e.g. `127.0.0.1:6379`, `ray://head:10001`, `auto`) with the
     /// Python package's `terramesh.distributed.map_sequences` (run by $TERRAMESH_PYTHON, else python3):
-    /// the same DSM, robust fusion only, no merged mesh and no report.json; the model and gate options
-    /// reach the workers, which refine on their CPUs.
+    /// the same DSM, robust fusion only, no merged mesh; report.json holds the run's summary and the
+    /// refiner's decisions (no DSM error); the model and gate options reach the workers, which refine
+    /// on their CPUs.
     #[arg(long, value_name = "ADDRESS")]
     pub ray: Option<String>,
     /// Output folder, replaced as a whole once every product is written: a failure leaves no partial
@@ -156,55 +157,13 @@ struct Report {
     dsm_error: Option<DsmError>,
     /// What the learned refiner's mirror consensus and do-no-harm gate let through (method `refine`).
     #[serde(skip_serializing_if = "Option::is_none")]
-    refiner: Option<RefinerSummary>,
+    refiner: Option<terramesh_pipeline::RefinerSummary>,
     /// How the world frame was put on the Earth (a real flight's GPS alignment), when it was.
     georeference: Option<terramesh_ingest::GeorefSidecar>,
     /// Every input's georeference, in input order, when several were fused (the first is `georeference`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     flights: Vec<terramesh_ingest::GeorefSidecar>,
     files: Vec<String>,
-}
-
-/// `report.json`'s `refiner`: how much of the learned refiner the fused meshes hold.
-#[derive(serde::Serialize)]
-struct RefinerSummary {
-    /// Refined keyframes.
-    keyframes: usize,
-    /// Mean over the keyframes of the share of offsets the gate kept.
-    mean_kept: f64,
-    /// The smallest keyframe share.
-    min_kept: f64,
-    /// Keyframes whose gate kept under half of the offsets (the sparse depths disagreed with the
-    /// refiner: those meshes are mostly the initial ones).
-    mostly_rejected: Vec<String>,
-    /// Mean vertex distance of the final meshes from the initial ones, metres.
-    mean_offset_m: f64,
-    /// Every keyframe's decision, by keyframe id.
-    per_keyframe: Vec<KeyframeDecision>,
-}
-
-#[derive(serde::Serialize)]
-struct KeyframeDecision {
-    id: String,
-    #[serde(flatten)]
-    decision: terramesh_pipeline::RefinerDecision,
-}
-
-impl RefinerSummary {
-    fn of(decisions: Vec<(String, terramesh_pipeline::RefinerDecision)>) -> Option<Self> {
-        if decisions.is_empty() {
-            return None;
-        }
-        let n = decisions.len() as f64;
-        Some(Self {
-            keyframes: decisions.len(),
-            mean_kept: decisions.iter().map(|(_, d)| d.kept).sum::<f64>() / n,
-            min_kept: decisions.iter().map(|(_, d)| d.kept).fold(f64::INFINITY, f64::min),
-            mostly_rejected: decisions.iter().filter(|(_, d)| d.kept < 0.5).map(|(id, _)| id.clone()).collect(),
-            mean_offset_m: decisions.iter().map(|(_, d)| d.mean_offset_m).sum::<f64>() / n,
-            per_keyframe: decisions.into_iter().map(|(id, decision)| KeyframeDecision { id, decision }).collect(),
-        })
-    }
 }
 
 /// Removes a partial output folder unless the map completed.
@@ -279,7 +238,9 @@ fn run_on_ray(a: &MapArgs, address: &str) -> Result<()> {
     let python = std::env::var_os("TERRAMESH_PYTHON").unwrap_or_else(|| "python3".into());
     let script = "import json, sys\nfrom terramesh import distributed\no = json.loads(sys.argv[1])\n\
         s = distributed.map_sequences(o.pop('sequences'), o.pop('out'), **o)\n\
-        print(f\"map: {s['fused']} keyframes on Ray ({s['mosaic']} mosaic, {s['tiles']} tiles) in {s['seconds']['total']:.2f} s\", file=sys.stderr)\n";
+        r = s['refiner']\n\
+        kept = f\", refiner's offsets kept {100 * r['mean_kept']:.0f} % (least {100 * r['min_kept']:.0f} %, {len(r['mostly_rejected'])} keyframes under half)\" if r else ''\n\
+        print(f\"map: {s['fused']} keyframes on Ray ({s['mosaic']} mosaic, {s['tiles']} tiles) in {s['seconds']['total']:.2f} s{kept}\", file=sys.stderr)\n";
     let status = std::process::Command::new(&python)
         .args(["-c", script, &options.to_string()])
         .status()
@@ -374,7 +335,7 @@ pub fn run(a: MapArgs) -> Result<()> {
         frames_per_second: n_ids as f64 / fused_s,
         map_update_ms_mean: 1e3 * update_s / fused.max(1) as f64,
         dsm_error,
-        refiner: RefinerSummary::of(decisions),
+        refiner: terramesh_pipeline::RefinerSummary::of(decisions),
         georeference: input.georef.clone(),
         flights: if inputs.len() > 1 { inputs.iter().filter_map(|p| p.georef.clone()).collect() } else { Vec::new() },
         files: export.files.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect(),

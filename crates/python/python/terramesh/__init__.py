@@ -24,6 +24,7 @@ from ._native import (
     initialize,
     l2,
     l3,
+    refiner_summary,
     render_depth,
     sd_tri,
 )
@@ -40,6 +41,7 @@ __all__ = [
     "initialize",
     "l2",
     "l3",
+    "refiner_summary",
     "render_depth",
     "sd_tri",
 ]

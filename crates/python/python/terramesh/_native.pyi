@@ -141,7 +141,14 @@ class KeyframeMapper:
         """The resolution the map takes if this keyframe is the first fused; None if it would be skipped."""
     def add(self, sequence: str | PathLike[str], id: str, key: int, depth_scale: float, points: int = 1000, noisy: bool = True) -> str | None:
         """Reconstructs and fuses one keyframe; None when fused, else why it was skipped."""
+    def refiner_decision(self) -> dict[str, Any] | None:
+        """The refiner's decision for the keyframe the last `add` fused (kept, global_weight, sigma,
+        allowance, consensus_kept, mean_offset_m); None after a skipped keyframe or without the refiner."""
     def take_map(self) -> Map | None: ...
+
+def refiner_summary(decisions: list[tuple[str, dict[str, Any]]]) -> dict[str, Any] | None:
+    """report.json's `refiner` of (name, `KeyframeMapper.refiner_decision()`) pairs: keyframes, mean_kept,
+    min_kept, mostly_rejected, mean_offset_m, per_keyframe; None when there are none."""
 
 class Sequence:
     """A sequence folder in the TerrainMesh layout."""

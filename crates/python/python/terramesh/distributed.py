@@ -10,9 +10,9 @@
    keyframes (a task costs a scheduling round trip and a refiner load, more than a small keyframe):
    reconstruct and fuse the batch's keyframes into one map, split it by tile block (``block_tiles`` x
    ``block_tiles`` tiles of 64 x 64 cells) and write one partial per block it touched to
-   ``partials/kf/KEY/BX_BY.tmm`` (KEY: the batch's first keyframe), then ``done.json`` naming them; the
-   task returns only the block names, so the blocks each batch touches are planned by the keyframes
-   themselves. A driver that died is run again with the same ``partials``: batches whose ``done.json``
+   ``partials/kf/KEY/BX_BY.tmm`` (KEY: the batch's first keyframe), then ``done.json`` naming them and
+   holding the refiner's decision for each keyframe; the task returns only the block names and those
+   decisions, so the blocks each batch touches are planned by the keyframes themselves. A driver that died is run again with the same ``partials``: batches whose ``done.json``
    matches are not redone;
 3. block reduce tasks: merge a block's partials (``Map.merge``: order-free) into ``partials/block/BX_BY.tmm``
    and its frame-gate evidence into ``BX_BY.gate``;
@@ -22,7 +22,9 @@
 6. the mosaic: with ``mosaic="cog"`` (the default when the map has at most ``small_tiles`` tiles) the
    blocks are merged in the driver and ``out`` receives ``dsm.tif``, ``variance.tif``, ``dsm.json`` ...
    byte-identical to single-process ``terramesh map SEQ... --no-merged-mesh``; with ``mosaic="vrt"``
-   ``out/dsm.vrt`` and ``out/variance.vrt`` reference the tiles and nothing is gathered in one process.
+   ``out/dsm.vrt`` and ``out/variance.vrt`` reference the tiles and nothing is gathered in one process;
+7. ``out/report.json``: the run's summary (what ``map_sequences`` returns), with the refiner's decisions
+   per keyframe in ``terramesh map``'s report.json form (how much of the learned refiner the map holds).
 
 Partials are kept after the run: mapping the same keyframes with the same options into the same
 ``partials`` again (after a crash of the driver, say) reuses every finished batch; a sequence whose files
@@ -131,21 +133,23 @@ def _batch_record(opts: dict[str, Any], batch: list[tuple[str, str, int, float]]
     return {"keyframes": [[seq, kid, key, scale] for seq, kid, key, scale in batch], "options": keep, "stamps": stamps}
 
 
-def _done_blocks(partials: str, opts: dict[str, Any], batch: list[tuple[str, str, int, float]]) -> list[str] | None:
-    """The blocks of a batch an earlier run finished with the same keyframes and options, else None."""
+def _done_record(partials: str, opts: dict[str, Any], batch: list[tuple[str, str, int, float]]) -> dict[str, Any] | None:
+    """The ``done.json`` of a batch an earlier run finished with the same keyframes and options, else None."""
     try:
         done = json.loads(_read(_join(partials, "kf", f"{batch[0][2]:09d}", "done.json")))
     except (OSError, ValueError):
         return None
     if {k: done.get(k) for k in ("keyframes", "options", "stamps")} != _batch_record(opts, batch):
         return None
-    return list(done["blocks"])
+    if not isinstance(done.get("refiner"), list):
+        return None  # written before batches recorded the refiner's decisions
+    return done
 
 
-def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]], partials: str) -> tuple[int, int, list[str], str, int]:
+def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]], partials: str) -> tuple[int, int, list[str], list[list[Any]], str, int]:
     """Reconstructs and fuses a batch of keyframes into one map, writes one partial per tile block it
-    touched and then ``done.json``; returns (first key, keyframes fused, block names, node id, the
-    worker's peak resident memory in KiB)."""
+    touched and then ``done.json``; returns (first key, keyframes fused, block names, the refiner's
+    decision per fused keyframe as [key, decision], node id, the worker's peak resident memory in KiB)."""
     import resource
 
     import ray
@@ -155,8 +159,12 @@ def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]
 
         torch.set_num_threads(1)
     m = _mapper(opts)
+    decisions = []
     for seq, kid, key, scale in batch:
-        m.add(seq, kid, key, scale, opts["points"], opts["noisy"])
+        if m.add(seq, kid, key, scale, opts["points"], opts["noisy"]) is None:
+            decision = m.refiner_decision()
+            if decision is not None:
+                decisions.append([key, decision])
     node = ray.get_runtime_context().get_node_id()
     first = batch[0][2]
     part = m.take_map()
@@ -171,9 +179,9 @@ def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]
             piece = _native.Map.from_bytes(whole)
             piece.retain_tiles(tiles)
             _write(_join(partials, "kf", f"{first:09d}", f"{name}.tmm"), piece.to_bytes())
-    record = dict(_batch_record(opts, batch), blocks=sorted(blocks), fused=fused)
+    record = dict(_batch_record(opts, batch), blocks=sorted(blocks), fused=fused, refiner=decisions)
     _write(_join(partials, "kf", f"{first:09d}", "done.json"), json.dumps(record).encode())
-    return first, fused, sorted(blocks), node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return first, fused, sorted(blocks), decisions, node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _reduce_task(partials: str, block: str, keys: list[int]) -> str:
@@ -271,8 +279,10 @@ def map_sequences(
     ``cog``: the single mosaic's and the tiles' GeoTIFFs cloud-optimised. ``batch``: keyframes per task
     (default: enough for about four tasks per CPU of the cluster, at most 64). ``progress(done, total)``
     is called in this process after each keyframe task with the keyframes done so far. Returns a summary
-    (keyframes, fused, batches and how many were reused from an earlier run, blocks, tiles, frame
-    factors, seconds per phase, the nodes that ran keyframe tasks).
+    (method, keyframes, fused, batches and how many were reused from an earlier run, blocks, tiles, frame
+    factors, seconds per phase, the nodes that ran keyframe tasks, and with ``method="refine"`` the
+    ``refiner``'s decisions as ``terramesh map``'s report.json gives them, else None), also written to
+    ``out/report.json``.
     """
     import ray
 
@@ -338,20 +348,22 @@ def map_sequences(
     sizes = {b[0][2]: len(b) for b in batches}
     pending = []
     reused = 0
+    decided: dict[int, dict[str, Any]] = {}
     for b in batches:
-        blocks = _done_blocks(partials, opts, b)
-        if blocks is None:
+        record = _done_record(partials, opts, b)
+        if record is None:
             pending.append(keyframe_task.remote(opts, b, partials))
             continue
         reused += 1
         done += len(b)
-        record = json.loads(_read(_join(partials, "kf", f"{b[0][2]:09d}", "done.json")))
         fused += int(record.get("fused", 0))
-        for name in blocks:
+        decided.update((key, d) for key, d in record["refiner"])
+        for name in record["blocks"]:
             touched.setdefault(name, []).append(b[0][2])
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
-        first, n_fused, blocks, node, rss_kib = ray.get(ready[0])
+        first, n_fused, blocks, decisions, node, rss_kib = ray.get(ready[0])
+        decided.update((key, d) for key, d in decisions)
         peak_kib = max(peak_kib, rss_kib)
         done += sizes[first]
         nodes[node] = nodes.get(node, 0) + sizes[first]
@@ -394,7 +406,11 @@ def map_sequences(
         _vrt(out, tiles, "dsm")
         _vrt(out, tiles, "variance")
     t_end = time.perf_counter()
-    return {
+    # The refiner's decisions, named as terramesh map names keyframes (SEQ/ID when there are several).
+    names = {key: (f"{Path(seq).name}/{kid}" if len(seqs) > 1 else kid) for seq, kid, key, _ in jobs}
+    refiner = _native.refiner_summary([(names[key], decided[key]) for key in sorted(decided)])
+    summary = {
+        "method": method,
         "keyframes": len(jobs),
         "fused": fused,
         "batch": batch,
@@ -408,4 +424,7 @@ def map_sequences(
         "nodes": nodes,
         "worker_peak_rss_mib": peak_kib / 1024,
         "seconds": {"plan": t_plan - t0, "keyframes": t_kf - t_plan, "reduce": t_reduce - t_kf, "tiles": t_tiles - t_reduce, "mosaic": t_end - t_tiles, "total": t_end - t0},
+        "refiner": refiner,
     }
+    _write(str(out / "report.json"), json.dumps(summary, indent=2).encode())
+    return summary
