@@ -8,7 +8,8 @@
 //! (`gated_consensus/*`: the mirrored keyframe's initial fit, both inputs prepared, one forward of two).
 //! Frozen rows run the backbone in f32; the `*_bf16` rows run it in bfloat16 (`ComputePrecision::Bf16`,
 //! what `Auto`, every command's default, picks on a CPU with native bfloat16; emulated and slow on one
-//! without). Weights are random: time does not depend on them.
+//! without). `refine_4000x3000/*`: a 12-megapixel photograph, reduced to the model's working size first
+//! (`tensors::Reduced`). Weights are random: time does not depend on them.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
@@ -90,6 +91,27 @@ fn bench(c: &mut Criterion) {
             group.bench_function(format!("backbone/{name}"), |b| b.iter(|| backbone.forward(&images)));
         }
     }
+    group.finish();
+    // A 12-megapixel photograph (4000 x 3000, f = 4000 px) as a drone camera gives it: reduced to the
+    // working size before its planes are computed and gated, so it costs about what a 512 px keyframe
+    // does (`refine_512px/gated_consensus_bf16/transfer_model`, the same model and point count).
+    let (w, h) = (4000u32, 3000u32);
+    let camera = Camera::new(4000.0, 4000.0, 2000.0, 1500.0, w, h).unwrap();
+    let rgb: Vec<[u8; 3]> = (0..w as usize * h as usize).map(|_| [rng.random(), rng.random(), rng.random()]).collect();
+    let measurements: Vec<DepthMeasurement> = (0..1000)
+        .map(|_| DepthMeasurement::at_pixel(rng.random_range(0..h as usize), rng.random_range(0..w as usize), 60.0 + rng.random_range(-5.0..5.0)))
+        .collect();
+    let mut mask = vec![false; w as usize * h as usize];
+    for m in &measurements {
+        mask[m.uv().y as usize * w as usize + m.uv().x as usize] = true;
+    }
+    let initial = Initializer::new(GridMesh::new(32, w, h).unwrap(), camera).unwrap().initialize(&measurements, &InitConfig::default()).unwrap().mesh;
+    let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
+    let mut group = c.benchmark_group("refine_4000x3000");
+    group.sample_size(10);
+    let refiner = Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_precision(ComputePrecision::Bf16);
+    group.bench_function("prepare/transfer_model", |b| b.iter(|| refiner.prepare(&input).unwrap()));
+    group.bench_function("gated_consensus_bf16/transfer_model", |b| b.iter(|| refiner.refine_gated(&input).unwrap()));
     group.finish();
 }
 

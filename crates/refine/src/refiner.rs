@@ -224,6 +224,8 @@ impl Refiner {
     /// fit's effective number of parameters from a refit ([`Refiner::fit_dof`]);
     /// [`Refiner::refine_gated_fitted`] takes it from the caller's fit.
     pub fn refine_gated_with(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<Gated> {
+        let reduced = tensors::Reduced::of(self.config(), input)?;
+        let input = &reduced.as_ref().map_or(*input, |r| r.input(input.initial));
         let fit_dof = if self.gate.needs_fit_dof() { self.fit_dof(input, init)? } else { None };
         self.refine_gated_fitted(input, init, fit_dof)
     }
@@ -231,7 +233,13 @@ impl Refiner {
     /// [`Refiner::refine_gated_with`], told the effective number of parameters of the fit that gave
     /// `input.initial` ([`terramesh_init::Initializer::initialize_with_dof`] with [`DOF_PROBES`] probes;
     /// `None`: no allowance for the fit's advantage), so that nothing is refitted.
+    ///
+    /// A keyframe larger than [`tensors::working_side`] is reduced first ([`tensors::Reduced`]) for the
+    /// refiner and the gate alike: the gate judges the sparse depths at the resolution it was chosen at
+    /// (256 and 512 px frames), and its two renders cost what a 512 px keyframe's do.
     pub fn refine_gated_fitted(&self, input: &RefineInput<'_>, init: &InitConfig, fit_dof: Option<f64>) -> Result<Gated> {
+        let reduced = tensors::Reduced::of(self.config(), input)?;
+        let input = &reduced.as_ref().map_or(*input, |r| r.input(input.initial));
         let (refined, consensus) = self.refine_with_consensus(input, init)?;
         let judged = consensus::judged(&refined, consensus.as_ref());
         let (mesh, report) = gate::gate_fitted(input.initial, judged, input.camera, self.config().grid, input.sparse, fit_dof, &self.gate)?;
@@ -265,7 +273,11 @@ impl Refiner {
     /// (both runs in one batch; the mirrored keyframe's initial mesh fitted with `init`); no gate. A
     /// keyframe without a usable sparse depth (whose initial mesh came from elsewhere) has nothing to fit
     /// the mirrored initial mesh to: it is refined once, without a consensus, as the gate then passes it.
+    /// A keyframe larger than [`tensors::working_side`] is reduced first ([`tensors::Reduced`]), its
+    /// mirror made from the reduced one.
     pub fn refine_with_consensus(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<(Refined, Option<Consensus>)> {
+        let reduced = tensors::Reduced::of(self.config(), input)?;
+        let input = &reduced.as_ref().map_or(*input, |r| r.input(input.initial));
         if self.consensus.mode == ConsensusMode::Off {
             return Ok((self.refine(input)?, None));
         }

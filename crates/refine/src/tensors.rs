@@ -119,9 +119,89 @@ pub fn mean_depth(vertices: &[DVec3]) -> Result<f64> {
 /// EDT of the sparse mask in pixels scaled to 512 px width, / 20, clamped to [0, 2]; all resampled to
 /// `backbone_px` (area average for integer factors, antialiased bilinear with pixel-centre alignment
 /// otherwise).
+///
+/// A keyframe whose longer side exceeds [`working_side`] (a photograph of many megapixels) is first
+/// reduced to it ([`Reduced`]): the planes are computed at that size, as for the frames the model was
+/// trained on, and the cost no longer grows with the camera's pixel count.
 pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<PreparedInput> {
     check_input(config, input)?;
+    if let Some(reduced) = Reduced::of(config, input)? {
+        let input = reduced.input(input.initial);
+        return prepare_from(config, &input, image_planes(config, &input)?);
+    }
     prepare_from(config, input, image_planes(config, input)?)
+}
+
+/// The longest image side at which a keyframe's backbone planes are computed: twice the backbone's input
+/// (512 px for the shipped model, whose training frames were 256 and 512 px). Larger keyframes are
+/// reduced first ([`Reduced`]).
+pub fn working_side(config: &ModelConfig) -> u32 {
+    u32::try_from(2 * config.backbone_px).unwrap_or(u32::MAX)
+}
+
+/// A keyframe reduced to at most [`working_side`] by an integer factor k (the smallest that fits): each
+/// pixel of the reduced image is the mean of a k x k block (the last k - 1 columns or rows, if any, left
+/// out), the camera scaled with it (u' = u / k keeps pixel centres: fx, fy, cx, cy divided by k), the
+/// mask's pixels and the sparse depths moved to where they fall (those in the left-out strip drop out).
+/// The initial mesh is the keyframe's own (camera-frame vertices do not depend on the image size).
+#[derive(Clone, Debug)]
+pub struct Reduced {
+    /// The reduction factor.
+    pub factor: u32,
+    /// The scaled intrinsics.
+    pub camera: Camera,
+    /// The block-averaged image, row-major.
+    pub rgb: Vec<[u8; 3]>,
+    /// The sparse-depth mask at the reduced size.
+    pub sparse_mask: Vec<bool>,
+    /// The sparse depths at the reduced pixel positions.
+    pub sparse: Vec<DepthMeasurement>,
+}
+
+impl Reduced {
+    /// The keyframe reduced to at most [`working_side`], `None` when it is not larger than that.
+    pub fn of(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Option<Self>> {
+        let c = input.camera;
+        let longest = c.width.max(c.height);
+        let side = working_side(config).max(1);
+        if longest <= side {
+            return Ok(None);
+        }
+        let k = longest.div_ceil(side);
+        let (w, w2, h2) = (c.width as usize, (c.width / k).max(1) as usize, (c.height / k).max(1) as usize);
+        let kf = k as f64;
+        let camera = Camera::new(c.fx / kf, c.fy / kf, c.cx / kf, c.cy / kf, w2 as u32, h2 as u32)?;
+        let k = k as usize;
+        let mut sums = vec![[0u32; 3]; w2 * h2];
+        for (row2, out) in sums.chunks_exact_mut(w2).enumerate() {
+            for row in row2 * k..(row2 + 1) * k {
+                let line = &input.rgb[row * w..row * w + w2 * k];
+                for (block, sum) in line.chunks_exact(k).zip(out.iter_mut()) {
+                    for p in block {
+                        sum[0] += u32::from(p[0]);
+                        sum[1] += u32::from(p[1]);
+                        sum[2] += u32::from(p[2]);
+                    }
+                }
+            }
+        }
+        let n = (k * k) as u32;
+        let rgb = sums.iter().map(|s| s.map(|x| ((x + n / 2) / n) as u8)).collect();
+        let mut sparse_mask = vec![false; w2 * h2];
+        for (i, _) in input.sparse_mask.iter().enumerate().filter(|(_, m)| **m) {
+            let (row2, col2) = (i / w / k, i % w / k);
+            if row2 < h2 && col2 < w2 {
+                sparse_mask[row2 * w2 + col2] = true;
+            }
+        }
+        let sparse = input.sparse.iter().map(|m| DepthMeasurement::new(m.u / kf, m.v / kf, m.depth_m)).collect();
+        Ok(Some(Self { factor: k as u32, camera, rgb, sparse_mask, sparse }))
+    }
+
+    /// The reduced keyframe with `initial`, the keyframe's initial mesh.
+    pub fn input<'a>(&'a self, initial: &'a TriMesh) -> RefineInput<'a> {
+        RefineInput { camera: &self.camera, rgb: &self.rgb, initial, sparse_mask: &self.sparse_mask, sparse: &self.sparse }
+    }
 }
 
 /// [`prepare`] of a keyframe and of its mirror image ([`crate::consensus::MirroredKeyframe`]'s input):
@@ -137,9 +217,16 @@ pub fn prepare_with_mirror(config: &ModelConfig, input: &RefineInput<'_>, mirror
             mirrored.camera.width, mirrored.camera.height, input.camera.width, input.camera.height
         )));
     }
-    let planes = image_planes(config, input)?;
+    // Both reduced alike when large: the reduction commutes with the mirror (one scale over the whole
+    // width), so the mirror's planes are still the keyframe's flipped.
+    let (own, other) = (Reduced::of(config, input)?, Reduced::of(config, mirrored)?);
+    let (input, mirrored) = match (&own, &other) {
+        (Some(a), Some(b)) => (a.input(input.initial), b.input(mirrored.initial)),
+        _ => (*input, *mirrored),
+    };
+    let planes = image_planes(config, &input)?;
     let flipped = planes.mirrored(config, input.camera.width, input.camera.height);
-    Ok((prepare_from(config, input, planes)?, prepare_from(config, mirrored, flipped)?))
+    Ok((prepare_from(config, &input, planes)?, prepare_from(config, &mirrored, flipped)?))
 }
 
 /// The input's sizes against its camera and the model's grid.

@@ -210,3 +210,55 @@ fn a_keyframe_without_sparse_depths_is_refined_once_and_left_to_the_gate() {
     let mirrored = refiner.mirror(&input, &refiner.config().initialiser.config()).unwrap();
     assert!(mirrored.sparse[0].check(&mirrored.camera).is_none() && mirrored.sparse[0].u < c.width as f64);
 }
+
+#[test]
+fn a_photograph_larger_than_the_working_size_is_refined_as_its_reduction() {
+    // A 2048 px keyframe whose every pixel is a 4 x 4 block of a 512 px one (its camera, sparse depths and
+    // mask scaled alike) is reduced to that 512 px keyframe before the planes are computed, and its mirror
+    // made from the reduction: the gated mesh, the consensus and the gate's decision are the 512 px
+    // keyframe's, while the planes of a 12-megapixel photograph no longer cost 64 times those of 512 px.
+    tch::set_num_threads(2);
+    let refiner = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
+    assert_eq!(terramesh_refine::tensors::working_side(refiner.config()), 512);
+    let grid = refiner.config().grid;
+    let init_config = refiner.config().initialiser.config();
+    let small_cam = terramesh_mesh::Camera::new(512.0, 512.0, 256.0, 256.0, 512, 512).unwrap();
+    let scene = terramesh_init::synthetic::SyntheticScene::city(small_cam, 65.0, 8, 2);
+    let meas = scene.sample(800, &terramesh_init::synthetic::NoiseModel::sfm_like(), 5);
+    let rgb: Vec<[u8; 3]> = scene.depth_image().iter().map(|d| [(d * 3.0) as u8, 90, (255.0 - d * 2.0) as u8]).collect();
+    let mask_of = |m: &[DepthMeasurement], w: usize, h: usize| {
+        let mut mask = vec![false; w * h];
+        for p in m {
+            mask[p.v.floor() as usize * w + p.u.floor() as usize] = true;
+        }
+        mask
+    };
+    let k = 4usize;
+    let big_cam = terramesh_mesh::Camera::new(2048.0, 2048.0, 1024.0, 1024.0, 2048, 2048).unwrap();
+    let big_meas: Vec<DepthMeasurement> = meas.iter().map(|m| DepthMeasurement::new(m.u * k as f64, m.v * k as f64, m.depth_m)).collect();
+    let big_rgb: Vec<[u8; 3]> = (0..2048 * 2048).map(|i| rgb[(i / 2048 / k) * 512 + (i % 2048) / k]).collect();
+    let (mask, big_mask) = (mask_of(&meas, 512, 512), mask_of(&big_meas, 2048, 2048));
+    let fit = |cam: &terramesh_mesh::Camera, m: &[DepthMeasurement]| {
+        Initializer::new(GridMesh::new(grid, cam.width, cam.height).unwrap(), *cam).unwrap().initialize(m, &init_config).unwrap().mesh
+    };
+    // One initial surface for both (camera-frame vertices do not depend on the image size).
+    let initial = fit(&small_cam, &meas);
+    let gap = |a: &terramesh_mesh::TriMesh, b: &terramesh_mesh::TriMesh| a.vertices.iter().zip(&b.vertices).map(|(p, q)| (*p - *q).length()).fold(0.0, f64::max);
+    let big_initial = initial.clone();
+    let small = RefineInput { camera: &small_cam, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &meas };
+    let big = RefineInput { camera: &big_cam, rgb: &big_rgb, initial: &big_initial, sparse_mask: &big_mask, sparse: &big_meas };
+    let reduced = terramesh_refine::tensors::Reduced::of(refiner.config(), &big).unwrap().expect("2048 px is reduced");
+    assert_eq!((reduced.factor, reduced.camera), (4, small_cam));
+    assert!(reduced.rgb == rgb && reduced.sparse_mask == mask);
+    assert!(reduced.sparse.iter().zip(&meas).all(|(a, b)| (a.u, a.v, a.depth_m) == (b.u, b.v, b.depth_m)));
+    assert!(terramesh_refine::tensors::Reduced::of(refiner.config(), &small).unwrap().is_none(), "512 px is left alone");
+    let (a, b) = (refiner.refine_gated(&small).unwrap(), refiner.refine_gated(&big).unwrap());
+    // The network saw the same keyframe twice: the same offsets, to the bit.
+    assert!(a.refined.mesh().vertices == b.refined.mesh().vertices, "refined {} m apart", gap(a.refined.mesh(), b.refined.mesh()));
+    let (ca, cb) = (a.consensus.as_ref().unwrap(), b.consensus.as_ref().unwrap());
+    assert!(ca.report.weights == cb.report.weights && ca.mesh.vertices == cb.mesh.vertices);
+    // The gate judged the reduction too (at the resolution it was chosen at): the same decision.
+    assert_eq!((a.report.fit_dof, a.report.sigma, a.report.allowance), (b.report.fit_dof, b.report.sigma, b.report.allowance));
+    assert!(a.report.weights == b.report.weights && a.mesh == b.mesh, "meshes {} m apart", gap(&a.mesh, &b.mesh));
+    assert!(a.report.mean_weight() > 0.0 && gap(&a.mesh, &initial) > 0.01, "{}", a.report.summary());
+}
