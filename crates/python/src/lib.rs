@@ -42,6 +42,20 @@ fn depth_image(depth: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<DepthI
     DepthImage::new(w as u32, h as u32, a.iter().copied().collect()).map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
 }
 
+/// The sparse depths an array holds: an (H, W) depth image of metres (0 = none; each measurement at its
+/// pixel's centre), or an (N, 3) array of (u, v, depth_m) points at sub-pixel positions (pixel (row i,
+/// col j) spans u in [j, j + 1), v in [i, i + 1): what a feature tracker gives). An array of the
+/// camera's size is always the image; any other (N, 3) array the points.
+fn sparse_measurements(sparse: &PyReadonlyArray2<'_, f64>, camera: &terramesh_mesh::Camera) -> PyResult<Vec<terramesh_init::DepthMeasurement>> {
+    let a = sparse.as_array();
+    let (rows, cols) = a.dim();
+    if cols == 3 && (rows, cols) != (camera.height as usize, camera.width as usize) {
+        return Ok(a.rows().into_iter().map(|r| terramesh_init::DepthMeasurement::new(r[0], r[1], r[2])).collect());
+    }
+    let image = depth_image(sparse, "sparse")?;
+    Ok(terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image)))
+}
+
 /// An (n, 3) float64 array as vertices.
 fn vertices(v: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<DVec3>> {
     let a = v.as_array();
@@ -161,10 +175,9 @@ where
 
 /// The keyframe reconstruction of `method` on the measurements of `sparse`, as `terramesh reconstruct`.
 fn reconstruct(py: Python<'_>, method: Method, options: InitOptions, sparse: &PyReadonlyArray2<'_, f64>, camera: &PyCamera) -> PyResult<TriMesh> {
-    let image = depth_image(sparse, "sparse")?;
     let camera = camera.inner;
+    let measurements = sparse_measurements(sparse, &camera)?;
     py.detach(move || {
-        let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
         let mut r = Reconstructor::new(method, &options, camera, None)?;
         r.reconstruct_keyframe(&measurements, None).map(|r| r.mesh)
     })
@@ -173,7 +186,9 @@ fn reconstruct(py: Python<'_>, method: Method, options: InitOptions, sparse: &Py
 
 /// The fast initialiser (`terramesh reconstruct --method init`, or an `init-*` preset with `method`).
 ///
-/// sparse: (H, W) float64, metres, 0 = no measurement (the camera's size); camera: its Camera.
+/// sparse: (H, W) float64, metres, 0 = no measurement (the camera's size), or (N, 3) float64 points
+/// (u, v, depth_m) at sub-pixel positions, pixel (row i, col j) spanning u in [j, j + 1), v in [i, i + 1);
+/// camera: its Camera.
 /// Returns V (n, 3) float64 in the camera frame (n = grid * grid) and F (m, 3) uint32.
 #[pyfunction]
 #[pyo3(signature = (sparse, camera, grid=32, *, method="init", data_loss=None, smoothness=None, w_laplacian=None, irls_iterations=None, huber_k=None, units=None))]
@@ -214,7 +229,8 @@ fn initialize<'py>(
 /// The paper's SD-tri baseline (`terramesh reconstruct --method sdtri`): Delaunay triangulation of the
 /// sparse pixels lifted with their depths.
 ///
-/// sparse: (H, W) float64, metres, 0 = no measurement. Returns V (n, 3) float64 (camera frame), F (m, 3) uint32.
+/// sparse: (H, W) float64, metres, 0 = no measurement, or (N, 3) points (u, v, depth_m) as for
+/// `initialize`. Returns V (n, 3) float64 (camera frame), F (m, 3) uint32.
 #[pyfunction]
 fn sd_tri<'py>(py: Python<'py>, sparse: PyReadonlyArray2<'py, f64>, camera: &PyCamera) -> PyResult<MeshArrays<'py>> {
     let m = reconstruct(py, Method::Sdtri, InitOptions::default(), &sparse, camera)?;
@@ -313,8 +329,9 @@ impl PyRefiner {
     /// `terramesh reconstruct --method refine` does after its initialiser, behind the model's do-no-harm
     /// gate (`gate` of the constructor: "per-vertex", "global" or "off").
     ///
-    /// rgb: (H, W, 3) uint8; sparse: (H, W) float64 metres, 0 = none (its pixels are the distance
-    /// transform's mask); V: (grid * grid, 3) float64 camera frame. Returns V (grid * grid, 3) float64.
+    /// rgb: (H, W, 3) uint8; sparse: (H, W) float64 metres, 0 = none, or (N, 3) points (u, v, depth_m)
+    /// as for `initialize` (their pixels are the distance transform's mask); V: (grid * grid, 3) float64
+    /// camera frame. Returns V (grid * grid, 3) float64.
     fn refine<'py>(&self, py: Python<'py>, rgb: PyReadonlyArray3<'py, u8>, sparse: PyReadonlyArray2<'py, f64>, camera: &PyCamera, v: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let out = self.gated(py, &rgb, &sparse, camera, &v)?;
         Ok(mesh_arrays(py, &out.mesh).0)
@@ -388,7 +405,7 @@ impl PyRefiner {
         if (w, h) != (camera.width, camera.height) {
             return Err(PyValueError::new_err(format!("rgb is {w} x {h} but the camera is {} x {}", camera.width, camera.height)));
         }
-        let image = depth_image(sparse, "sparse")?;
+        let measurements = sparse_measurements(sparse, &camera)?;
         let verts = vertices(v)?;
         let grid = self.inner.config().grid;
         if verts.len() != grid * grid {
@@ -398,7 +415,6 @@ impl PyRefiner {
         py.detach(move || -> terramesh_pipeline::Result<terramesh_refine::Gated> {
             let faces = GridMesh::new(grid, camera.width, camera.height).map_err(terramesh_pipeline::PipelineError::from)?.faces().to_vec();
             let initial = TriMesh::new(verts, faces)?;
-            let measurements = terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image));
             let mask = terramesh_pipeline::measurement_mask(&measurements, &camera);
             let input = terramesh_refine::RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
             refiner.refine_gated(&input)

@@ -174,6 +174,32 @@ def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
     assert off["gate"]["mode"] == "off" and np.all(off["gate"]["weights"] == 1) and np.array_equal(v_off, off["ungated"])
 
 
+def test_sparse_depths_as_points_are_the_depths_their_image_holds(data):
+    # (N, 3) points (u, v, depth) at the pixel centres of the depth image's measurements give exactly its
+    # meshes; off the centres they keep their sub-pixel positions (a feature tracker's), which the image
+    # cannot hold.
+    seq, fid, kf = frame(data)
+    sparse, cam, rgb = kf["sparse"], kf["camera"], kf["rgb"]
+    rows, cols = np.nonzero(sparse)
+    points = np.stack([cols + 0.5, rows + 0.5, sparse[rows, cols]], axis=1)
+    assert points.shape == (np.count_nonzero(sparse), 3) and points.shape[0] > 50
+    for fn in (tm.initialize, tm.sd_tri):
+        (vi, fi), (vp, fp) = fn(sparse, cam), fn(points, cam)
+        assert np.array_equal(vi, vp) and np.array_equal(fi, fp), fn
+    refiner = tm.Refiner(device="cpu")
+    v0, _ = tm.initialize(sparse, cam, grid=refiner.grid)
+    assert np.array_equal(refiner.refine(rgb, sparse, cam, v0), refiner.refine(rgb, points, cam, v0))
+    _, report = refiner.refine_with_report(rgb, points, cam, v0)
+    assert report["gate"]["points"] == len(points)
+    moved = points + [0.3, -0.2, 0.0]
+    assert not np.array_equal(tm.initialize(moved, cam)[0], tm.initialize(points, cam)[0])
+    # Points off the image are left out, as the image's own would be; none usable is the library's error.
+    outside = np.vstack([points, [[-3.0, 2.0, 50.0], [cam.width + 1.0, 2.0, 50.0]]])
+    assert np.array_equal(tm.initialize(outside, cam)[0], tm.initialize(points, cam)[0])
+    with pytest.raises(tm.TerraMeshError):
+        tm.initialize(np.array([[-3.0, 2.0, 50.0]]), cam)
+
+
 def test_the_keyframe_mapper_reports_the_refiners_decision(data):
     seq, fid, kf = frame(data)
     refiner = tm.Refiner(device="cpu")
@@ -297,3 +323,10 @@ def test_heavy_calls_release_the_gil():
     t.join()
     assert time.perf_counter() - started > 0.05
     assert ticks >= 10, ticks
+
+
+def test_the_package_docstrings_examples_run():
+    import doctest
+
+    result = doctest.testmod(tm)
+    assert result.attempted >= 8 and result.failed == 0, result

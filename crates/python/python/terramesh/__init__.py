@@ -11,6 +11,14 @@ type stubs), the GIL released in every heavy call, and every library error raise
     >>> V, F = tm.initialize(sparse, cam, grid=8)
     >>> V.shape, F.shape, V.dtype, F.dtype
     ((64, 3), (98, 3), dtype('float64'), dtype('uint32'))
+
+Sparse depths may also be (N, 3) points (u, v, depth in metres) at sub-pixel positions, as a feature
+tracker gives them (pixel (row i, col j) spans u in [j, j + 1), v in [i, i + 1)):
+
+    >>> rows, cols = np.nonzero(sparse)
+    >>> points = np.stack([cols + 0.5, rows + 0.5, sparse[rows, cols]], axis=1)
+    >>> bool(np.array_equal(tm.initialize(points, cam, grid=8)[0], V))
+    True
 """
 
 from ._native import (

@@ -45,11 +45,13 @@ def initialize(
     huber_k: float | None = None,
     units: Literal["inverse-depth", "depth"] | None = None,
 ) -> tuple[F64, U32]:
-    """The fast initialiser. sparse: (H, W) float64 metres, 0 = none. Returns V (grid**2, 3) float64
+    """The fast initialiser. sparse: (H, W) float64 metres, 0 = none, or (N, 3) float64 points (u, v, depth_m)
+    at sub-pixel positions (pixel (i, j) spans u in [j, j + 1), v in [i, i + 1)). Returns V (grid**2, 3) float64
     (camera frame) and F (m, 3) uint32."""
 
 def sd_tri(sparse: F64, camera: Camera) -> tuple[F64, U32]:
-    """SD-tri. sparse: (H, W) float64 metres, 0 = none. Returns V (n, 3) float64, F (m, 3) uint32."""
+    """SD-tri. sparse: (H, W) float64 metres, 0 = none, or (N, 3) points (u, v, depth_m). Returns V (n, 3)
+    float64, F (m, 3) uint32."""
 
 def render_depth(v: F64, f: U32, camera: Camera) -> F64:
     """Depth image (H, W) float64, camera z in metres, 0.0 where nothing is hit. V (n, 3) float64, F (m, 3) uint32."""
@@ -84,7 +86,8 @@ class Refiner:
     def backbone_precision(self) -> Literal["f32", "bf16"]:
         """The arithmetic the backbone runs in (what precision resolved to)."""
     def refine(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> F64:
-        """rgb (H, W, 3) uint8, sparse (H, W) float64 metres, V (grid**2, 3) float64 -> V (grid**2, 3) float64."""
+        """rgb (H, W, 3) uint8, sparse (H, W) float64 metres or (N, 3) points (u, v, depth_m), V (grid**2, 3)
+        float64 -> V (grid**2, 3) float64."""
     def refine_with_report(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> tuple[F64, dict[str, Any]]:
         """refine's V and what decided it: {"ungated": V the gate judged, "gate": {mode, points, sigma,
         cost_initial, cost_refined, allowance, fit_dof, global_weight, weights (grid**2,), mean_weight,
