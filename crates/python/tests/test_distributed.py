@@ -71,6 +71,27 @@ def test_one_sequence_equals_terramesh_map(cluster, data, tmp_path):
     same_dsm(ref, tmp_path / "ray")
 
 
+def test_a_keyframe_without_sparse_depths_is_skipped_and_named_as_terramesh_map_names_it(cluster, data, tmp_path):
+    import shutil
+
+    from PIL import Image
+
+    seq = tmp_path / "seq"
+    shutil.copytree(data.sequences[0], seq)
+    png = seq / f"Pcds_{POINTS}_gt" / "0001.png"
+    h, w = np.asarray(Image.open(png)).shape[:2]
+    Image.fromarray(np.zeros((h, w), np.uint16)).save(png)
+    ref = tmp_path / "cli"
+    cli("map", seq, "--out", ref, "--method", "init", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--no-merged-mesh")
+    summary = distributed.map_sequences([seq], tmp_path / "ray", block_tiles=1, points=POINTS, clean=True, depth_scale=data.scale)
+    assert json.loads((ref / "report.json").read_text())["frames_skipped"] == summary["frames_skipped"] == ["0001"]
+    assert (summary["keyframes"], summary["fused"]) == (4, 3)
+    same_dsm(ref, tmp_path / "ray")
+    # Reused from the partials, the skipped keyframe is still named.
+    again = distributed.map_sequences([seq], tmp_path / "ray", block_tiles=1, points=POINTS, clean=True, depth_scale=data.scale)
+    assert again["batches_reused"] == again["batches"] and again["frames_skipped"] == ["0001"]
+
+
 def test_single_process_of_several_sequences_is_terramesh_map_of_them(data, tmp_path):
     seqs = data.sequences[:2]
     ref = tmp_path / "cli"

@@ -132,12 +132,16 @@ pub fn prepare(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Prepared
     prepare_from(config, input, image_planes(config, input)?)
 }
 
-/// The longest image side at which a keyframe's backbone planes are computed: twice the backbone's input
-/// (512 px for the shipped model, whose training frames were 256 and 512 px). Larger keyframes are
-/// reduced first ([`Reduced`]).
+/// The longest image side at which a keyframe's backbone planes are computed: twice the backbone's input,
+/// and never under [`MIN_WORKING_SIDE`] (512 px for the shipped model, whose training frames were 256 and
+/// 512 px; 1024 px for the paper's 512 px backbone). Larger keyframes are reduced first ([`Reduced`]).
 pub fn working_side(config: &ModelConfig) -> u32 {
-    u32::try_from(2 * config.backbone_px).unwrap_or(u32::MAX)
+    u32::try_from(2 * config.backbone_px).unwrap_or(u32::MAX).max(MIN_WORKING_SIDE)
 }
+
+/// The smallest working side: every preset's training frames (256 and 512 px) are refined as they were
+/// trained, whatever the backbone input (the `cpu` preset's 128 px too).
+pub const MIN_WORKING_SIDE: u32 = 512;
 
 /// A keyframe reduced to at most [`working_side`] by an integer factor k (the smallest that fits): each
 /// pixel of the reduced image is the mean of a k x k block (the last k - 1 columns or rows, if any, left
@@ -487,6 +491,15 @@ fn resample(image: &Tensor, side: i64) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every preset refines the 256 and 512 px frames it was trained on unreduced; the paper's 512 px
+    /// backbone works up to 1024 px.
+    #[test]
+    fn the_working_side_keeps_training_sized_frames_whole() {
+        assert_eq!(working_side(&ModelConfig::cpu()), 512);
+        assert_eq!(working_side(&ModelConfig::transfer()), 512);
+        assert_eq!(working_side(&ModelConfig::paper()), 1024);
+    }
 
     /// Downsampling by a non-integer factor averages what each output pixel covers: one-pixel stripes
     /// become their mean grey, as with the integer factors, instead of aliasing into new stripes.

@@ -141,15 +141,16 @@ def _done_record(partials: str, opts: dict[str, Any], batch: list[tuple[str, str
         return None
     if {k: done.get(k) for k in ("keyframes", "options", "stamps")} != _batch_record(opts, batch):
         return None
-    if not isinstance(done.get("refiner"), list):
-        return None  # written before batches recorded the refiner's decisions
+    if not (isinstance(done.get("refiner"), list) and isinstance(done.get("skipped"), list)):
+        return None  # written before batches recorded the refiner's decisions and the skipped keyframes
     return done
 
 
-def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]], partials: str) -> tuple[int, int, list[str], list[list[Any]], str, int]:
+def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]], partials: str) -> tuple[int, int, list[str], list[list[Any]], list[int], str, int]:
     """Reconstructs and fuses a batch of keyframes into one map, writes one partial per tile block it
     touched and then ``done.json``; returns (first key, keyframes fused, block names, the refiner's
-    decision per fused keyframe as [key, decision], node id, the worker's peak resident memory in KiB)."""
+    decision per fused keyframe as [key, decision], the keys of the keyframes skipped, node id, the
+    worker's peak resident memory in KiB)."""
     import resource
 
     import ray
@@ -160,11 +161,15 @@ def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]
         torch.set_num_threads(1)
     m = _mapper(opts)
     decisions = []
+    skipped = []
     for seq, kid, key, scale in batch:
-        if m.add(seq, kid, key, scale, opts["points"], opts["noisy"]) is None:
-            decision = m.refiner_decision()
-            if decision is not None:
-                decisions.append([key, decision])
+        why = m.add(seq, kid, key, scale, opts["points"], opts["noisy"])
+        if why is not None:
+            skipped.append(key)
+            continue
+        decision = m.refiner_decision()
+        if decision is not None:
+            decisions.append([key, decision])
     node = ray.get_runtime_context().get_node_id()
     first = batch[0][2]
     part = m.take_map()
@@ -179,9 +184,9 @@ def _keyframe_task(opts: dict[str, Any], batch: list[tuple[str, str, int, float]
             piece = _native.Map.from_bytes(whole)
             piece.retain_tiles(tiles)
             _write(_join(partials, "kf", f"{first:09d}", f"{name}.tmm"), piece.to_bytes())
-    record = dict(_batch_record(opts, batch), blocks=sorted(blocks), fused=fused, refiner=decisions)
+    record = dict(_batch_record(opts, batch), blocks=sorted(blocks), fused=fused, refiner=decisions, skipped=skipped)
     _write(_join(partials, "kf", f"{first:09d}", "done.json"), json.dumps(record).encode())
-    return first, fused, sorted(blocks), decisions, node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return first, fused, sorted(blocks), decisions, skipped, node, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _reduce_task(partials: str, block: str, keys: list[int]) -> str:
@@ -279,7 +284,8 @@ def map_sequences(
     ``cog``: the single mosaic's and the tiles' GeoTIFFs cloud-optimised. ``batch``: keyframes per task
     (default: enough for about four tasks per CPU of the cluster, at most 64). ``progress(done, total)``
     is called in this process after each keyframe task with the keyframes done so far. Returns a summary
-    (method, keyframes, fused, batches and how many were reused from an earlier run, blocks, tiles, frame
+    (method, keyframes, fused, the keyframes skipped (named as ``terramesh map`` names them), batches and
+    how many were reused from an earlier run, blocks, tiles, frame
     factors, seconds per phase, the nodes that ran keyframe tasks, and with ``method="refine"`` the
     ``refiner``'s decisions as ``terramesh map``'s report.json gives them, else None), also written to
     ``out/report.json``.
@@ -349,6 +355,7 @@ def map_sequences(
     pending = []
     reused = 0
     decided: dict[int, dict[str, Any]] = {}
+    skipped: set[int] = set()
     for b in batches:
         record = _done_record(partials, opts, b)
         if record is None:
@@ -358,12 +365,14 @@ def map_sequences(
         done += len(b)
         fused += int(record.get("fused", 0))
         decided.update((key, d) for key, d in record["refiner"])
+        skipped.update(record["skipped"])
         for name in record["blocks"]:
             touched.setdefault(name, []).append(b[0][2])
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
-        first, n_fused, blocks, decisions, node, rss_kib = ray.get(ready[0])
+        first, n_fused, blocks, decisions, skips, node, rss_kib = ray.get(ready[0])
         decided.update((key, d) for key, d in decisions)
+        skipped.update(skips)
         peak_kib = max(peak_kib, rss_kib)
         done += sizes[first]
         nodes[node] = nodes.get(node, 0) + sizes[first]
@@ -413,6 +422,7 @@ def map_sequences(
         "method": method,
         "keyframes": len(jobs),
         "fused": fused,
+        "frames_skipped": [names[key] for key in sorted(skipped)],
         "batch": batch,
         "batches": len(batches),
         "batches_reused": reused,
