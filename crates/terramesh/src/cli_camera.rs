@@ -18,6 +18,17 @@ pub struct CameraArgs {
 }
 
 impl CameraArgs {
+    /// The image size a `--camera` file gives (`None` with `--intrinsics`).
+    pub fn file_size(&self) -> Result<Option<(u32, u32)>> {
+        match &self.camera {
+            Some(path) => {
+                let c = CamsFile::read(path)?.camera;
+                Ok(Some((c.width, c.height)))
+            }
+            None => Ok(None),
+        }
+    }
+
     /// The camera for an image of `width` x `height` (the size of the PNG the command reads).
     pub fn resolve(&self, width: u32, height: u32) -> Result<Camera> {
         if let Some(path) = &self.camera {

@@ -34,7 +34,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Build the mesh of one keyframe from its sparse depth PNG and write it as OBJ, PLY or GLB.
+    /// Build the mesh of one keyframe from its sparse depth PNG (or a file of tracked points) and write it
+    /// as OBJ, PLY or GLB.
     Reconstruct(ReconstructArgs),
     /// Score a mesh (camera frame; any OBJ / PLY / GLB) against a ground-truth depth PNG: l2, l3, coverage.
     Eval(EvalArgs),
@@ -59,11 +60,20 @@ enum Command {
 #[derive(clap::Args)]
 struct ReconstructArgs {
     /// Sparse depth: a 16-bit grey PNG, metres = value / depth-scale, 0 = no measurement. Its size is the image size.
-    #[arg(long, value_name = "SPARSE.png")]
-    sparse: PathBuf,
+    #[arg(long, value_name = "SPARSE.png", required_unless_present = "points", conflicts_with = "points")]
+    sparse: Option<PathBuf>,
+    /// Sparse depths as points instead of --sparse, what a feature tracker gives: a text file of one
+    /// `u v depth_m` per line (comma or blank separated; pixel (row i, col j) spans u in [j, j + 1),
+    /// v in [i, i + 1), so sub-pixel positions are kept); `#` comments and a header line are skipped.
+    /// The image size is --image's, else the --camera file's, else --size.
+    #[arg(long, value_name = "POINTS.csv")]
+    points: Option<PathBuf>,
+    /// Image size for --points with --intrinsics and no --image.
+    #[arg(long, value_name = "W,H", requires = "points")]
+    size: Option<String>,
     /// Depth PNG scale: metres = value / scale (64 for WHU-like data, 100 for SensatUrban-like data).
     #[arg(long, value_name = "S")]
-    depth_scale: f64,
+    depth_scale: Option<f64>,
     #[command(flatten)]
     camera: CameraArgs,
     /// The keyframe's RGB image (PNG or JPEG, the sparse depth's size); the refiner needs it.
@@ -133,8 +143,49 @@ fn check_scale(scale: f64) -> Result<()> {
     Ok(())
 }
 
+/// `--points`: one `u v depth_m` per line (comma or blank separated), `#` comments and a first line
+/// that is not numbers (a header) skipped.
+fn read_points(path: &std::path::Path) -> Result<Vec<terramesh_init::DepthMeasurement>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut points = Vec::new();
+    let mut seen_data = false;
+    for (n, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line.split(|c: char| c == ',' || c.is_whitespace()).filter(|f| !f.is_empty()).collect();
+        let values: Option<Vec<f64>> = fields.iter().map(|f| f.parse::<f64>().ok()).collect();
+        match values {
+            Some(v) if v.len() == 3 => points.push(terramesh_init::DepthMeasurement::new(v[0], v[1], v[2])),
+            Some(v) => bail!("{} line {}: want `u v depth_m`, got {} values", path.display(), n + 1, v.len()),
+            None if !seen_data && points.is_empty() => {} // a header
+            None => bail!("{} line {}: `{line}` is not three numbers `u v depth_m`", path.display(), n + 1),
+        }
+        seen_data = true;
+    }
+    if points.is_empty() {
+        bail!("{} holds no points (one `u v depth_m` per line)", path.display());
+    }
+    Ok(points)
+}
+
+/// `--size W,H`.
+fn parse_size(text: &str) -> Result<(u32, u32)> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    match parts[..] {
+        [w, h] => match (w.parse::<u32>(), h.parse::<u32>()) {
+            (Ok(w), Ok(h)) if w > 0 && h > 0 => Ok((w, h)),
+            _ => bail!("--size needs two whole numbers > 0 W,H, got `{text}`"),
+        },
+        _ => bail!("--size needs W,H, got `{text}`"),
+    }
+}
+
 fn reconstruct(a: ReconstructArgs) -> Result<()> {
-    check_scale(a.depth_scale)?;
+    if let Some(scale) = a.depth_scale {
+        check_scale(scale)?;
+    }
     // Refuse an unknown extension before doing any work, so nothing is half-written.
     MeshFormat::from_path(&a.out)?;
     let method = a.method.unwrap_or_else(|| methods::default_method(a.image.is_some(), &a.model));
@@ -144,33 +195,43 @@ fn reconstruct(a: ReconstructArgs) -> Result<()> {
         }
         methods::check_model_file(&a.model.path())?;
     }
-    let sparse = read_sparse_png(&a.sparse, a.depth_scale)?;
-    let camera = a.camera.resolve(sparse.width, sparse.height)?;
     let rgb = match (&a.image, method.needs_image()) {
-        (Some(path), true) => {
-            let rgb = read_rgb(path)?;
-            if (rgb.width, rgb.height) != (sparse.width, sparse.height) {
-                bail!(
-                    "{} is {} x {}, but the sparse depth {} is {} x {}",
-                    path.display(),
-                    rgb.width,
-                    rgb.height,
-                    a.sparse.display(),
-                    sparse.width,
-                    sparse.height
-                );
-            }
-            Some(rgb)
-        }
+        (Some(path), true) => Some(read_rgb(path)?),
         _ => None,
     };
-    let measurements = methods::measurements(&sparse);
+    let (source, measurements, (width, height)) = match (&a.sparse, &a.points) {
+        (Some(path), _) => {
+            let sparse = read_sparse_png(path, a.depth_scale.context("--sparse needs --depth-scale")?)?;
+            (path, methods::measurements(&sparse), (sparse.width, sparse.height))
+        }
+        (None, Some(path)) => {
+            let points = read_points(path)?;
+            let size = match (&rgb, &a.image, a.camera.file_size()?, &a.size) {
+                (Some(rgb), _, _, _) => (rgb.width, rgb.height),
+                (None, Some(image), _, _) => {
+                    let rgb = read_rgb(image)?;
+                    (rgb.width, rgb.height)
+                }
+                (None, None, Some(size), _) => size,
+                (None, None, None, Some(text)) => parse_size(text)?,
+                (None, None, None, None) => bail!("--points needs the image size: give --image, --camera Cams/NNNN.txt or --size W,H"),
+            };
+            (path, points, size)
+        }
+        (None, None) => bail!("give --sparse SPARSE.png or --points POINTS.csv"),
+    };
+    let camera = a.camera.resolve(width, height)?;
+    if let (Some(rgb), Some(path)) = (&rgb, &a.image)
+        && (rgb.width, rgb.height) != (width, height)
+    {
+        bail!("{} is {} x {}, but the sparse depth {} is {width} x {height}", path.display(), rgb.width, rgb.height, source.display());
+    }
     let refiner = methods::load_refiner(&[method], &a.model)?;
     let mut reconstructor = Reconstructor::new(method.into(), &a.init.options(), camera, refiner)?;
     let started = Instant::now();
     let out = reconstructor
         .reconstruct_keyframe(&measurements, rgb.as_ref().map(|r| r.pixels.as_slice()))
-        .with_context(|| format!("reconstructing {}", a.sparse.display()))?;
+        .with_context(|| format!("reconstructing {}", source.display()))?;
     let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
     write_mesh(&a.out, &out.mesh)?;
     eprintln!(

@@ -435,3 +435,47 @@ fn train_reads_every_data_root() {
         assert!(!out.join("best.json").exists());
     }
 }
+
+#[test]
+fn points_give_the_mesh_of_the_depth_image_that_holds_them() {
+    // `--points` with every measurement of sparse.png at its pixel centre (a header and a comment
+    // included) reconstructs the same mesh, byte for byte; sub-pixel positions move it; a bad line, a
+    // missing image size or --sparse without its scale is one error line and no file.
+    let f = Fixture::new();
+    let mut text = String::from("u,v,depth_m  # what a tracker writes\n");
+    for i in 0..W * H {
+        if (i / W) % 4 == 1 && (i % W) % 5 == 2 {
+            let (u, v) = ((i % W) as f64 + 0.5, (i / W) as f64 + 0.5);
+            text.push_str(&format!("{u},{v},{}\n", quantise(plane_depth(u, v)) as f64 / SCALE));
+        }
+    }
+    std::fs::write(f.path("points.csv"), &text).unwrap();
+    let (png, csv, sized, moved) = (f.path("png.obj"), f.path("csv.obj"), f.path("sized.obj"), f.path("moved.obj"));
+    let cams = f.path("cams.txt");
+    let points = f.path("points.csv");
+    assert!(reconstruct(&f, "init", &png, &["--camera", s(&cams)]).status.success());
+    let run = |pts: &Path, out: &Path, camera: &[&str]| {
+        let mut args = vec!["reconstruct", "--points", s(pts), "--method", "init", "--out", s(out)];
+        args.extend_from_slice(camera);
+        terramesh(&args)
+    };
+    let o = run(&points, &csv, &["--camera", s(&cams)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&png).unwrap(), std::fs::read(&csv).unwrap());
+    let o = run(&points, &sized, &["--intrinsics", INTRINSICS, "--size", "64,48"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&png).unwrap(), std::fs::read(&sized).unwrap());
+    let shifted: String = text.lines().skip(1).map(|l| {
+        let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+        format!("{} {} {}\n", v[0] + 0.4, v[1] - 0.3, v[2])
+    }).collect();
+    std::fs::write(f.path("shifted.txt"), shifted).unwrap();
+    assert!(run(&f.path("shifted.txt"), &moved, &["--camera", s(&cams)]).status.success());
+    assert_ne!(std::fs::read(&png).unwrap(), std::fs::read(&moved).unwrap());
+    std::fs::write(f.path("bad.csv"), "u,v,depth_m\n1.5,2.5,50\n3.5,4.5\n").unwrap();
+    let out = f.path("bad.obj");
+    assert_rejected(&run(&f.path("bad.csv"), &out, &["--camera", s(&cams)]), "line 3");
+    assert_rejected(&run(&points, &out, &["--intrinsics", INTRINSICS]), "--size");
+    assert_rejected(&terramesh(&["reconstruct", "--sparse", s(&f.path("sparse.png")), "--intrinsics", INTRINSICS, "--out", s(&out)]), "depth-scale");
+    assert!(!out.exists());
+}
