@@ -698,16 +698,36 @@ fn hat_trace(system: &GridSystem, ws: &mut Workspace, probes: usize) -> f64 {
             }
         }
     }
-    let mut u = v.clone();
-    let llt = faer::sparse::linalg::cholesky::LltRef::new(&system.symbolic, &ws.l_values);
-    let mut mem = MemBuffer::new(system.symbolic.solve_in_place_scratch::<f64>(k, Par::Seq));
-    llt.solve_in_place_with_conj(Conj::No, u.as_mut(), Par::Seq, MemStack::new(&mut mem));
-    let mut sum = 0.0;
-    for j in 0..k {
-        for i in 0..n {
-            sum += v[(i, j)] * u[(i, j)];
+    // vᵀ M⁻¹ v = ||L⁻¹ P v||² for the factorisation M = Pᵀ L Lᵀ P: the forward solve alone, half of a
+    // full solve.
+    let mut x = faer::Mat::<f64>::zeros(n, k);
+    match system.symbolic.perm() {
+        Some(perm) => {
+            let forward = perm.arrays().0;
+            for j in 0..k {
+                for (i, &from) in forward.iter().enumerate() {
+                    x[(i, j)] = v[(from as usize, j)];
+                }
+            }
+        }
+        None => x.copy_from(&v),
+    }
+    match system.symbolic.raw() {
+        faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Simplicial(symbolic) => {
+            let l = SparseColMatRef::new(symbolic.factor(), &ws.l_values);
+            faer::sparse::linalg::triangular_solve::solve_lower_triangular_in_place(l, Conj::No, x.as_mut(), Par::Seq);
+        }
+        faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(symbolic) => {
+            let mut mem = MemBuffer::new(system.symbolic.solve_in_place_scratch::<f64>(k, Par::Seq));
+            faer::sparse::linalg::cholesky::supernodal::SupernodalLltRef::new(symbolic, &ws.l_values).l_solve_with_conj(
+                Conj::No,
+                x.as_mut(),
+                Par::Seq,
+                MemStack::new(&mut mem),
+            );
         }
     }
+    let sum = x.squared_norm_l2();
     if exact { sum } else { sum / k as f64 }
 }
 
