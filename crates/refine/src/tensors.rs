@@ -221,16 +221,16 @@ pub fn prepare_with_mirror(config: &ModelConfig, input: &RefineInput<'_>, mirror
             mirrored.camera.width, mirrored.camera.height, input.camera.width, input.camera.height
         )));
     }
-    // Both reduced alike when large: the reduction commutes with the mirror (one scale over the whole
-    // width), so the mirror's planes are still the keyframe's flipped.
-    let (own, other) = (Reduced::of(config, input)?, Reduced::of(config, mirrored)?);
-    let (input, mirrored) = match (&own, &other) {
-        (Some(a), Some(b)) => (a.input(input.initial), b.input(mirrored.initial)),
-        _ => (*input, *mirrored),
-    };
-    let planes = image_planes(config, &input)?;
+    // A keyframe larger than the working size: each prepared from its own reduction (the block grid
+    // starts at the left edge, so where the width is not a multiple of the factor the reduction of the
+    // mirror is not the mirror of the reduction). `Refiner::refine_with_consensus` mirrors the reduced
+    // keyframe instead, and never comes here with a large one.
+    if input.camera.width.max(input.camera.height) > working_side(config) {
+        return Ok((prepare(config, input)?, prepare(config, mirrored)?));
+    }
+    let planes = image_planes(config, input)?;
     let flipped = planes.mirrored(config, input.camera.width, input.camera.height);
-    Ok((prepare_from(config, &input, planes)?, prepare_from(config, &mirrored, flipped)?))
+    Ok((prepare_from(config, input, planes)?, prepare_from(config, mirrored, flipped)?))
 }
 
 /// The input's sizes against its camera and the model's grid.
