@@ -171,6 +171,16 @@ impl Reduced {
         if longest <= side {
             return Ok(None);
         }
+        let pixels = c.width as usize * c.height as usize;
+        if input.rgb.len() != pixels || input.sparse_mask.len() != pixels {
+            return Err(RefineError::BadInput(format!(
+                "{} RGB pixels and {} mask pixels for a {} x {} camera",
+                input.rgb.len(),
+                input.sparse_mask.len(),
+                c.width,
+                c.height
+            )));
+        }
         let k = longest.div_ceil(side);
         let (w, w2, h2) = (c.width as usize, (c.width / k).max(1) as usize, (c.height / k).max(1) as usize);
         let kf = k as f64;

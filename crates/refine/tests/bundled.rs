@@ -252,6 +252,9 @@ fn a_photograph_larger_than_the_working_size_is_refined_as_its_reduction() {
     assert!(reduced.rgb == rgb && reduced.sparse_mask == mask);
     assert!(reduced.sparse.iter().zip(&meas).all(|(a, b)| (a.u, a.v, a.depth_m) == (b.u, b.v, b.depth_m)));
     assert!(terramesh_refine::tensors::Reduced::of(refiner.config(), &small).unwrap().is_none(), "512 px is left alone");
+    // An image that is not the camera's size is an error, not a panic.
+    let short = RefineInput { rgb: &big_rgb[..1000], ..big };
+    assert!(refiner.refine_gated(&short).is_err());
     let (a, b) = (refiner.refine_gated(&small).unwrap(), refiner.refine_gated(&big).unwrap());
     // The network saw the same keyframe twice: the same offsets, to the bit.
     assert!(a.refined.mesh().vertices == b.refined.mesh().vertices, "refined {} m apart", gap(a.refined.mesh(), b.refined.mesh()));
