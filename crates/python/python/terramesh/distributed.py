@@ -11,9 +11,10 @@
    reconstruct and fuse the batch's keyframes into one map, split it by tile block (``block_tiles`` x
    ``block_tiles`` tiles of 64 x 64 cells) and write one partial per block it touched to
    ``partials/kf/KEY/BX_BY.tmm`` (KEY: the batch's first keyframe), then ``done.json`` naming them and
-   holding the refiner's decision for each keyframe; the task returns only the block names and those
-   decisions, so the blocks each batch touches are planned by the keyframes themselves. A driver that died is run again with the same ``partials``: batches whose ``done.json``
-   matches are not redone;
+   holding the refiner's decision for each keyframe and the keyframes skipped; the task returns only
+   the block names, those decisions and skips, so the blocks each batch touches are planned by the
+   keyframes themselves. A driver that died is run again with the same ``partials``: batches whose
+   ``done.json`` matches are not redone;
 3. block reduce tasks: merge a block's partials (``Map.merge``: order-free) into ``partials/block/BX_BY.tmm``
    and its frame-gate evidence into ``BX_BY.gate``;
 4. the frame gate (driver, cheap): the factors the gate evidence of all blocks decides, which are the
@@ -285,10 +286,9 @@ def map_sequences(
     (default: enough for about four tasks per CPU of the cluster, at most 64). ``progress(done, total)``
     is called in this process after each keyframe task with the keyframes done so far. Returns a summary
     (method, keyframes, fused, the keyframes skipped (named as ``terramesh map`` names them), batches and
-    how many were reused from an earlier run, blocks, tiles, frame
-    factors, seconds per phase, the nodes that ran keyframe tasks, and with ``method="refine"`` the
-    ``refiner``'s decisions as ``terramesh map``'s report.json gives them, else None), also written to
-    ``out/report.json``.
+    how many were reused from an earlier run, blocks, tiles, frame factors, seconds per phase, the nodes
+    that ran keyframe tasks, and with ``method="refine"`` the ``refiner``'s decisions as ``terramesh
+    map``'s report.json gives them, else None), also written to ``out/report.json``.
     """
     import ray
 
