@@ -18,23 +18,19 @@ pub struct CameraArgs {
 }
 
 impl CameraArgs {
-    /// The image size a `--camera` file gives (`None` with `--intrinsics`).
-    pub fn file_size(&self) -> Result<Option<(u32, u32)>> {
-        match &self.camera {
-            Some(path) => {
-                let c = CamsFile::read(path)?.camera;
-                Ok(Some((c.width, c.height)))
-            }
-            None => Ok(None),
-        }
-    }
-
     /// The camera for an image of `width` x `height` (the size of the PNG the command reads).
     pub fn resolve(&self, width: u32, height: u32) -> Result<Camera> {
+        self.resolve_or(Some((width, height)), || Ok((width, height)))
+    }
+
+    /// The camera for an image of `size`; without one, of the `--camera` file's size, else of the size
+    /// `otherwise` gives (with `--intrinsics`). The file is read once.
+    pub fn resolve_or(&self, size: Option<(u32, u32)>, otherwise: impl FnOnce() -> Result<(u32, u32)>) -> Result<Camera> {
         if let Some(path) = &self.camera {
-            let cams = CamsFile::read(path)?;
-            let c = cams.camera;
-            if (c.width, c.height) != (width, height) {
+            let c = CamsFile::read(path)?.camera;
+            if let Some((width, height)) = size
+                && (c.width, c.height) != (width, height)
+            {
                 bail!(
                     "{} describes a {} x {} image, but the PNG is {width} x {height}",
                     path.display(),
@@ -44,6 +40,10 @@ impl CameraArgs {
             }
             return Ok(c);
         }
+        let (width, height) = match size {
+            Some(s) => s,
+            None => otherwise()?,
+        };
         let text = self.intrinsics.as_deref().context("give --intrinsics or --camera")?;
         let values: Vec<f64> = text
             .split(',')

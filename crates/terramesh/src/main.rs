@@ -159,7 +159,7 @@ fn read_points(path: &std::path::Path) -> Result<Vec<terramesh_init::DepthMeasur
         match values {
             Some(v) if v.len() == 3 => points.push(terramesh_init::DepthMeasurement::new(v[0], v[1], v[2])),
             Some(v) => bail!("{} line {}: want `u v depth_m`, got {} values", path.display(), n + 1, v.len()),
-            None if !seen_data && points.is_empty() => {} // a header
+            None if !seen_data => {} // a header
             None => bail!("{} line {}: `{line}` is not three numbers `u v depth_m`", path.display(), n + 1),
         }
         seen_data = true;
@@ -199,28 +199,29 @@ fn reconstruct(a: ReconstructArgs) -> Result<()> {
         (Some(path), true) => Some(read_rgb(path)?),
         _ => None,
     };
-    let (source, measurements, (width, height)) = match (&a.sparse, &a.points) {
+    let (source, measurements, size) = match (&a.sparse, &a.points) {
         (Some(path), _) => {
             let sparse = read_sparse_png(path, a.depth_scale.context("--sparse needs --depth-scale")?)?;
-            (path, methods::measurements(&sparse), (sparse.width, sparse.height))
+            (path, methods::measurements(&sparse), Some((sparse.width, sparse.height)))
         }
         (None, Some(path)) => {
-            let points = read_points(path)?;
-            let size = match (&rgb, &a.image, a.camera.file_size()?, &a.size) {
-                (Some(rgb), _, _, _) => (rgb.width, rgb.height),
-                (None, Some(image), _, _) => {
+            let size = match (&rgb, &a.image) {
+                (Some(rgb), _) => Some((rgb.width, rgb.height)),
+                (None, Some(image)) => {
                     let rgb = read_rgb(image)?;
-                    (rgb.width, rgb.height)
+                    Some((rgb.width, rgb.height))
                 }
-                (None, None, Some(size), _) => size,
-                (None, None, None, Some(text)) => parse_size(text)?,
-                (None, None, None, None) => bail!("--points needs the image size: give --image, --camera Cams/NNNN.txt or --size W,H"),
+                (None, None) => None,
             };
-            (path, points, size)
+            (path, read_points(path)?, size)
         }
         (None, None) => bail!("give --sparse SPARSE.png or --points POINTS.csv"),
     };
-    let camera = a.camera.resolve(width, height)?;
+    // With --points and no image: the --camera file's size, else --size.
+    let camera = a.camera.resolve_or(size, || {
+        parse_size(a.size.as_deref().context("--points needs the image size: give --image, --camera Cams/NNNN.txt or --size W,H")?)
+    })?;
+    let (width, height) = (camera.width, camera.height);
     if let (Some(rgb), Some(path)) = (&rgb, &a.image)
         && (rgb.width, rgb.height) != (width, height)
     {
