@@ -788,9 +788,35 @@ fn remove_unplanned_sequences(config: &GenConfig, out_dir: &Path, progress: &dyn
     Ok(())
 }
 
+/// A run limited to some splits (`only_splits`) plans only their sequences, so
+/// [`remove_unplanned_sequences`] would delete the sequences of the plan's other splits that `out_dir`
+/// already holds (an earlier run of the whole plan, or of another split): refused before any work, with
+/// the way out, instead of losing finished data.
+fn refuse_to_drop_other_splits(config: &GenConfig, out_dir: &Path) -> Result<()> {
+    if config.only_splits.is_empty() {
+        return Ok(());
+    }
+    let held: Vec<String> = config
+        .sequences()
+        .into_iter()
+        .filter(|p| !config.only_splits.contains(&p.split))
+        .map(|p| format!("{}/{}", p.split, p.name))
+        .filter(|name| out_dir.join(name).join("generation.json").is_file())
+        .collect();
+    if held.is_empty() {
+        return Ok(());
+    }
+    Err(SynthError::bad_parameter(
+        "only_splits",
+        format!("{} ({} already holds {})", config.only_splits.join(","), out_dir.display(), held.join(", ")),
+        "would remove the plan's other splits that the folder already holds; generate the whole plan there (without --only-split: finished sequences are reused, missing ones added) or into another folder",
+    ))
+}
+
 /// Generates (or completes) the dataset of `config` in `out_dir`.
 pub fn generate_dataset(config: &GenConfig, out_dir: &Path, progress: &dyn Progress) -> Result<GenReport> {
     config.validate()?;
+    refuse_to_drop_other_splits(config, out_dir)?;
     std::fs::create_dir_all(out_dir).map_err(|e| SynthError::io(out_dir, e))?;
     remove_stale_temporaries_in(out_dir);
     remove_unplanned_sequences(config, out_dir, progress)?;

@@ -59,6 +59,14 @@ fn generation_is_reproducible_complete_and_resumable() {
     assert!(!in_test(&fo).is_empty());
     assert_eq!(in_test(&fo), in_test(&fa), "the test split alone differs from the test split of the whole plan");
     assert!(fo.keys().all(|k| k.starts_with("test") || k == Path::new("manifest.json")), "{:?}", fo.keys().collect::<Vec<_>>());
+    // ... but never into a folder that holds the plan's other splits: that run would remove them.
+    let refused = generate_dataset(&test_only, a.path(), &NoProgress);
+    assert!(matches!(&refused, Err(terramesh_synth::SynthError::BadParameter { name: "only_splits", value, .. }) if value.contains("train/000_suburban")), "{refused:?}");
+    assert!(files(a.path()) == fa, "the refused run changed the dataset");
+    // The other way round: the whole plan into the one-split folder completes it, keeping the test split.
+    let whole = generate_dataset(&cfg, only.path(), &NoProgress).unwrap();
+    assert_eq!(whole.timing.iter().map(|t| t.rendered).collect::<Vec<_>>(), vec![6, 0]);
+    assert!(files(only.path()) == fa, "the completed folder differs from the whole plan's");
 
     // A different seed gives different images.
     let c = tempfile::tempdir().unwrap();

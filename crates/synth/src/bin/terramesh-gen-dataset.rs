@@ -177,7 +177,9 @@ struct Args {
     no_extra_noise: bool,
     /// Generate only these splits of the plan (comma-separated, e.g. `val-xd,test-xd`): their sequences
     /// get the numbers, worlds and files they would have in the whole dataset, without generating the
-    /// others first. Sequences of other splits already in the output folder are removed.
+    /// others first. Refused when the output folder already holds sequences of the plan's other
+    /// splits (the run would remove them): run the whole plan there instead, which reuses finished
+    /// sequences and adds the missing ones.
     #[arg(long, value_delimiter = ',')]
     only_split: Option<Vec<String>>,
     /// Print the configuration as JSON and exit.
