@@ -155,6 +155,19 @@ pub struct Photometric {
     pub jpeg_quality_min: u8,
     /// Probability of turning the image grey.
     pub grey_p: f64,
+    /// Probability of an unsharp mask (x + a (x - blur(x, 1 px))), its amount a drawn from
+    /// [0.3, `sharpen_max`]: real aerial photographs carry 1.4-2 times the fine texture of our renderings
+    /// (DESIGN.md "Real data": gradient 90th percentile 0.088-0.092 against 0.044-0.062). Absent from
+    /// older checkpoints' records, which read as 0 (off).
+    #[serde(default)]
+    pub sharpen_p: f64,
+    /// Largest unsharp-mask amount.
+    #[serde(default = "default_sharpen_max")]
+    pub sharpen_max: f64,
+}
+
+fn default_sharpen_max() -> f64 {
+    1.5
 }
 
 impl Photometric {
@@ -172,6 +185,8 @@ impl Photometric {
             jpeg_p: 0.0,
             jpeg_quality_min: 30,
             grey_p: 0.0,
+            sharpen_p: 0.0,
+            sharpen_max: default_sharpen_max(),
         }
     }
 
@@ -190,6 +205,8 @@ impl Photometric {
             jpeg_p: 0.3,
             jpeg_quality_min: 30,
             grey_p: 0.1,
+            sharpen_p: 0.4,
+            sharpen_max: default_sharpen_max(),
         }
     }
 
@@ -205,6 +222,7 @@ impl Photometric {
             ("noise", self.noise, 1.0),
             ("jpeg_p", self.jpeg_p, 1.0),
             ("grey_p", self.grey_p, 1.0),
+            ("sharpen_p", self.sharpen_p, 1.0),
         ] {
             if !(v.is_finite() && (0.0..=hi).contains(&v)) {
                 return Err(RefineError::bad(name, v, "photometric range out of bounds (brightness, contrast, saturation and probabilities in [0, 1], gamma in [0, 4], hue in [0, 180] degrees)"));
@@ -212,6 +230,9 @@ impl Photometric {
         }
         if !(self.blur_sigma_max.is_finite() && (0.3..=10.0).contains(&self.blur_sigma_max)) {
             return Err(RefineError::bad("blur_sigma_max", self.blur_sigma_max, "must lie in [0.3, 10] px"));
+        }
+        if !(self.sharpen_max.is_finite() && (0.3..=4.0).contains(&self.sharpen_max)) {
+            return Err(RefineError::bad("sharpen_max", self.sharpen_max, "must lie in [0.3, 4]"));
         }
         if !(1..=95).contains(&self.jpeg_quality_min) {
             return Err(RefineError::bad("jpeg_quality_min", self.jpeg_quality_min, "must lie in 1..=95"));
@@ -233,10 +254,12 @@ impl Photometric {
         let jpeg = (rng.random::<f64>() < self.jpeg_p).then(|| rng.random_range(self.jpeg_quality_min..=95));
         let grey = rng.random::<f64>() < self.grey_p;
         let noise_seed: u64 = rng.random();
+        // Drawn last, so the earlier operations' draws are those of checkpoints trained without it.
+        let sharpen = (rng.random::<f64>() < self.sharpen_p).then(|| rng.random_range(0.3..=self.sharpen_max));
 
         let tone = brightness != 0.0 || contrast != 1.0 || gamma != 1.0;
         let chroma = saturation != 1.0 || hue != 0.0;
-        if !(tone || chroma || grey || blur.is_some() || noise > 0.0 || jpeg.is_some()) {
+        if !(tone || chroma || grey || blur.is_some() || sharpen.is_some() || noise > 0.0 || jpeg.is_some()) {
             return Ok(());
         }
         let mut px: Vec<[f64; 3]> = image.pixels.iter().map(|p| p.map(|c| c as f64 / 255.0)).collect();
@@ -258,6 +281,15 @@ impl Photometric {
         }
         if let Some(sigma) = blur {
             px = gaussian_blur(&px, w, h, sigma);
+        }
+        if let Some(amount) = sharpen {
+            // After any blur: a softened image sharpened again, as a camera's own processing does.
+            let soft = gaussian_blur(&px, w, h, 1.0);
+            for (p, s) in px.iter_mut().zip(&soft) {
+                for c in 0..3 {
+                    p[c] = (p[c] + amount * (p[c] - s[c])).clamp(0.0, 1.0);
+                }
+            }
         }
         if noise > 0.0 {
             let mut r = ChaCha8Rng::seed_from_u64(noise_seed);
@@ -722,6 +754,33 @@ mod tests {
         let mut img = mid.clone();
         Photometric { blur_p: 1.0, jpeg_p: 1.0, ..Photometric::none() }.apply(&mut img, &mut rng).unwrap();
         assert!(img.pixels.iter().all(|p| p.iter().zip([120u8, 110, 100]).all(|(a, b)| a.abs_diff(b) <= 3)), "{:?}", img.pixels[0]);
+        // Sharpening leaves a constant image alone and adds fine texture to a textured one: the mean
+        // absolute difference between neighbours grows by about 1 + a times the part a 1 px blur removes.
+        let mut img = mid.clone();
+        Photometric { sharpen_p: 1.0, ..Photometric::none() }.apply(&mut img, &mut rng).unwrap();
+        assert_eq!(img, mid);
+        let texture = |img: &RgbImage| {
+            let w = img.width as usize;
+            img.pixels.windows(2).enumerate().filter(|(i, _)| (i + 1) % w != 0).map(|(_, p)| luma(p[1].map(|c| c as f64)) - luma(p[0].map(|c| c as f64))).map(f64::abs).sum::<f64>()
+        };
+        let soft = RgbImage {
+            width: 32,
+            height: 32,
+            pixels: (0..32 * 32).map(|i| { let v = (100.0 + 40.0 * ((i % 32) as f64 * 0.7).sin() * ((i / 32) as f64 * 0.5).cos()) as u8; [v, v, v] }).collect(),
+        };
+        let strong = Photometric { sharpen_p: 1.0, sharpen_max: 1.5, ..Photometric::none() };
+        for seed in 0..4 {
+            let mut img = soft.clone();
+            strong.apply(&mut img, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap();
+            let gain = texture(&img) / texture(&soft);
+            assert!(gain > 1.05 && gain < 3.0, "texture x {gain}");
+        }
+        assert!(Photometric { sharpen_max: 0.1, ..Photometric::none() }.validate().is_err());
+        // A record without the sharpening fields (older checkpoints) reads as sharpening off.
+        let mut old = serde_json::to_value(Photometric::transfer()).unwrap();
+        old.as_object_mut().unwrap().retain(|k, _| !k.starts_with("sharpen"));
+        let read: Photometric = serde_json::from_value(old).unwrap();
+        assert_eq!(read, Photometric { sharpen_p: 0.0, ..Photometric::transfer() });
         // Everything at once: the right size, deterministic per seed.
         let all = Photometric::transfer();
         let (mut a, mut b) = (s0.rgb.clone(), s0.rgb.clone());
