@@ -760,14 +760,12 @@ mod tests {
         Photometric { sharpen_p: 1.0, ..Photometric::none() }.apply(&mut img, &mut rng).unwrap();
         assert_eq!(img, mid);
         let texture = |img: &RgbImage| {
-            let w = img.width as usize;
-            img.pixels.windows(2).enumerate().filter(|(i, _)| (i + 1) % w != 0).map(|(_, p)| luma(p[1].map(|c| c as f64)) - luma(p[0].map(|c| c as f64))).map(f64::abs).sum::<f64>()
+            let (w, y) = (img.width as usize, |p: [u8; 3]| luma(p.map(|c| c as f64)));
+            let steps = img.pixels.windows(2).enumerate().filter(|(i, _)| (i + 1) % w != 0);
+            steps.map(|(_, p)| (y(p[1]) - y(p[0])).abs()).sum::<f64>()
         };
-        let soft = RgbImage {
-            width: 32,
-            height: 32,
-            pixels: (0..32 * 32).map(|i| { let v = (100.0 + 40.0 * ((i % 32) as f64 * 0.7).sin() * ((i / 32) as f64 * 0.5).cos()) as u8; [v, v, v] }).collect(),
-        };
+        let wave = |i: usize| (100.0 + 40.0 * ((i % 32) as f64 * 0.7).sin() * ((i / 32) as f64 * 0.5).cos()) as u8;
+        let soft = RgbImage { width: 32, height: 32, pixels: (0..32 * 32).map(|i| [wave(i); 3]).collect() };
         let strong = Photometric { sharpen_p: 1.0, sharpen_max: 1.5, ..Photometric::none() };
         for seed in 0..4 {
             let mut img = soft.clone();
