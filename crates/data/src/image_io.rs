@@ -224,18 +224,22 @@ pub const MAX_IMAGE_PIXELS: u64 = 1 << 26;
 
 /// Decodes an image file held in memory; `path` names it in errors.
 fn decode(bytes: &[u8], path: &Path) -> Result<DynamicImage> {
-    let image_err = |error| DataError::Image { path: path.to_path_buf(), error };
+    DynamicImage::from_decoder(checked_decoder(bytes, path)?).map_err(|error| DataError::Image { path: path.to_path_buf(), error })
+}
+
+/// The decoder of a file's bytes, its header's size checked against [`MAX_IMAGE_PIXELS`]; nothing decoded yet.
+fn checked_decoder<'a>(bytes: &'a [u8], path: &Path) -> Result<impl image::ImageDecoder + 'a> {
     let decoder = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| DataError::io(path, e))?
         .into_decoder()
-        .map_err(image_err)?;
+        .map_err(|error| DataError::Image { path: path.to_path_buf(), error })?;
     let (width, height) = image::ImageDecoder::dimensions(&decoder);
     let pixels = u64::from(width) * u64::from(height);
     if pixels == 0 || pixels > MAX_IMAGE_PIXELS {
         return Err(bad_size(path, width, height));
     }
-    DynamicImage::from_decoder(decoder).map_err(image_err)
+    Ok(decoder)
 }
 
 fn bad_size(path: &Path, width: u32, height: u32) -> DataError {
@@ -261,6 +265,12 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Reads an RGB image (PNG or JPEG; grey, alpha and 16-bit files are converted to 8-bit RGB).
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     parse_rgb(&read_bytes(path)?, path)
+}
+
+/// The width and height of an image file (PNG or JPEG) from its header, the pixels not decoded; the
+/// same size checks as [`read_rgb`].
+pub fn image_size(path: &Path) -> Result<(u32, u32)> {
+    Ok(image::ImageDecoder::dimensions(&checked_decoder(&read_bytes(path)?, path)?))
 }
 
 /// [`read_rgb`] of a file's bytes; `path` only names it in errors.

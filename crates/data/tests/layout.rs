@@ -200,4 +200,12 @@ fn image_headers_over_the_pixel_limit_are_refused_before_decoding() {
     assert_eq!(err.to_string(), "huge.png: image is 100000 x 100000 pixels; readers accept 1 to 67108864 pixels");
     // Within the limit the header passes and the missing data is the decoder's error.
     assert!(matches!(parse_depth_png(&png(8192, 8192), path, 64.0), Err(DataError::Image { .. })));
+    // `image_size` reads the header alone: the 8192 x 8192 file without pixel data gives its size, the
+    // oversized one the same refusal.
+    let dir = tempfile::tempdir().unwrap();
+    let (sane, huge) = (dir.path().join("sane.png"), dir.path().join("huge.png"));
+    std::fs::write(&sane, png(8192, 8192)).unwrap();
+    std::fs::write(&huge, png(100_000, 100_000)).unwrap();
+    assert_eq!(terramesh_data::image_io::image_size(&sane).unwrap(), (8192, 8192));
+    assert!(matches!(terramesh_data::image_io::image_size(&huge), Err(DataError::BadImageSize { width: 100_000, .. })));
 }

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use terramesh_data::image_io::{read_depth_png, read_rgb, read_sparse_png};
+use terramesh_data::image_io::{image_size, read_depth_png, read_rgb, read_sparse_png};
 use terramesh_mesh::io::{MeshFormat, read_mesh, write_mesh};
 
 use crate::cli_camera::CameraArgs;
@@ -207,10 +207,8 @@ fn reconstruct(a: ReconstructArgs) -> Result<()> {
         (None, Some(path)) => {
             let size = match (&rgb, &a.image) {
                 (Some(rgb), _) => Some((rgb.width, rgb.height)),
-                (None, Some(image)) => {
-                    let rgb = read_rgb(image)?;
-                    Some((rgb.width, rgb.height))
-                }
+                // The method does not look at the image: its header gives the size, nothing is decoded.
+                (None, Some(image)) => Some(image_size(image)?),
                 (None, None) => None,
             };
             (path, read_points(path)?, size)

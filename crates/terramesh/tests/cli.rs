@@ -465,6 +465,11 @@ fn points_give_the_mesh_of_the_depth_image_that_holds_them() {
     let o = run(&points, &sized, &["--intrinsics", INTRINSICS, "--size", "64,48"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(std::fs::read(&png).unwrap(), std::fs::read(&sized).unwrap());
+    // An image the method does not look at gives the size too.
+    let imaged = f.path("imaged.obj");
+    let o = run(&points, &imaged, &["--intrinsics", INTRINSICS, "--image", s(&f.path("grey8.png"))]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&png).unwrap(), std::fs::read(&imaged).unwrap());
     let shifted: String = text.lines().skip(1).map(|l| {
         let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
         format!("{} {} {}\n", v[0] + 0.4, v[1] - 0.3, v[2])
