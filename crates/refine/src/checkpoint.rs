@@ -42,6 +42,16 @@ pub struct TrainingInfo {
     pub val_l3: Option<f64>,
     /// Git commit of the code that trained it, when known.
     pub git_commit: Option<String>,
+    /// Whether the tracked files differed from that commit when the training started (the commit then
+    /// names the code only approximately); absent in older records.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub git_modified: Option<bool>,
+    /// The initial learning rate; absent in older records.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// The augmentation its training keyframes were drawn with; absent in older records.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augment: Option<crate::augment::AugmentConfig>,
     /// Loss weights [w2, w3, wV, wE].
     pub weights: [f64; 4],
     /// Sparse points per keyframe, and whether they were the noisy ones.

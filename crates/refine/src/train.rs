@@ -657,6 +657,8 @@ pub struct RunOptions {
     pub stop_after_steps: Option<usize>,
     /// The code's git commit, recorded in checkpoints.
     pub git_commit: Option<String>,
+    /// Whether the tracked files differed from `git_commit`, recorded in checkpoints.
+    pub git_modified: Option<bool>,
     /// The dataset's name, recorded in checkpoints.
     pub data_name: String,
 }
@@ -821,6 +823,9 @@ pub fn train(
             val_l2: Some(val.l2),
             val_l3: Some(val.l3),
             git_commit: options.git_commit.clone(),
+            git_modified: options.git_modified,
+            lr: Some(config.lr),
+            augment: config.augment.enabled.then_some(config.augment),
             weights: config.weights,
             sparse_points: config.sparse_points,
             noisy: config.noisy,

@@ -135,8 +135,12 @@ fn augmented_training_is_deterministic_and_resumes() {
     augment.sparse.points_max = 60;
     let cfg = TrainConfig { epochs: 2, augment, model, ..config() };
     let a = tempfile::tempdir().unwrap();
-    let whole = train(&cfg, &train_set, &val_set, &RunDir(a.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    let provenance = RunOptions { git_commit: Some("abc".into()), git_modified: Some(true), ..Default::default() };
+    let whole = train(&cfg, &train_set, &val_set, &RunDir(a.path().to_path_buf()), Device::Cpu, &provenance, &Silent).unwrap();
     assert!(whole.finished && whole.records.iter().all(|r| r.train.total.is_finite()));
+    // The checkpoint records how it was trained: the augmentation, the learning rate, the code's state.
+    let info = terramesh_refine::Refiner::load(&RunDir(a.path().to_path_buf()).last(), Device::Cpu).unwrap().training().cloned().unwrap();
+    assert_eq!((info.augment, info.lr, info.git_commit.as_deref(), info.git_modified), (Some(augment), Some(cfg.lr), Some("abc"), Some(true)));
     let b = tempfile::tempdir().unwrap();
     let run = RunDir(b.path().to_path_buf());
     let stop = RunOptions { stop_after_steps: Some(3), ..Default::default() };
@@ -189,6 +193,8 @@ fn fine_tuning_starts_from_the_checkpoint_it_is_given() {
     let best = terramesh_refine::Refiner::load(&RunDir(b.path().to_path_buf()).best(), Device::Cpu).unwrap();
     let lineage = best.training().and_then(|t| t.fine_tuned_from.as_deref()).expect("lineage recorded");
     assert_eq!((lineage.epochs, lineage.preset.as_str()), (2, "test"));
+    let info = best.training().unwrap();
+    assert_eq!((info.augment, info.lr, info.git_modified), (None, Some(1e-12), None), "no augmentation, this run's rate");
 
     let other = TrainConfig { model: terramesh_refine::ModelConfig { hidden: model.hidden * 2, ..model }, ..tuned_cfg.clone() };
     let c = tempfile::tempdir().unwrap();

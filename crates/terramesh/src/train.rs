@@ -215,6 +215,12 @@ fn git_commit() -> Option<String> {
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
+/// Whether tracked files differ from HEAD (untracked files, such as datasets and runs, do not count).
+fn git_modified() -> Option<bool> {
+    let out = std::process::Command::new("git").args(["status", "--porcelain", "--untracked-files=no"]).output().ok()?;
+    out.status.success().then(|| !out.stdout.iter().all(u8::is_ascii_whitespace))
+}
+
 /// Runs the training.
 pub fn run(a: TrainArgs) -> Result<()> {
     let mut config = TrainConfig::preset(&a.preset)?;
@@ -334,6 +340,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         resume: a.resume,
         stop_after_steps: None,
         git_commit: git_commit(),
+        git_modified: git_modified(),
         data_name: format!(
             "{}, validated on {val_split}",
             a.data.iter().map(|d| dataset_description(d)).collect::<Vec<_>>().join(" + ")
