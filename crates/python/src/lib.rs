@@ -15,7 +15,7 @@ use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::{PyException, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
-use terramesh_data::{DepthImage, SparseDepthImage};
+use terramesh_data::{DepthImage, SparseDepthImage, SparsePoint};
 use terramesh_init::{DataUnits, SmoothnessNorm};
 use terramesh_map::{ExportOptions, Fusion, MapConfig};
 use terramesh_mesh::glam::{DMat4, DVec3};
@@ -39,7 +39,8 @@ fn err(e: impl std::fmt::Display) -> PyErr {
 fn depth_image(depth: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<DepthImage> {
     let a = depth.as_array();
     let (h, w) = a.dim();
-    DepthImage::new(w as u32, h as u32, a.iter().copied().collect()).map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
+    let values = a.as_slice().map_or_else(|| a.iter().copied().collect(), <[f64]>::to_vec);
+    DepthImage::new(w as u32, h as u32, values).map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
 }
 
 /// The sparse depths an array holds: an (H, W) depth image of metres (0 = none; each measurement at its
@@ -52,8 +53,15 @@ fn sparse_measurements(sparse: &PyReadonlyArray2<'_, f64>, camera: &terramesh_me
     if cols == 3 && (rows, cols) != (camera.height as usize, camera.width as usize) {
         return Ok(a.rows().into_iter().map(|r| terramesh_init::DepthMeasurement::new(r[0], r[1], r[2])).collect());
     }
-    let image = depth_image(sparse, "sparse")?;
-    Ok(terramesh_pipeline::measurements(&SparseDepthImage::from_image(&image)))
+    // The depth image's measurements, read straight from the array (as `SparseDepthImage::from_image`
+    // reads a depth image: every value > 0), without a full-size copy: a 12-megapixel array holds a few
+    // thousand depths.
+    let points: Vec<SparsePoint> = a
+        .indexed_iter()
+        .filter(|&(_, &d)| d > 0.0)
+        .map(|((row, col), &depth_m)| SparsePoint { row: row as u32, col: col as u32, depth_m })
+        .collect();
+    Ok(terramesh_pipeline::measurements(&SparseDepthImage { width: cols as u32, height: rows as u32, points }))
 }
 
 /// An (n, 3) float64 array as vertices.
@@ -102,8 +110,11 @@ fn rgb_pixels(rgb: &PyReadonlyArray3<'_, u8>) -> PyResult<(u32, u32, Vec<[u8; 3]
     if c != 3 {
         return Err(PyValueError::new_err(format!("rgb must have shape (H, W, 3), got {:?}", a.shape())));
     }
-    let flat: Vec<u8> = a.iter().copied().collect();
-    Ok((w as u32, h as u32, flat.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()))
+    let pixels = match a.as_slice() {
+        Some(flat) => flat.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect(),
+        None => a.rows().into_iter().map(|p| [p[0], p[1], p[2]]).collect(),
+    };
+    Ok((w as u32, h as u32, pixels))
 }
 
 /// (height, variance, GDAL geotransform) of [`PyMap::dsm`].

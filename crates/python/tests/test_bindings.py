@@ -200,6 +200,28 @@ def test_sparse_depths_as_points_are_the_depths_their_image_holds(data):
         tm.initialize(np.array([[-3.0, 2.0, 50.0]]), cam)
 
 
+def test_arrays_are_read_by_their_values_not_their_memory_layout(data):
+    # Fortran-ordered arrays and strided views hold the same values as the C-ordered ones they came
+    # from, and give the same meshes (contiguous arrays are read without an element-wise copy).
+    _, _, kf = frame(data)
+    sparse, cam, rgb = kf["sparse"], kf["camera"], kf["rgb"]
+    assert rgb.flags.c_contiguous and sparse.flags.c_contiguous
+    refiner = tm.Refiner(device="cpu", consensus="off")
+    v0, _ = tm.initialize(sparse, cam, grid=refiner.grid)
+    want = refiner.refine(rgb, sparse, cam, v0)
+    strided_rgb, strided_sparse = np.repeat(rgb, 2, axis=1)[:, ::2], np.repeat(sparse, 2, axis=0)[::2]
+    assert not strided_rgb.flags.c_contiguous and not strided_sparse.flags.c_contiguous
+    for r, s in [(np.asfortranarray(rgb), np.asfortranarray(sparse)), (strided_rgb, strided_sparse)]:
+        assert np.array_equal(r, rgb) and np.array_equal(s, sparse)
+        assert np.array_equal(refiner.refine(r, s, cam, v0), want)
+        assert np.array_equal(tm.initialize(s, cam)[0], tm.initialize(sparse, cam)[0])
+    # A depth image holds its measurements wherever it is > 0 (negative and NaN values are none).
+    marked = sparse.copy()
+    marked[sparse == 0] = -1.0
+    marked[0, 0] = np.nan
+    assert np.array_equal(tm.initialize(marked, cam)[0], tm.initialize(sparse, cam)[0])
+
+
 def test_the_keyframe_mapper_reports_the_refiners_decision(data):
     seq, fid, kf = frame(data)
     refiner = tm.Refiner(device="cpu")
