@@ -42,8 +42,8 @@ pub struct TrainingInfo {
     pub val_l3: Option<f64>,
     /// Git commit of the code that trained it, when known.
     pub git_commit: Option<String>,
-    /// Whether the tracked files differed from that commit when the training started (the commit then
-    /// names the code only approximately); absent in older records.
+    /// Whether the tracked files differed from that commit when the training (or its last resume)
+    /// started: the commit then names the code only approximately; absent in older records.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub git_modified: Option<bool>,
     /// The initial learning rate; absent in older records.
