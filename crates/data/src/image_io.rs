@@ -106,14 +106,19 @@ pub struct SparseDepthImage {
 impl SparseDepthImage {
     /// The non-zero pixels of a depth image.
     pub fn from_image(image: &DepthImage) -> Self {
-        let points = image
-            .depth_m
-            .iter()
+        Self::from_depths(image.width, image.height, image.depth_m.iter().copied())
+    }
+
+    /// The pixels holding a depth (a value > 0; zero, negative and NaN are none) among `depths`, a
+    /// `width` x `height` image's values in row-major order, read without a copy of the image.
+    pub fn from_depths(width: u32, height: u32, depths: impl IntoIterator<Item = f64>) -> Self {
+        let points = depths
+            .into_iter()
             .enumerate()
-            .filter(|&(_, &d)| d > 0.0)
-            .map(|(i, &d)| SparsePoint { row: i as u32 / image.width, col: i as u32 % image.width, depth_m: d })
+            .filter(|&(_, d)| d > 0.0)
+            .map(|(i, d)| SparsePoint { row: i as u32 / width, col: i as u32 % width, depth_m: d })
             .collect();
-        Self { width: image.width, height: image.height, points }
+        Self { width, height, points }
     }
 
     /// Builds a sparse depth from points in any order. Fails on a point outside the image, a depth that

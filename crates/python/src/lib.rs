@@ -15,7 +15,7 @@ use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::{PyException, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
-use terramesh_data::{DepthImage, SparseDepthImage, SparsePoint};
+use terramesh_data::{DepthImage, SparseDepthImage};
 use terramesh_init::{DataUnits, SmoothnessNorm};
 use terramesh_map::{ExportOptions, Fusion, MapConfig};
 use terramesh_mesh::glam::{DMat4, DVec3};
@@ -53,15 +53,8 @@ fn sparse_measurements(sparse: &PyReadonlyArray2<'_, f64>, camera: &terramesh_me
     if cols == 3 && (rows, cols) != (camera.height as usize, camera.width as usize) {
         return Ok(a.rows().into_iter().map(|r| terramesh_init::DepthMeasurement::new(r[0], r[1], r[2])).collect());
     }
-    // The depth image's measurements, read straight from the array (as `SparseDepthImage::from_image`
-    // reads a depth image: every value > 0), without a full-size copy: a 12-megapixel array holds a few
-    // thousand depths.
-    let points: Vec<SparsePoint> = a
-        .indexed_iter()
-        .filter(|&(_, &d)| d > 0.0)
-        .map(|((row, col), &depth_m)| SparsePoint { row: row as u32, col: col as u32, depth_m })
-        .collect();
-    Ok(terramesh_pipeline::measurements(&SparseDepthImage { width: cols as u32, height: rows as u32, points }))
+    // Read straight from the array, without a full-size copy: a 12-megapixel array holds a few thousand depths.
+    Ok(terramesh_pipeline::measurements(&SparseDepthImage::from_depths(cols as u32, rows as u32, a.iter().copied())))
 }
 
 /// An (n, 3) float64 array as vertices.

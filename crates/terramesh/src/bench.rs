@@ -853,8 +853,7 @@ fn collect_criterion(dir: &Path) -> Result<BTreeMap<String, f64>> {
 }
 
 fn git_commit() -> Option<String> {
-    let out = std::process::Command::new("git").args(["rev-parse", "--short=12", "HEAD"]).output().ok()?;
-    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    crate::git_output(&["rev-parse", "--short=12", "HEAD"])
 }
 
 fn machine() -> String {

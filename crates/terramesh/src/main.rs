@@ -170,6 +170,12 @@ fn read_points(path: &std::path::Path) -> Result<Vec<terramesh_init::DepthMeasur
     Ok(points)
 }
 
+/// What `git ARGS` prints in the working directory, trimmed; `None` without git or outside a repository.
+fn git_output(args: &[&str]) -> Option<String> {
+    let out = std::process::Command::new("git").args(args).output().ok()?;
+    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
 /// `--size W,H`.
 fn parse_size(text: &str) -> Result<(u32, u32)> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();

@@ -211,14 +211,12 @@ impl TrainProgress for Bars {
 }
 
 fn git_commit() -> Option<String> {
-    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
-    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    crate::git_output(&["rev-parse", "HEAD"])
 }
 
 /// Whether tracked files differ from HEAD (untracked files, such as datasets and runs, do not count).
 fn git_modified() -> Option<bool> {
-    let out = std::process::Command::new("git").args(["status", "--porcelain", "--untracked-files=no"]).output().ok()?;
-    out.status.success().then(|| !out.stdout.iter().all(u8::is_ascii_whitespace))
+    crate::git_output(&["status", "--porcelain", "--untracked-files=no"]).map(|s| !s.is_empty())
 }
 
 /// Runs the training.
