@@ -22,6 +22,29 @@ pub enum DataLoss {
         /// Threshold in units of the robust residual scale (1.345 is the classic 95%-efficiency choice).
         k: f64,
     },
+    /// Huber with one threshold, `k * sigma`, for measurements nearer the camera than the mesh and a
+    /// smaller one, `k_behind * sigma`, for measurements behind it. Real SfM puts 91 % of its gross
+    /// outliers behind the surface (a point near a roof edge or crown takes the depth of the ground or
+    /// wall behind it; DESIGN.md "Real data"), so a depth that says "further" is discounted sooner than
+    /// one that says "nearer": roofs are not dragged towards the ground by their edges' points.
+    /// Still convex (two quadratics meeting at zero, each continued by its tangent), so IRLS keeps
+    /// majorising it.
+    SkewedHuber {
+        /// Threshold for measurements in front of the mesh (nearer the camera), in robust scales.
+        k: f64,
+        /// Threshold for measurements behind the mesh, in robust scales.
+        k_behind: f64,
+    },
+}
+
+impl DataLoss {
+    /// `k_behind / k` of the default loss, also used where only `k` of a skewed Huber is given.
+    pub const BEHIND_RATIO: f64 = 0.7;
+
+    /// The skewed Huber with threshold `k` in front and `BEHIND_RATIO * k` behind.
+    pub fn skewed_huber(k: f64) -> Self {
+        Self::SkewedHuber { k, k_behind: Self::BEHIND_RATIO * k }
+    }
 }
 
 /// Norm of the Laplacian term.
@@ -57,20 +80,29 @@ pub enum DataUnits {
 impl std::str::FromStr for DataLoss {
     type Err = InitError;
 
-    /// `squared`, `l1`, `huber` (k = 1.345) or `huber:K`.
+    /// `squared`, `l1`, `huber` (k = 1.345), `huber:K`, `skewed-huber` (the default's k = 0.5 and
+    /// k_behind = 0.35), `skewed-huber:K` (k_behind = 0.7 K) or `skewed-huber:K,K_BEHIND`.
     fn from_str(s: &str) -> Result<Self> {
         let unknown = || InitError::UnknownName {
             what: "data loss",
             got: s.to_string(),
-            expected: "squared, l1, huber, huber:K",
+            expected: "squared, l1, huber, huber:K, skewed-huber, skewed-huber:K, skewed-huber:K,K_BEHIND",
         };
+        let number = |x: &str| x.trim().parse::<f64>().map_err(|_| unknown());
         match s.to_ascii_lowercase().as_str() {
             "squared" | "l2" => Ok(Self::Squared),
             "l1" => Ok(Self::L1),
             "huber" => Ok(Self::Huber { k: 1.345 }),
+            "skewed-huber" => Ok(Self::skewed_huber(0.5)),
             other => {
-                let k: f64 = other.strip_prefix("huber:").ok_or_else(unknown)?.parse().map_err(|_| unknown())?;
-                Ok(Self::Huber { k })
+                if let Some(k) = other.strip_prefix("huber:") {
+                    return Ok(Self::Huber { k: number(k)? });
+                }
+                let rest = other.strip_prefix("skewed-huber:").ok_or_else(unknown)?;
+                match rest.split_once(',') {
+                    Some((k, behind)) => Ok(Self::SkewedHuber { k: number(k)?, k_behind: number(behind)? }),
+                    None => Ok(Self::skewed_huber(number(rest)?)),
+                }
             }
         }
     }
@@ -82,6 +114,7 @@ impl std::fmt::Display for DataLoss {
             Self::Squared => write!(f, "squared"),
             Self::L1 => write!(f, "l1"),
             Self::Huber { k } => write!(f, "huber:{k}"),
+            Self::SkewedHuber { k, k_behind } => write!(f, "skewed-huber:{k},{k_behind}"),
         }
     }
 }
@@ -169,19 +202,21 @@ pub struct InitConfig {
 }
 
 impl Default for InitConfig {
-    /// The configuration with the lowest l2 within the 2 ms budget (1024 vertices, 1000 points) on the
-    /// noisy N = 1000 test split of generated `train-cpu` data, whose SfM depths have the real
-    /// SensatUrban statistics (median relative error 0.55 %, 16 % of the points more than 5 % off), on
-    /// both camera models (docs/BENCHMARKS.md, "Choosing the initialiser's default"): Huber with a
-    /// threshold of half a robust sigma, the l2,1 Laplacian of eq. (5), inverse-depth units, started
-    /// from neighbour-disagreement weights, two IRLS iterations. It beats SD-tri's l2 by 12 % on the
-    /// SensatUrban-like camera and 19 % on the WHU-like one; the former default (L1 data term) lost to
-    /// SD-tri on the WHU-like camera. A third iteration gains under 1 % there and breaks the budget.
+    /// The configuration with the lowest l2 within the 2 ms budget (1024 vertices, 1000 points) on
+    /// generated data whose SfM depths have the real SensatUrban statistics (docs/BENCHMARKS.md,
+    /// "Choosing the initialiser's default" and "A skewed Huber"): a Huber data term with a threshold of
+    /// half a robust sigma for depths nearer than the mesh and 0.35 sigma for depths behind it (where
+    /// real SfM's outliers lie), the l2,1 Laplacian of eq. (5), inverse-depth units, started from
+    /// neighbour-disagreement weights, two IRLS iterations. The symmetric Huber (k = 0.5) beat SD-tri's
+    /// l2 by 12 % on the SensatUrban-like camera and 19 % on the WHU-like one; the skewed threshold is
+    /// 3-4 % lower again on the cross-domain 512 px keyframes and 10-23 % on the 256 px splits, and the
+    /// bundled refiner's meshes from it 1-3 % lower. A third iteration gains under 1 % and breaks the
+    /// budget.
     fn default() -> Self {
         Self {
             w2: 1.0,
             w_v: 0.5,
-            data_loss: DataLoss::Huber { k: 0.5 },
+            data_loss: DataLoss::skewed_huber(0.5),
             smoothness: SmoothnessNorm::L21,
             units: DataUnits::InverseDepth,
             max_iterations: 2,
@@ -237,8 +272,13 @@ impl InitConfig {
                 rule: "finite and > 0 (the Laplacian term keeps the system positive definite)",
             });
         }
-        if let DataLoss::Huber { k } = self.data_loss {
-            positive("data_loss.k", k)?;
+        match self.data_loss {
+            DataLoss::Huber { k } => positive("data_loss.k", k)?,
+            DataLoss::SkewedHuber { k, k_behind } => {
+                positive("data_loss.k", k)?;
+                positive("data_loss.k_behind", k_behind)?;
+            }
+            DataLoss::Squared | DataLoss::L1 => {}
         }
         if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
             return Err(InitError::BadConfig { field: "tolerance", value: self.tolerance, rule: "finite and >= 0" });

@@ -1,6 +1,6 @@
 //! Mesh initialisation from sparse depths (paper Sec. V-A): the fast initialiser, which solves eq. (8) as
 //! one sparse linear least-squares problem in the grid's vertex inverse depths (sparse Cholesky with a
-//! symbolic factorisation cached per grid, plus iteratively reweighted least squares for the L1 / Huber
+//! symbolic factorisation cached per grid, plus iteratively reweighted least squares for the L1 / (skewed) Huber
 //! data term and the l2,1 Laplacian; on request also the fit's effective number of parameters, the trace
 //! of its hat matrix), the paper's original gradient-descent initialiser as a reference,
 //! the SD-tri baseline (Delaunay triangulation of the sparse pixels), and synthetic scenes to test and

@@ -762,11 +762,22 @@ impl Penalties {
         match self.data {
             DataLoss::Squared => e * e,
             DataLoss::L1 => self.l1(e),
-            DataLoss::Huber { k } => {
-                let delta = k * self.sigma;
+            DataLoss::Huber { .. } | DataLoss::SkewedHuber { .. } => {
+                let delta = self.huber_threshold(e);
                 let a = e.abs();
                 if a <= delta { e * e } else { 2.0 * delta * a - delta * delta }
             }
+        }
+    }
+
+    /// The Huber threshold (metres) for residual e: e > 0 is a measurement behind the mesh (its inverse
+    /// depth below the mesh's).
+    #[inline]
+    fn huber_threshold(&self, e: f64) -> f64 {
+        match self.data {
+            DataLoss::Huber { k } => k * self.sigma,
+            DataLoss::SkewedHuber { k, k_behind } => (if e > 0.0 { k_behind } else { k }) * self.sigma,
+            DataLoss::Squared | DataLoss::L1 => f64::INFINITY,
         }
     }
 
@@ -776,7 +787,7 @@ impl Penalties {
         match self.data {
             DataLoss::Squared => 1.0,
             DataLoss::L1 => self.l1_weight(e),
-            DataLoss::Huber { k } => (k * self.sigma / e.abs()).min(1.0),
+            DataLoss::Huber { .. } | DataLoss::SkewedHuber { .. } => (self.huber_threshold(e) / e.abs()).min(1.0),
         }
     }
 

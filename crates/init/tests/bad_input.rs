@@ -79,6 +79,9 @@ fn invalid_configurations_are_rejected() {
         ("w_v", InitConfig { w_v: 0.0, ..InitConfig::default() }),
         ("w_v", InitConfig { w_v: -1.0, ..InitConfig::default() }),
         ("data_loss.k", InitConfig { data_loss: terramesh_init::DataLoss::Huber { k: 0.0 }, ..InitConfig::default() }),
+        ("data_loss.k", InitConfig { data_loss: terramesh_init::DataLoss::SkewedHuber { k: -1.0, k_behind: 0.3 }, ..InitConfig::default() }),
+        ("data_loss.k_behind", InitConfig { data_loss: terramesh_init::DataLoss::SkewedHuber { k: 0.5, k_behind: 0.0 }, ..InitConfig::default() }),
+        ("data_loss.k_behind", InitConfig { data_loss: terramesh_init::DataLoss::SkewedHuber { k: 0.5, k_behind: f64::NAN }, ..InitConfig::default() }),
         ("tolerance", InitConfig { tolerance: -1.0, ..InitConfig::default() }),
         ("epsilon", InitConfig { epsilon: 0.0, ..InitConfig::default() }),
         ("epsilon", InitConfig { epsilon: 1.0, ..InitConfig::default() }),
@@ -151,10 +154,13 @@ fn sd_tri_rejects_too_few_and_collinear_points() {
 #[test]
 fn option_names_parse_and_print_back() {
     use terramesh_init::{DataLoss, DataUnits, SmoothnessNorm};
-    for loss in [DataLoss::Squared, DataLoss::L1, DataLoss::Huber { k: 2.5 }] {
+    for loss in [DataLoss::Squared, DataLoss::L1, DataLoss::Huber { k: 2.5 }, DataLoss::SkewedHuber { k: 0.5, k_behind: 0.35 }] {
         assert_eq!(loss.to_string().parse::<DataLoss>().unwrap(), loss);
     }
     assert_eq!("huber".parse::<DataLoss>().unwrap(), DataLoss::Huber { k: 1.345 });
+    assert_eq!("skewed-huber".parse::<DataLoss>().unwrap(), InitConfig::default().data_loss);
+    assert_eq!("skewed-huber:1".parse::<DataLoss>().unwrap(), DataLoss::SkewedHuber { k: 1.0, k_behind: DataLoss::BEHIND_RATIO });
+    assert_eq!("Skewed-Huber:0.5, 0.2".parse::<DataLoss>().unwrap(), DataLoss::SkewedHuber { k: 0.5, k_behind: 0.2 });
     assert_eq!("L1".parse::<DataLoss>().unwrap(), DataLoss::L1);
     for norm in [SmoothnessNorm::Squared, SmoothnessNorm::L21] {
         assert_eq!(norm.to_string().parse::<SmoothnessNorm>().unwrap(), norm);
@@ -162,7 +168,7 @@ fn option_names_parse_and_print_back() {
     for units in [DataUnits::Depth, DataUnits::InverseDepth] {
         assert_eq!(units.to_string().parse::<DataUnits>().unwrap(), units);
     }
-    for bad in ["", "l3", "huber:", "huber:x"] {
+    for bad in ["", "l3", "huber:", "huber:x", "skewed-huber:", "skewed-huber:0.5,", "skewed-huber:a,b"] {
         let err = bad.parse::<DataLoss>().unwrap_err();
         assert!(matches!(err, InitError::UnknownName { what: "data loss", .. }), "{bad}: {err}");
     }

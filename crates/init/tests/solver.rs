@@ -172,24 +172,29 @@ fn irls_lowers_the_l1_objective_monotonically_with_gross_outliers() {
     let noise = NoiseModel { outlier_fraction: 0.1, ..NoiseModel::sfm_like() };
     let sparse = scene.sample(1000, &noise, 9);
     let mut init = initializer(32);
-    for robust_start in [false, true] {
-        let config = InitConfig { max_iterations: 12, tolerance: 0.0, robust_start, ..InitConfig::default() };
-        let r = init.initialize(&sparse, &config).unwrap();
-        let f = &r.diagnostics.objective_history;
-        let l1 = &r.diagnostics.l1_history;
-        assert_eq!(f.len(), 13);
-        assert_eq!(r.diagnostics.iterations, 12);
-        for i in 1..f.len() {
-            // Majorisation-minimisation: the smoothed objective never increases (up to rounding) ...
-            assert!(f[i] <= f[i - 1] * (1.0 + 1e-12), "start {robust_start}: F rose at {i}: {f:?}");
-            // ... and neither does the true L1 objective, which differs from it by less than epsilon sigma
-            // per term.
-            let slack = config.epsilon * r.diagnostics.residual_scale_m * (1000.0 + 1024.0);
-            assert!(l1[i] <= l1[i - 1] + slack, "start {robust_start}: L1 rose at {i}: {l1:?}");
+    // The L1 data term and the default's skewed Huber: each minimises its own objective F.
+    for data_loss in [DataLoss::L1, InitConfig::default().data_loss] {
+        for robust_start in [false, true] {
+            let config = InitConfig { data_loss, max_iterations: 12, tolerance: 0.0, robust_start, ..InitConfig::default() };
+            let r = init.initialize(&sparse, &config).unwrap();
+            let f = &r.diagnostics.objective_history;
+            let l1 = &r.diagnostics.l1_history;
+            assert_eq!(f.len(), 13);
+            assert_eq!(r.diagnostics.iterations, 12);
+            for i in 1..f.len() {
+                // Majorisation-minimisation: the smoothed objective never increases (up to rounding) ...
+                assert!(f[i] <= f[i - 1] * (1.0 + 1e-12), "{data_loss}, start {robust_start}: F rose at {i}: {f:?}");
+                // ... and with the L1 data term neither does the true L1 objective, which differs from it
+                // by less than epsilon sigma per term.
+                let slack = config.epsilon * r.diagnostics.residual_scale_m * (1000.0 + 1024.0);
+                if data_loss == DataLoss::L1 {
+                    assert!(l1[i] <= l1[i - 1] + slack, "start {robust_start}: L1 rose at {i}: {l1:?}");
+                }
+            }
+            // From least squares IRLS has far to go; from the robust start it only polishes.
+            let gain = if robust_start { 0.98 } else { 0.9 };
+            assert!(f[12] < gain * f[0], "{data_loss}, start {robust_start}: IRLS barely moved: {f:?}");
         }
-        // From least squares IRLS has far to go; from the robust start it only polishes.
-        let gain = if robust_start { 0.98 } else { 0.9 };
-        assert!(l1[12] < gain * l1[0], "start {robust_start}: IRLS barely moved: {l1:?}");
     }
 }
 
@@ -233,6 +238,55 @@ fn outliers_are_counted_and_barely_move_the_surface() {
         let outliers = r.diagnostics.outliers;
         assert!((100..=130).contains(&outliers), "{config:?}: {outliers} measurements flagged, 100 are outliers");
     }
+}
+
+/// A city scene's measurements with SfM-like inlier noise and every `every`-th measurement a gross outlier
+/// 5-30 % behind the true surface (`sign` = 1) or in front of it (`sign` = -1), deterministic.
+fn one_sided_outliers(scene: &SyntheticScene, every: usize, sign: f64, seed: u64) -> Vec<DepthMeasurement> {
+    let noise = NoiseModel { outlier_fraction: 0.0, ..NoiseModel::sfm_like() };
+    let mut sparse = scene.sample(1000, &noise, seed);
+    for (i, s) in sparse.iter_mut().enumerate().filter(|(i, _)| i % every == 0) {
+        let r = 0.05 + 0.25 * ((i as f64 * 0.618_034).fract());
+        s.depth_m *= 1.0 + sign * r;
+    }
+    sparse
+}
+
+#[test]
+fn the_skewed_huber_with_equal_thresholds_is_the_huber() {
+    let scene = SyntheticScene::city(camera(), 100.0, 8, 41);
+    let sparse = one_sided_outliers(&scene, 6, 1.0, 42);
+    let mut init = initializer(32);
+    for k in [0.5, 1.345] {
+        let huber = init.initialize(&sparse, &InitConfig { data_loss: DataLoss::Huber { k }, ..InitConfig::default() }).unwrap();
+        let skewed = InitConfig { data_loss: DataLoss::SkewedHuber { k, k_behind: k }, ..InitConfig::default() };
+        assert_eq!(init.initialize(&sparse, &skewed).unwrap().depths_m, huber.depths_m, "k = {k}");
+    }
+}
+
+#[test]
+fn the_skewed_huber_discounts_depths_behind_the_mesh_sooner() {
+    // Outliers that lie behind the surface (as 91 % of real SfM's do) pull the symmetric Huber's surface
+    // back; the default's smaller threshold behind the mesh leaves the surface nearer the truth. With the
+    // same outliers in front of the surface the skew works against the fit, which shows that the smaller
+    // threshold is applied on the far side and nowhere else.
+    let mut init = initializer(32);
+    let symmetric = InitConfig { data_loss: DataLoss::Huber { k: 0.5 }, ..InitConfig::default() };
+    let skewed = InitConfig::default();
+    assert_eq!(skewed.data_loss, DataLoss::SkewedHuber { k: 0.5, k_behind: 0.35 });
+    let (mut behind, mut front) = ([0.0; 2], [0.0; 2]);
+    for seed in 0..3 {
+        let scene = SyntheticScene::city(camera(), 100.0, 8, 50 + seed);
+        let grid = init.grid().clone();
+        for (sign, sums) in [(1.0, &mut behind), (-1.0, &mut front)] {
+            let sparse = one_sided_outliers(&scene, 6, sign, 60 + seed);
+            for (config, sum) in [(&symmetric, 0), (&skewed, 1)] {
+                sums[sum] += scene.grid_error(&grid, &init.initialize(&sparse, config).unwrap().depths_m).l2_m;
+            }
+        }
+    }
+    assert!(behind[1] < 0.95 * behind[0], "outliers behind: skewed {} m against symmetric {} m", behind[1], behind[0]);
+    assert!(front[1] > front[0], "outliers in front: skewed {} m against symmetric {} m", front[1], front[0]);
 }
 
 #[test]

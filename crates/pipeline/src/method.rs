@@ -67,6 +67,9 @@ pub enum DataLossKind {
     L1,
     /// Huber, threshold [`InitOptions::huber_k`] or 1.345 robust scales.
     Huber,
+    /// The default's skewed Huber: threshold [`InitOptions::huber_k`] (or 0.5) robust scales for depths
+    /// nearer than the mesh, [`InitOptions::huber_k_behind`] (or 0.7 times the first) for depths behind it.
+    SkewedHuber,
     /// e².
     Squared,
 }
@@ -85,16 +88,18 @@ pub struct InitOptions {
     pub w_laplacian: Option<f64>,
     /// IRLS reweighting iterations after the first solve.
     pub irls_iterations: Option<usize>,
-    /// Huber threshold in robust residual scales (1.345 with `data_loss = Huber`, else the default loss's
-    /// own, when `None`).
+    /// Huber threshold in robust residual scales (1.345 with `data_loss = Huber`, 0.5 with the skewed
+    /// Huber, the default loss, when `None`); with the skewed Huber it is the threshold in front of the mesh.
     pub huber_k: Option<f64>,
+    /// The skewed Huber's threshold for depths behind the mesh [default: 0.7 times `huber_k`'s, so 0.35].
+    pub huber_k_behind: Option<f64>,
     /// Units of the data residual.
     pub units: Option<DataUnits>,
 }
 
 impl Default for InitOptions {
     fn default() -> Self {
-        Self { grid: 32, data_loss: None, smoothness: None, w_laplacian: None, irls_iterations: None, huber_k: None, units: None }
+        Self { grid: 32, data_loss: None, smoothness: None, w_laplacian: None, irls_iterations: None, huber_k: None, huber_k_behind: None, units: None }
     }
 }
 
@@ -106,11 +111,14 @@ impl InitOptions {
             c.data_loss = match d {
                 DataLossKind::L1 => DataLoss::L1,
                 DataLossKind::Huber => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
+                DataLossKind::SkewedHuber => self.skewed(0.5),
                 DataLossKind::Squared => DataLoss::Squared,
             };
         }
-        if let (None, Some(k), DataLoss::Huber { .. }) = (self.data_loss, self.huber_k, c.data_loss) {
-            c.data_loss = DataLoss::Huber { k };
+        match (self.data_loss, c.data_loss) {
+            (None, DataLoss::Huber { k }) => c.data_loss = DataLoss::Huber { k: self.huber_k.unwrap_or(k) },
+            (None, DataLoss::SkewedHuber { k, .. }) => c.data_loss = self.skewed(k),
+            _ => {}
         }
         if let Some(n) = self.smoothness {
             c.smoothness = n;
@@ -125,6 +133,16 @@ impl InitOptions {
             c.max_iterations = i;
         }
         c
+    }
+
+    /// The skewed Huber with the given thresholds, `k` (else `default_k`) in front and `k_behind` (else
+    /// [`DataLoss::BEHIND_RATIO`] times the front's) behind.
+    fn skewed(&self, default_k: f64) -> DataLoss {
+        let k = self.huber_k.unwrap_or(default_k);
+        match self.huber_k_behind {
+            Some(k_behind) => DataLoss::SkewedHuber { k, k_behind },
+            None => DataLoss::skewed_huber(k),
+        }
     }
 }
 
@@ -162,10 +180,16 @@ mod tests {
         let d = InitConfig::default();
         assert_eq!(InitOptions::default().config(), d);
         let k = InitOptions { huber_k: Some(0.7), ..InitOptions::default() }.config();
-        assert!(matches!(d.data_loss, DataLoss::Huber { .. }));
-        assert_eq!(k.data_loss, DataLoss::Huber { k: 0.7 });
+        assert_eq!(d.data_loss, DataLoss::SkewedHuber { k: 0.5, k_behind: 0.35 });
+        assert_eq!(k.data_loss, DataLoss::SkewedHuber { k: 0.7, k_behind: 0.7 * 0.7 });
+        let b = InitOptions { huber_k_behind: Some(0.2), ..InitOptions::default() }.config();
+        assert_eq!(b.data_loss, DataLoss::SkewedHuber { k: 0.5, k_behind: 0.2 });
         let h = InitOptions { data_loss: Some(DataLossKind::Huber), ..InitOptions::default() }.config();
         assert_eq!(h.data_loss, DataLoss::Huber { k: 1.345 });
+        let hk = InitOptions { data_loss: Some(DataLossKind::Huber), huber_k: Some(0.5), huber_k_behind: Some(0.2), ..InitOptions::default() }.config();
+        assert_eq!(hk.data_loss, DataLoss::Huber { k: 0.5 });
+        let s = InitOptions { data_loss: Some(DataLossKind::SkewedHuber), huber_k: Some(1.0), huber_k_behind: Some(0.4), ..InitOptions::default() }.config();
+        assert_eq!(s.data_loss, DataLoss::SkewedHuber { k: 1.0, k_behind: 0.4 });
         let l1 = InitOptions { data_loss: Some(DataLossKind::L1), huber_k: Some(0.7), ..InitOptions::default() }.config();
         assert_eq!(l1.data_loss, DataLoss::L1);
         let o = InitOptions { w_laplacian: Some(2.0), irls_iterations: Some(3), smoothness: Some(SmoothnessNorm::Squared), units: Some(DataUnits::Depth), ..InitOptions::default() }.config();

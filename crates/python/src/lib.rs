@@ -195,7 +195,7 @@ fn reconstruct(py: Python<'_>, method: Method, options: InitOptions, sparse: &Py
 /// camera: its Camera.
 /// Returns V (n, 3) float64 in the camera frame (n = grid * grid) and F (m, 3) uint32.
 #[pyfunction]
-#[pyo3(signature = (sparse, camera, grid=32, *, method="init", data_loss=None, smoothness=None, w_laplacian=None, irls_iterations=None, huber_k=None, units=None))]
+#[pyo3(signature = (sparse, camera, grid=32, *, method="init", data_loss=None, smoothness=None, w_laplacian=None, irls_iterations=None, huber_k=None, huber_k_behind=None, units=None))]
 #[allow(clippy::too_many_arguments)]
 fn initialize<'py>(
     py: Python<'py>,
@@ -208,6 +208,7 @@ fn initialize<'py>(
     w_laplacian: Option<f64>,
     irls_iterations: Option<usize>,
     huber_k: Option<f64>,
+    huber_k_behind: Option<f64>,
     units: Option<&str>,
 ) -> PyResult<MeshArrays<'py>> {
     let method = match method {
@@ -219,11 +220,12 @@ fn initialize<'py>(
     };
     let options = InitOptions {
         grid,
-        data_loss: parse("data_loss", data_loss, &[("l1", DataLossKind::L1), ("huber", DataLossKind::Huber), ("squared", DataLossKind::Squared)])?,
+        data_loss: parse("data_loss", data_loss, &[("l1", DataLossKind::L1), ("huber", DataLossKind::Huber), ("skewed-huber", DataLossKind::SkewedHuber), ("squared", DataLossKind::Squared)])?,
         smoothness: parse("smoothness", smoothness, &[("squared", SmoothnessNorm::Squared), ("l21", SmoothnessNorm::L21)])?,
         w_laplacian,
         irls_iterations,
         huber_k,
+        huber_k_behind,
         units: parse("units", units, &[("inverse-depth", DataUnits::InverseDepth), ("depth", DataUnits::Depth)])?,
     };
     let m = reconstruct(py, method, options, &sparse, camera)?;

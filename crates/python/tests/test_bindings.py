@@ -71,6 +71,28 @@ def test_initialiser_options_reach_the_solver(data, tmp_path):
     assert not np.array_equal(v, default)
 
 
+def test_the_skewed_huber_options_reach_the_solver(data, tmp_path):
+    seq, fid, kf = frame(data)
+    cam = kf["camera"]
+    out = tmp_path / "m.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--method", "init", "--grid", 10, "--data-loss", "skewed-huber", "--huber-k", 0.8, "--huber-k-behind", 0.3, "--out", out)
+    v, _ = tm.initialize(kf["sparse"], cam, 10, data_loss="skewed-huber", huber_k=0.8, huber_k_behind=0.3)
+    assert np.array_equal(v, read_obj(out)[0])
+    # Every fifth depth 20 % too far, as SfM's outliers behind the surface: the default is the skewed Huber
+    # with k = 0.5 and 0.35 behind, and with equal thresholds the skewed Huber is the Huber.
+    sparse = kf["sparse"].copy()
+    rows, cols = np.nonzero(sparse)
+    sparse[rows[::5], cols[::5]] *= 1.2
+    default, _ = tm.initialize(sparse, cam, 10)
+    assert np.array_equal(default, tm.initialize(sparse, cam, 10, data_loss="skewed-huber")[0])
+    assert np.array_equal(default, tm.initialize(sparse, cam, 10, huber_k_behind=0.35)[0])
+    equal, _ = tm.initialize(sparse, cam, 10, data_loss="skewed-huber", huber_k=0.5, huber_k_behind=0.5)
+    assert np.array_equal(equal, tm.initialize(sparse, cam, 10, data_loss="huber", huber_k=0.5)[0])
+    assert not np.array_equal(default, equal)
+    with pytest.raises(tm.TerraMeshError, match="k_behind"):
+        tm.initialize(sparse, cam, 10, huber_k_behind=0.0)
+
+
 def test_metrics_equal_terramesh_eval(data, tmp_path):
     seq, fid, kf = frame(data)
     v, f = tm.initialize(kf["sparse"], kf["camera"], grid=12)

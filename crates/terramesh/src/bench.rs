@@ -321,6 +321,7 @@ fn reconstructor(column: &Column, camera: Camera) -> Result<Reconstructor> {
         w_laplacian: None,
         irls_iterations: None,
         huber_k: None,
+        huber_k_behind: None,
         units: None,
     };
     Ok(match &column.kind {
@@ -663,7 +664,7 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
     for (key, what, config, budget) in [
         ("init_least_squares", "init, least squares in depth (1024 v, 1000 p)", InitConfig::least_squares(), Some(0.5)),
         ("init_original", "init, the original system (inverse depth, squared)", InitConfig::original(), Some(0.5)),
-        ("init_robust", "init, robust default (Huber, l2,1, 2 IRLS)", InitConfig::default(), Some(2.0)),
+        ("init_robust", "init, robust default (skewed Huber, l2,1, 2 IRLS)", InitConfig::default(), Some(2.0)),
     ] {
         push(stage(key, what, budget, time_runs(secs, || Ok(init.initialize(&sparse, &config).map(|_| ())?))?));
     }
@@ -907,7 +908,7 @@ fn report(r: &Results, columns: &[Column]) -> String {
         let _ = writeln!(o, "## Table I: accuracy on the generated test split\n");
         let _ = writeln!(
             o,
-            "Means over keyframes, metres; `l2 (coverage)` and l3 as DESIGN.md defines them. Columns as in the paper: SD-tri, then per grid the original initialiser (`InitConfig::original`, the linear system of the paper's eq. (8)) and the refiners trained on its meshes (1000 noisy points, 1024 or 576 vertices, applied unchanged to every row), then ours: the robust initialiser and the shipped refiner trained on its meshes.\n"
+            "Means over keyframes, metres; `l2 (coverage)` and l3 as DESIGN.md defines them. Columns as in the paper: SD-tri, then per grid the original initialiser (`InitConfig::original`, the linear system of the paper's eq. (8)) and the refiners trained on its meshes (1000 noisy points, 1024 or 576 vertices, applied unchanged to every row), then ours: the robust initialiser and the shipped refiner applied to its meshes (docs/MODEL.md says which initialiser it was trained on).\n"
         );
         let cameras: Vec<String> = {
             let mut c: Vec<String> = r.table1.iter().map(|s| s.camera.clone()).collect();

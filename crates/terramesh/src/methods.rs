@@ -15,8 +15,9 @@ pub use terramesh_pipeline::{Reconstructor, check_model_file, measurement_mask, 
 pub enum Method {
     /// The paper's baseline: Delaunay triangulation of the sparse pixels, lifted with their depths.
     Sdtri,
-    /// The fast initialiser with the options given (default: the initialiser's, Huber k = 0.5 with the
-    /// l2,1 Laplacian, chosen on generated data with real SfM noise statistics).
+    /// The fast initialiser with the options given (default: the initialiser's, a Huber data term with
+    /// k = 0.5 in front of the mesh and 0.35 behind it and the l2,1 Laplacian, chosen on generated data
+    /// with real SfM error statistics).
     Init,
     /// The fast initialiser, plain least squares in depth units (one Cholesky solve).
     InitLs,
@@ -73,8 +74,9 @@ pub struct InitArgs {
     /// Grid vertices per side (24, 32, 45 give the paper's 576, 1024, 2025 vertices).
     #[arg(long, default_value_t = 32)]
     pub grid: usize,
-    /// Penalty on the depth residuals: `l1` (the paper's mean absolute error, by IRLS), `huber`, `squared`
-    /// [default: the initialiser's benchmark-chosen default, huber with k = 0.5].
+    /// Penalty on the depth residuals: `l1` (the paper's mean absolute error, by IRLS), `huber`,
+    /// `skewed-huber` (a smaller threshold for depths behind the mesh, where SfM's outliers lie), `squared`
+    /// [default: the initialiser's benchmark-chosen default, skewed-huber with k = 0.5 and 0.35 behind].
     #[arg(long)]
     pub data_loss: Option<DataLossArg>,
     /// Norm of the Laplacian term: `squared` or `l21` (eq. (5), tolerates steps) [default: the initialiser's].
@@ -87,10 +89,14 @@ pub struct InitArgs {
     /// IRLS reweighting iterations after the first solve (robust losses only) [default: the initialiser's].
     #[arg(long)]
     pub irls_iterations: Option<usize>,
-    /// Huber threshold in robust residual scales [default: 1.345 with `--data-loss huber`, else the
-    /// default loss's own 0.5].
+    /// Huber threshold in robust residual scales; with the skewed Huber, for depths nearer than the mesh
+    /// [default: 1.345 with `--data-loss huber`, else the default loss's own 0.5].
     #[arg(long)]
     pub huber_k: Option<f64>,
+    /// The skewed Huber's threshold for depths behind the mesh, in robust residual scales; the other
+    /// losses ignore it [default: 0.7 times `--huber-k`'s, so 0.35].
+    #[arg(long)]
+    pub huber_k_behind: Option<f64>,
     /// Units of the data residual: `inverse-depth` or `depth` [default: the initialiser's].
     #[arg(long)]
     pub units: Option<UnitsArg>,
@@ -112,6 +118,8 @@ pub enum DataLossArg {
     L1,
     /// Huber with threshold 1.345 robust scales.
     Huber,
+    /// Huber with threshold 0.5 robust scales for depths nearer than the mesh and 0.35 behind it.
+    SkewedHuber,
     /// e².
     Squared,
 }
@@ -133,6 +141,7 @@ impl InitArgs {
             data_loss: self.data_loss.map(|d| match d {
                 DataLossArg::L1 => DataLossKind::L1,
                 DataLossArg::Huber => DataLossKind::Huber,
+                DataLossArg::SkewedHuber => DataLossKind::SkewedHuber,
                 DataLossArg::Squared => DataLossKind::Squared,
             }),
             smoothness: self.smoothness.map(|n| match n {
@@ -142,6 +151,7 @@ impl InitArgs {
             w_laplacian: self.w_laplacian,
             irls_iterations: self.irls_iterations,
             huber_k: self.huber_k,
+            huber_k_behind: self.huber_k_behind,
             units: self.units.map(|u| match u {
                 UnitsArg::InverseDepth => DataUnits::InverseDepth,
                 UnitsArg::Depth => DataUnits::Depth,

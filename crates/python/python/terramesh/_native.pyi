@@ -38,16 +38,18 @@ def initialize(
     grid: int = 32,
     *,
     method: Literal["init", "init-ls", "init-original", "init-huber"] = "init",
-    data_loss: Literal["l1", "huber", "squared"] | None = None,
+    data_loss: Literal["l1", "huber", "skewed-huber", "squared"] | None = None,
     smoothness: Literal["squared", "l21"] | None = None,
     w_laplacian: float | None = None,
     irls_iterations: int | None = None,
     huber_k: float | None = None,
+    huber_k_behind: float | None = None,
     units: Literal["inverse-depth", "depth"] | None = None,
 ) -> tuple[F64, U32]:
     """The fast initialiser. sparse: (H, W) float64 metres, 0 = none, or (N, 3) float64 points (u, v, depth_m)
     at sub-pixel positions (pixel (i, j) spans u in [j, j + 1), v in [i, i + 1)). Returns V (grid**2, 3) float64
-    (camera frame) and F (m, 3) uint32."""
+    (camera frame) and F (m, 3) uint32. The default data loss is the skewed Huber: threshold huber_k (0.5)
+    robust scales for depths nearer than the mesh, huber_k_behind (0.7 huber_k) for depths behind it."""
 
 def sd_tri(sparse: F64, camera: Camera) -> tuple[F64, U32]:
     """SD-tri. sparse: (H, W) float64 metres, 0 = none, or (N, 3) points (u, v, depth_m). Returns V (n, 3)
