@@ -76,8 +76,10 @@ impl Offsets {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Initialiser {
-    /// TerraMesh's default robust initialiser ([`InitConfig::default`]: Huber in inverse depth with the
-    /// l2,1 Laplacian), chosen on data with real SfM noise statistics.
+    /// TerraMesh's default robust initialiser ([`InitConfig::default`]: a Huber in inverse depth with a
+    /// smaller threshold behind the mesh, and the l2,1 Laplacian), chosen on data with real SfM error
+    /// statistics. A checkpoint records only this name: models trained before the skewed Huber became the
+    /// default (the bundled one among them) were trained on the symmetric Huber's meshes.
     #[default]
     Robust,
     /// The original code's linear solver ([`InitConfig::original`]: squared inverse-depth residuals and a
