@@ -209,8 +209,8 @@ impl Default for InitConfig {
     /// real SfM's outliers lie), the l2,1 Laplacian of eq. (5), inverse-depth units, started from
     /// neighbour-disagreement weights, two IRLS iterations. The symmetric Huber (k = 0.5) beat SD-tri's
     /// l2 by 12 % on the SensatUrban-like camera and 19 % on the WHU-like one; the skewed threshold is
-    /// 3-4 % lower again on the cross-domain 512 px keyframes and 10-23 % on the 256 px splits, and the
-    /// bundled refiner's meshes from it 1-3 % lower. A third iteration gains under 1 % and breaks the
+    /// 2-4 % lower again on the cross-domain 512 px keyframes and 10-23 % on the 256 px splits, and the
+    /// bundled refiner's meshes from it 0.6-3.5 % lower. A third iteration gains under 1 % and breaks the
     /// budget.
     fn default() -> Self {
         Self {
