@@ -38,6 +38,8 @@ pub enum DataLoss {
 }
 
 impl DataLoss {
+    /// The default loss's threshold in front of the mesh, also the skewed Huber's where none is given.
+    pub const SKEWED_K: f64 = 0.5;
     /// `k_behind / k` of the default loss, also used where only `k` of a skewed Huber is given.
     pub const BEHIND_RATIO: f64 = 0.7;
 
@@ -93,7 +95,7 @@ impl std::str::FromStr for DataLoss {
             "squared" | "l2" => Ok(Self::Squared),
             "l1" => Ok(Self::L1),
             "huber" => Ok(Self::Huber { k: 1.345 }),
-            "skewed-huber" => Ok(Self::skewed_huber(0.5)),
+            "skewed-huber" => Ok(Self::skewed_huber(Self::SKEWED_K)),
             other => {
                 if let Some(k) = other.strip_prefix("huber:") {
                     return Ok(Self::Huber { k: number(k)? });
@@ -216,7 +218,7 @@ impl Default for InitConfig {
         Self {
             w2: 1.0,
             w_v: 0.5,
-            data_loss: DataLoss::skewed_huber(0.5),
+            data_loss: DataLoss::skewed_huber(DataLoss::SKEWED_K),
             smoothness: SmoothnessNorm::L21,
             units: DataUnits::InverseDepth,
             max_iterations: 2,

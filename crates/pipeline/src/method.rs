@@ -107,19 +107,16 @@ impl InitOptions {
     /// [`InitConfig::default`] with the options that were given.
     pub fn config(&self) -> InitConfig {
         let mut c = InitConfig::default();
-        if let Some(d) = self.data_loss {
-            c.data_loss = match d {
-                DataLossKind::L1 => DataLoss::L1,
-                DataLossKind::Huber => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
-                DataLossKind::SkewedHuber => self.skewed(0.5),
-                DataLossKind::Squared => DataLoss::Squared,
-            };
-        }
-        match (self.data_loss, c.data_loss) {
-            (None, DataLoss::Huber { k }) => c.data_loss = DataLoss::Huber { k: self.huber_k.unwrap_or(k) },
-            (None, DataLoss::SkewedHuber { k, .. }) => c.data_loss = self.skewed(k),
-            _ => {}
-        }
+        c.data_loss = match (self.data_loss, c.data_loss) {
+            (Some(DataLossKind::L1), _) => DataLoss::L1,
+            (Some(DataLossKind::Huber), _) => DataLoss::Huber { k: self.huber_k.unwrap_or(1.345) },
+            (Some(DataLossKind::SkewedHuber), _) => self.skewed(DataLoss::SKEWED_K),
+            (Some(DataLossKind::Squared), _) => DataLoss::Squared,
+            // No loss given: the default's own, with the thresholds that were given.
+            (None, DataLoss::Huber { k }) => DataLoss::Huber { k: self.huber_k.unwrap_or(k) },
+            (None, DataLoss::SkewedHuber { k, .. }) => self.skewed(k),
+            (None, other) => other,
+        };
         if let Some(n) = self.smoothness {
             c.smoothness = n;
         }

@@ -20,13 +20,13 @@ use terramesh_map::{Fusion, Map, MapConfig};
 use terramesh_mesh::io::write_atomic;
 use terramesh_mesh::{Camera, GridMesh, Pose};
 use terramesh_refine::tch::Device;
-use terramesh_pipeline::SharedRefiner;
+use terramesh_pipeline::{InitOptions, SharedRefiner};
 use terramesh_refine::{ModelConfig, RefineInput, Refiner};
 use terramesh_synth::dsm::Dsm;
 
 use crate::figure::Canvas;
 use crate::map_cmd::{DsmError, default_resolution, dsm_error};
-use crate::methods::{InitArgs, Method, ModelArgs, Reconstructor, measurement_mask, measurements};
+use crate::methods::{Method, ModelArgs, Reconstructor, measurement_mask, measurements};
 use crate::evaluate::median;
 use crate::metrics::{EVAL_SEED, Target};
 
@@ -314,20 +314,11 @@ fn columns(a: &BenchArgs, ours: &SharedRefiner, device: Device, notes: &mut Vec<
 
 /// The reconstructor of `column` for `camera`.
 fn reconstructor(column: &Column, camera: Camera) -> Result<Reconstructor> {
-    let args = |grid| InitArgs {
-        grid,
-        data_loss: None,
-        smoothness: None,
-        w_laplacian: None,
-        irls_iterations: None,
-        huber_k: None,
-        huber_k_behind: None,
-        units: None,
-    };
+    let options = |grid| InitOptions { grid, ..InitOptions::default() };
     Ok(match &column.kind {
-        Kind::Sdtri => Reconstructor::new(Method::Sdtri.into(), &args(32).options(), camera, None),
-        Kind::Init { method, grid } => Reconstructor::new((*method).into(), &args(*grid).options(), camera, None),
-        Kind::Refine(r) => Reconstructor::new(Method::Refine.into(), &args(r.config().grid).options(), camera, Some(r.clone())),
+        Kind::Sdtri => Reconstructor::new(Method::Sdtri.into(), &options(32), camera, None),
+        Kind::Init { method, grid } => Reconstructor::new((*method).into(), &options(*grid), camera, None),
+        Kind::Refine(r) => Reconstructor::new(Method::Refine.into(), &options(r.config().grid), camera, Some(r.clone())),
     }?)
 }
 
