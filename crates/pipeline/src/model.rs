@@ -52,6 +52,9 @@ pub struct ModelSource {
     pub consensus: terramesh_refine::ConsensusMode,
     /// The arithmetic of the backbone (see `terramesh_refine::compute`).
     pub precision: terramesh_refine::ComputePrecision,
+    /// Refinement passes (`terramesh_refine::Refiner::with_passes`); `None`: the refiner's default (2
+    /// with the mirror consensus, 1 with it off).
+    pub passes: Option<usize>,
 }
 
 impl ModelSource {
@@ -88,6 +91,10 @@ impl ModelSource {
         let refiner = Refiner::load(&path, device)
             .and_then(|r| r.with_gate(self.gate_config()))
             .and_then(|r| r.with_consensus(self.consensus_config()))
+            .and_then(|r| match self.passes {
+                Some(p) => r.with_passes(p),
+                None => Ok(r),
+            })
             .map(|r| r.with_precision(self.precision))
             .map_err(|error| PipelineError::LoadModel { path, error })?;
         Ok(SharedRefiner::new(refiner))

@@ -24,8 +24,15 @@ pub struct Reconstruction {
 /// consensus' decisions, in numbers (a report on real data says whether the refiner was used at all).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RefinerDecision {
-    /// Share of the (consensus) offsets the gate kept, the mean over the vertices (1 = all).
+    /// Share of the (consensus) offsets the gate kept in the first pass, the mean over the vertices
+    /// (1 = all).
     pub kept: f64,
+    /// Refinement passes run (`terramesh_refine::Refiner::with_passes`).
+    #[serde(default = "one")]
+    pub passes: usize,
+    /// The share the gate kept in the last pass, of that pass's offsets (`None` with one pass).
+    #[serde(default)]
+    pub kept_last: Option<f64>,
     /// The keyframe's own decision (the weight every vertex's was multiplied by).
     pub global_weight: f64,
     /// The gate's noise scale, relative inverse depth.
@@ -36,6 +43,10 @@ pub struct RefinerDecision {
     pub consensus_kept: Option<f64>,
     /// Mean distance of the final mesh's vertices from the initial mesh's, metres.
     pub mean_offset_m: f64,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// A map's refiner decisions in short: how much of the learned refiner its fused meshes hold
@@ -165,8 +176,16 @@ impl Reconstructor {
                 .sum::<f64>()
                 / initial.mesh.vertices.len().max(1) as f64;
             let consensus = gated.consensus.as_ref().map(|c| format!("{}; ", c.report.summary())).unwrap_or_default();
+            let later = match gated.later.as_slice() {
+                [] => String::new(),
+                passes => format!(
+                    "; {} more pass(es), gate kept {}",
+                    passes.len(),
+                    passes.iter().map(|p| format!("{:.0} %", 100.0 * p.report.mean_weight())).collect::<Vec<_>>().join(", ")
+                ),
+            };
             let note = format!(
-                "{} stages on {:?} ({} backbone), mean vertex offset {moved:.3} m from the initial mesh; {consensus}{}",
+                "{} stages on {:?} ({} backbone), mean vertex offset {moved:.3} m from the initial mesh; {consensus}{}{later}",
                 gated.refined.stages.len(),
                 refiner.device(),
                 refiner.backbone_precision(),
@@ -174,6 +193,8 @@ impl Reconstructor {
             );
             let decision = RefinerDecision {
                 kept: gated.report.mean_weight(),
+                passes: gated.passes(),
+                kept_last: gated.later.last().map(|p| p.report.mean_weight()),
                 global_weight: gated.report.global_weight,
                 sigma: gated.report.sigma,
                 allowance: gated.report.allowance,
@@ -235,6 +256,10 @@ mod tests {
         assert_eq!(d.kept, refit.report.mean_weight());
         assert_eq!((d.global_weight, d.sigma, d.allowance), (refit.report.global_weight, refit.report.sigma, refit.report.allowance));
         assert_eq!(d.consensus_kept, refit.consensus.as_ref().map(|c| c.report.mean_weight()));
+        // Two passes by default with the consensus: the second's share is reported beside the first's.
+        assert_eq!((d.passes, refit.passes()), (terramesh_refine::DEFAULT_PASSES, 2));
+        assert_eq!(d.kept_last, Some(refit.later[0].report.mean_weight()));
+        assert!(out.note.contains("1 more pass(es)"), "{}", out.note);
         let moved = out.mesh.vertices.iter().zip(&initial.vertices).map(|(a, b)| (*a - *b).length()).sum::<f64>() / initial.vertices.len() as f64;
         assert!((d.mean_offset_m - moved).abs() < 1e-12 && moved > 0.0);
         assert!(d.kept > 0.0 && d.kept <= 1.0);
@@ -253,6 +278,8 @@ mod tests {
             allowance: 0.2,
             consensus_kept: Some(0.9),
             mean_offset_m: moved,
+            passes: 2,
+            kept_last: Some(kept / 2.0),
         };
         assert!(RefinerSummary::of(Vec::new()).is_none());
         let s = RefinerSummary::of(vec![("0000".into(), d(0.9, 0.4)), ("0001".into(), d(0.3, 0.1)), ("0002".into(), d(0.6, 0.1))]).unwrap();
@@ -264,6 +291,14 @@ mod tests {
         let json = serde_json::to_value(&s).unwrap();
         assert_eq!(json["per_keyframe"][1]["kept"], 0.3);
         assert_eq!(json["per_keyframe"][1]["id"], "0001");
-        assert_eq!(serde_json::from_value::<RefinerSummary>(json).unwrap(), s);
+        assert_eq!(serde_json::from_value::<RefinerSummary>(json.clone()).unwrap(), s);
+        // A report written before the refiner had passes reads as one pass.
+        let mut old = json["per_keyframe"][0].clone();
+        let o = old.as_object_mut().unwrap();
+        o.remove("passes");
+        o.remove("kept_last");
+        o.remove("id");
+        let d: RefinerDecision = serde_json::from_value(old).unwrap();
+        assert_eq!((d.passes, d.kept_last, d.kept), (1, None, 0.9));
     }
 }

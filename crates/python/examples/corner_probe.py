@@ -4,11 +4,11 @@ each given the ground-truth depth at its pixel with structured SfM-like errors (
 distance to a depth edge of > 0.5 m per pixel, 0-2 / 2-5 / 5-10 / > 10 px, 28 / 20 / 18 / 7 % outliers of
 5-36 %, 91 % of them behind the surface, and median relative errors of 1.5 / 0.9 / 0.56 / 0.21 % on the
 rest), instead of the dataset's COLMAP points. Every keyframe of the split through the library's default
-path (robust initialiser, refiner with the mirror consensus and the gate), beside SD-tri, the refiner
-ungated and the same keyframes with the dataset's own noisy COLMAP points. Usage:
+path (robust initialiser, refiner with the mirror consensus and the gate, two passes), beside SD-tri, the
+refiner's first pass ungated and the same keyframes with the dataset's own noisy COLMAP points. Usage:
 
     python crates/python/examples/corner_probe.py DATASET_ROOT [--split test-xd] [--seed 0] [--exact]
-        [--points 1000] [--colmap-points N] [--depth-scale 100]
+        [--points 1000] [--colmap-points N] [--depth-scale 100] [--passes N]
 
 Prints one line of mean l2 (metres) and one JSON line. Keyframes with no registered SfM pose (no COLMAP
 points to compare with) are left out.
@@ -96,13 +96,14 @@ def arguments(doc):
     ap.add_argument("--colmap-points", type=int, help="the dataset's Pcds_N to read [default: --points]")
     ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error")
     ap.add_argument("--depth-scale", type=float, default=100.0)
+    ap.add_argument("--passes", type=int, help="the refiner's passes [default: the library's, 2]")
     return ap
 
 
 def main():
     args = arguments(__doc__).parse_args()
     rng = np.random.default_rng(args.seed)
-    gated = tm.Refiner(device="cpu")
+    gated = tm.Refiner(device="cpu", passes=args.passes)
     rows = []
     for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
         for fid in seq.ids():
@@ -124,7 +125,7 @@ def main():
     m = r.mean(0)
     pct = lambda a, b: 100.0 * (a / b - 1.0)
     summary = {
-        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "precision": gated.backbone_precision,
+        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "precision": gated.backbone_precision, "passes": gated.passes,
         "init": m[0], "refined_gated": m[1], "refined_ungated": m[2], "sdtri": m[3],
         "harmed_gated": float(np.mean(r[:, 1] > 1.05 * r[:, 0])), "harmed_ungated": float(np.mean(r[:, 2] > 1.05 * r[:, 0])),
         "better_gated": int(np.sum(r[:, 1] < r[:, 0])), "kept": m[6], "colmap_init": m[4], "colmap_refined_gated": m[5],

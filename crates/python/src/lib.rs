@@ -301,7 +301,8 @@ struct PyRefiner {
 #[pymethods]
 impl PyRefiner {
     #[new]
-    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror", precision="auto"))]
+    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror", precision="auto", passes=None))]
+    #[allow(clippy::too_many_arguments)] // Python's keyword arguments, one each
     fn new(
         py: Python<'_>,
         path: Option<PathBuf>,
@@ -310,12 +311,13 @@ impl PyRefiner {
         gate_tolerance: Option<f64>,
         consensus: &str,
         precision: &str,
+        passes: Option<usize>,
     ) -> PyResult<Self> {
         let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
         let gate = gate.parse::<terramesh_refine::GateMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
         let consensus = consensus.parse::<terramesh_refine::ConsensusMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
         let precision = precision.parse::<terramesh_refine::ComputePrecision>().map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let source = ModelSource { path, device, gate, gate_tolerance, consensus, precision };
+        let source = ModelSource { path, device, gate, gate_tolerance, consensus, precision, passes };
         Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
     }
 
@@ -323,6 +325,13 @@ impl PyRefiner {
     #[getter]
     fn grid(&self) -> usize {
         self.inner.config().grid
+    }
+
+    /// Refinement passes `refine` runs (`passes` of the constructor; default 2 with the mirror consensus,
+    /// 1 with it off).
+    #[getter]
+    fn passes(&self) -> usize {
+        self.inner.lock().passes()
     }
 
     /// The arithmetic the backbone runs in: "f32" or "bf16" (what `precision` resolved to).
@@ -344,15 +353,19 @@ impl PyRefiner {
     }
 
     /// `refine`, and what decided the mesh: returns (V, report), V as `refine`'s and
-    /// report a dict: "ungated" (the mesh the gate judged: the mirror consensus', else the refiner's own,
-    /// V (grid * grid, 3)); "gate": mode, points (sparse depths scored), sigma (the noise scale, relative
-    /// inverse depth), cost_initial / cost_refined (mean capped Huber cost per sparse depth), allowance
-    /// (for the initial fit's advantage), fit_dof (its effective number of parameters), global_weight (the
-    /// keyframe's decision), weights ((grid * grid,) float64: each vertex's kept share of its offset, so
-    /// V = V0 + weights (ungated - V0)), mean_weight, local_vertices, summary (the line `terramesh
+    /// report a dict of the first pass (from the initial mesh V0): "ungated" (the mesh the gate judged:
+    /// the mirror consensus', else the refiner's own, V (grid * grid, 3)); "gate": mode, points (sparse
+    /// depths scored), sigma (the noise scale, relative inverse depth), cost_initial / cost_refined (mean
+    /// capped Huber cost per sparse depth), allowance (for the initial fit's advantage), fit_dof (its
+    /// effective number of parameters), global_weight (the keyframe's decision), weights ((grid * grid,)
+    /// float64: each vertex's kept share of its offset, so the first pass gives V0 + weights (ungated -
+    /// V0): V itself with passes=1), mean_weight, local_vertices, summary (the line `terramesh
     /// reconstruct` prints); "consensus" (None with consensus="off"): weights ((grid * grid,)),
-    /// mean_weight, mean_disagreement_m, mean_move_m, summary. On real data, mean_weight says how much of
-    /// the refiner the sparse depths let through.
+    /// mean_weight, mean_disagreement_m, mean_move_m, summary; "passes": one dict per pass, first to last,
+    /// with "kept" (the gate's mean weight of that pass's offsets), "weights" (that pass's per-vertex
+    /// weights), "consensus_kept" (None with the consensus off) and "ungated" (V of the mesh that pass's
+    /// gate judged): pass k gives V_k = V_(k-1) + weights (ungated - V_(k-1)), the last V_k is V. On
+    /// real data, the first pass's mean_weight says how much of the refiner the sparse depths let through.
     fn refine_with_report<'py>(
         &self,
         py: Python<'py>,
@@ -392,6 +405,17 @@ impl PyRefiner {
             }
             None => report.set_item("consensus", py.None())?,
         }
+        let passes = pyo3::types::PyList::empty(py);
+        let first = (&out.report, out.consensus.as_ref(), &out.refined);
+        for (gate, consensus, refined) in std::iter::once(first).chain(out.later.iter().map(|p| (&p.report, p.consensus.as_ref(), &p.refined))) {
+            let d = pyo3::types::PyDict::new(py);
+            d.set_item("kept", gate.mean_weight())?;
+            d.set_item("weights", gate.weights.clone().into_pyarray(py))?;
+            d.set_item("consensus_kept", consensus.map(|c| c.report.mean_weight()))?;
+            d.set_item("ungated", mesh_arrays(py, terramesh_refine::consensus::judged(refined, consensus)).0)?;
+            passes.append(d)?;
+        }
+        report.set_item("passes", passes)?;
         Ok((mesh_arrays(py, &out.mesh).0, report))
     }
 }
@@ -708,16 +732,22 @@ fn decision_dict<'py>(py: Python<'py>, d: &terramesh_pipeline::RefinerDecision) 
     out.set_item("allowance", d.allowance)?;
     out.set_item("consensus_kept", d.consensus_kept)?;
     out.set_item("mean_offset_m", d.mean_offset_m)?;
+    out.set_item("passes", d.passes)?;
+    out.set_item("kept_last", d.kept_last)?;
     Ok(out)
 }
 
-/// The decision a `decision_dict` holds (every key required).
+/// The decision a `decision_dict` holds (every key required but `passes` and `kept_last`, which a
+/// one-pass decision may leave out: 1 and None).
 fn decision_of(d: &Bound<'_, pyo3::types::PyDict>) -> PyResult<terramesh_pipeline::RefinerDecision> {
     let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
         d.get_item(key)?.ok_or_else(|| PyValueError::new_err(format!("a refiner decision needs `{key}`")))
     };
+    let kept: f64 = get("kept")?.extract()?;
     Ok(terramesh_pipeline::RefinerDecision {
-        kept: get("kept")?.extract()?,
+        kept,
+        passes: d.get_item("passes")?.map(|p| p.extract()).transpose()?.unwrap_or(1),
+        kept_last: d.get_item("kept_last")?.map(|p| p.extract()).transpose()?.flatten(),
         global_weight: get("global_weight")?.extract()?,
         sigma: get("sigma")?.extract()?,
         allowance: get("allowance")?.extract()?,

@@ -165,6 +165,16 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
     assert set(tm._native.PRECISIONS) >= {"auto", "f32", "bf16"}
     with pytest.raises(ValueError, match="precision"):
         tm.Refiner(device="cpu", precision="half")
+    # The passes are the CLI's --passes: two by default with the consensus (one without), one pass a
+    # different mesh; 0 is an error.
+    assert refiner.passes == 2 and tm.Refiner(device="cpu", consensus="off").passes == 1
+    once = tmp_path / "once.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--passes", 1, "--out", once)
+    one = tm.Refiner(device="cpu", passes=1)
+    v6 = one.refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert one.passes == 1 and np.array_equal(v6, read_obj(once)[0]) and not np.array_equal(v6, v1)
+    with pytest.raises(tm.TerraMeshError, match="passes"):
+        tm.Refiner(device="cpu", passes=0)
 
 
 def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
@@ -179,12 +189,18 @@ def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
     assert gate["weights"].shape == (n,) and np.all((gate["weights"] >= 0) & (gate["weights"] <= 1))
     assert gate["mean_weight"] == pytest.approx(gate["weights"].mean(), abs=1e-12)
     assert 0 <= gate["global_weight"] <= 1 and gate["sigma"] > 0 and gate["fit_dof"] > 0 and gate["allowance"] >= 0
-    # The gated mesh is the initial one plus each vertex's kept share of the offsets the gate judged.
+    # Each pass's gated mesh is the mesh it started from plus each vertex's kept share of the offsets the
+    # gate judged: the first pass from the initial mesh, the second from the first's.
     u = report["ungated"]
     assert u.shape == (n, 3) and not np.array_equal(u, v0)
-    assert np.allclose(v, v0 + gate["weights"][:, None] * (u - v0), rtol=0, atol=1e-9)
-    # The mesh judged is the consensus': the refiner with the gate off gives it.
-    assert np.array_equal(u, tm.Refiner(device="cpu", gate="off").refine(kf["rgb"], kf["sparse"], kf["camera"], v0))
+    first, second = report["passes"]
+    assert np.array_equal(first["ungated"], u) and np.array_equal(first["weights"], gate["weights"]) and first["kept"] == gate["mean_weight"]
+    v1 = v0 + gate["weights"][:, None] * (u - v0)
+    assert np.allclose(v1, tm.Refiner(device="cpu", passes=1).refine(kf["rgb"], kf["sparse"], kf["camera"], v0), rtol=0, atol=1e-9)
+    assert np.allclose(v, v1 + second["weights"][:, None] * (second["ungated"] - v1), rtol=0, atol=1e-9)
+    assert 0 <= second["kept"] <= 1 and 0 <= second["consensus_kept"] <= 1 and not np.array_equal(second["ungated"], u)
+    # The mesh judged is the consensus': the refiner with the gate off, in one pass, gives it.
+    assert np.array_equal(u, tm.Refiner(device="cpu", gate="off", passes=1).refine(kf["rgb"], kf["sparse"], kf["camera"], v0))
     assert cons["weights"].shape == (n,) and 0 <= cons["mean_weight"] <= 1 and cons["mean_move_m"] > 0
     # The summaries are the lines `terramesh reconstruct` prints for the same keyframe.
     out = cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", Path(seq.path) / "Cams" / f"{fid}.txt", "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--out", tmp_path / "m.obj")
@@ -193,7 +209,8 @@ def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
     _, single = tm.Refiner(device="cpu", consensus="off").refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
     assert single["consensus"] is None
     v_off, off = tm.Refiner(device="cpu", gate="off").refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
-    assert off["gate"]["mode"] == "off" and np.all(off["gate"]["weights"] == 1) and np.array_equal(v_off, off["ungated"])
+    assert off["gate"]["mode"] == "off" and np.all(off["gate"]["weights"] == 1) and np.array_equal(v_off, off["passes"][-1]["ungated"])
+    assert len(single["passes"]) == 1 and single["passes"][0]["consensus_kept"] is None
 
 
 def test_sparse_depths_as_points_are_the_depths_their_image_holds(data):
@@ -258,6 +275,7 @@ def test_the_keyframe_mapper_reports_the_refiners_decision(data):
     assert d["consensus_kept"] == pytest.approx(report["consensus"]["mean_weight"], abs=1e-9)
     assert (d["global_weight"], d["sigma"], d["allowance"]) == pytest.approx((report["gate"]["global_weight"], report["gate"]["sigma"], report["gate"]["allowance"]), abs=1e-9)
     assert d["mean_offset_m"] == pytest.approx(np.linalg.norm(v - v0, axis=1).mean(), abs=1e-9)
+    assert d["passes"] == 2 and d["kept_last"] == pytest.approx(report["passes"][-1]["kept"], abs=1e-9)
     # The summary of decisions is report.json's refiner: means, the least, the keyframes kept under half.
     low = dict(d, kept=0.25)
     s = tm.refiner_summary([("a", d), ("b", low)])

@@ -123,12 +123,12 @@ def dsm_gap(a, b):
 
 
 def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_path):
-    # --gate and --gate-tolerance reach the workers' refiner: each gives the DSM it gives without --ray,
+    # --gate, --gate-tolerance and --passes reach the workers' refiner: each gives the DSM it gives without --ray,
     # up to float rounding (the workers run libtorch on one thread, the CLI on every core).
     seq = data.sequences[:1]
     args = ("--method", "refine", "--depth-scale", data.scale, "--points", POINTS, "--clean", "--device", "cpu")
     os.environ.setdefault("TERRAMESH_PYTHON", sys.executable)
-    for name, gate in (("off", ("--gate", "off")), ("tight", ("--gate-tolerance", "0.01"))):
+    for name, gate in (("off", ("--gate", "off")), ("tight", ("--gate-tolerance", "0.01", "--passes", "1"))):
         cli("map", *seq, "--out", tmp_path / f"cli-{name}", *args, *gate, "--no-merged-mesh")
         cli("map", *seq, "--out", tmp_path / f"ray-{name}", *args, *gate, "--ray", cluster.address)
         assert dsm_gap(tmp_path / f"cli-{name}", tmp_path / f"ray-{name}") < 1e-3, name
@@ -137,13 +137,14 @@ def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_
         assert [k["id"] for k in ours["per_keyframe"]] == [k["id"] for k in theirs["per_keyframe"]] == tm.Sequence(seq[0], data.scale).ids()
         for a, b in zip(ours["per_keyframe"], theirs["per_keyframe"]):
             assert abs(a["kept"] - b["kept"]) < 1e-3 and abs(a["mean_offset_m"] - b["mean_offset_m"]) < 1e-3, (a, b)
+            assert a["passes"] == b["passes"] == (1 if name == "tight" else 2), (a, b)
         assert ours["mostly_rejected"] == theirs["mostly_rejected"]
         assert abs(ours["mean_kept"] - theirs["mean_kept"]) < 1e-3
     report = lambda name: json.loads((tmp_path / f"ray-{name}" / "report.json").read_text())["refiner"]
     assert report("off")["mean_kept"] == 1.0 and report("tight")["mean_kept"] < 1.0
     assert dsm_gap(tmp_path / "ray-off", tmp_path / "ray-tight") > 1e-2
     # Run again into the same folder: every batch is reused from its partials, decisions included.
-    again = cli("map", *seq, "--out", tmp_path / "ray-tight", *args, "--gate-tolerance", "0.01", "--ray", cluster.address)
+    again = cli("map", *seq, "--out", tmp_path / "ray-tight", *args, "--gate-tolerance", "0.01", "--passes", "1", "--ray", cluster.address)
     assert "refiner's offsets kept" in again.stderr, again.stderr
     summary = json.loads((tmp_path / "ray-tight" / "report.json").read_text())
     assert summary["batches_reused"] == summary["batches"] and summary["refiner"] == report("tight")
@@ -155,6 +156,8 @@ def test_terramesh_map_ray_refines_with_the_gate_it_is_given(cluster, data, tmp_
         distributed.map_sequences(seq, tmp_path / "bad", method="refine", gate="sometimes")
     with pytest.raises(ValueError, match="consensus"):
         distributed.map_sequences(seq, tmp_path / "bad", method="refine", consensus="twice")
+    with pytest.raises(ValueError, match="passes"):
+        distributed.map_sequences(seq, tmp_path / "bad", method="refine", passes=0)
 
 
 def test_several_sequences_with_the_worker_killed(cluster, data, tmp_path):

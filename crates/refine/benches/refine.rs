@@ -4,8 +4,10 @@
 //! the paper's (512 px), the forward with the backbone frozen for inference (`forward/*`, as loaded models
 //! run) and not (`forward_unfrozen/*`), the frozen backbone alone at the transfer model's input
 //! (`backbone/*`), the whole keyframe (initialise + prepare + refine), and what every command runs on top
-//! of the transfer model's forward: the gate alone (`gated_single/*`) and the mirror consensus with the gate
-//! (`gated_consensus/*`: the mirrored keyframe's initial fit, both inputs prepared, one forward of two).
+//! of the transfer model's forward: the gate alone (`gated_single/*`), the mirror consensus with the gate
+//! (`gated_consensus/*`: the mirrored keyframe's initial fit, both inputs prepared, one forward of two), both
+//! in one pass, and the default's two passes (`gated_consensus_2pass/*`: the second pass one more forward
+//! of the keyframe alone, judged by the first pass's mirrored run).
 //! Frozen rows run the backbone in f32; the `*_bf16` rows run it in bfloat16 (`ComputePrecision::Bf16`,
 //! what `Auto`, every command's default, picks on a CPU with native bfloat16; emulated and slow on one
 //! without). `refine_4000x3000/*`: a 12-megapixel photograph, reduced to the model's working size first
@@ -61,12 +63,21 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    // Refine + gate as every command runs it, with the mirror consensus (the default) and without, the
-    // backbone in f32 and in bfloat16.
+    // Refine + gate with the mirror consensus and without, in one pass, and as every command runs it (the
+    // consensus and two passes), the backbone in f32 and in bfloat16.
     for (precision, suffix) in [(ComputePrecision::F32, ""), (ComputePrecision::Bf16, "_bf16")] {
-        for (name, consensus) in [("gated_consensus", ConsensusConfig::default()), ("gated_single", ConsensusConfig::off())] {
-            let refiner =
-                Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_consensus(consensus).unwrap().with_precision(precision);
+        for (name, consensus, passes) in [
+            ("gated_consensus", ConsensusConfig::default(), 1),
+            ("gated_single", ConsensusConfig::off(), 1),
+            ("gated_consensus_2pass", ConsensusConfig::default(), 2),
+        ] {
+            let refiner = Refiner::new(ModelConfig::transfer(), Device::Cpu, 0)
+                .unwrap()
+                .with_consensus(consensus)
+                .unwrap()
+                .with_passes(passes)
+                .unwrap()
+                .with_precision(precision);
             group.bench_function(format!("{name}{suffix}/transfer_model"), |b| b.iter(|| refiner.refine_gated(&input).unwrap()));
         }
     }
@@ -109,7 +120,7 @@ fn bench(c: &mut Criterion) {
     let input = RefineInput { camera: &camera, rgb: &rgb, initial: &initial, sparse_mask: &mask, sparse: &measurements };
     let mut group = c.benchmark_group("refine_4000x3000");
     group.sample_size(10);
-    let refiner = Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_precision(ComputePrecision::Bf16);
+    let refiner = Refiner::new(ModelConfig::transfer(), Device::Cpu, 0).unwrap().with_passes(1).unwrap().with_precision(ComputePrecision::Bf16);
     group.bench_function("prepare/transfer_model", |b| b.iter(|| refiner.prepare(&input).unwrap()));
     group.bench_function("gated_consensus_bf16/transfer_model", |b| b.iter(|| refiner.refine_gated(&input).unwrap()));
     group.finish();

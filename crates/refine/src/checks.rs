@@ -29,6 +29,10 @@ pub struct KeyframeCheck {
     pub gated: f64,
     /// Gated once per keyframe ([`GateMode::Global`]), after the consensus unless it is off.
     pub gated_global: f64,
+    /// The default path: gated per vertex, then the refiner's later passes ([`Refiner::passes`]; each
+    /// gated per vertex against the mesh it started from); = `gated` with one pass.
+    #[serde(default = "nan")]
+    pub passes: f64,
     /// The refiner's mesh (no gate) from an all-black image.
     pub black: f64,
     /// The refiner's mesh (no gate) from the image mirrored left-right.
@@ -85,6 +89,12 @@ pub fn check_keyframe_after(
     let gated = |mode| gate::gate_fitted(input.initial, judged, input.camera, grid, input.sparse, fit_dof, &GateConfig { mode, ..*gate_config });
     let (per_vertex, report) = gated(GateMode::PerVertex)?;
     let (global, _) = gated(GateMode::Global)?;
+    let passes = if refiner.passes() > 1 {
+        let (last, _) = refiner.later_passes(input, consensus.as_ref(), per_vertex.clone(), fit_dof, &GateConfig { mode: GateMode::PerVertex, ..*gate_config })?;
+        l2(&last, input, depth_m)?
+    } else {
+        f64::NAN
+    };
     let black = vec![[0u8; 3]; input.rgb.len()];
     let mirrored = crate::consensus::MIRROR.image(input.rgb, input.camera.width, input.camera.height);
     let black_mesh = refiner.refine(&RefineInput { rgb: &black, ..*input })?;
@@ -98,6 +108,7 @@ pub fn check_keyframe_after(
         },
         gated: l2(&per_vertex, input, depth_m)?,
         gated_global: l2(&global, input, depth_m)?,
+        passes: if passes.is_nan() { l2(&per_vertex, input, depth_m)? } else { passes },
         black: l2(black_mesh.mesh(), input, depth_m)?,
         mirrored: l2(mirrored_mesh.mesh(), input, depth_m)?,
         kept: report.mean_weight(),
@@ -122,6 +133,9 @@ pub struct CheckSummary {
     pub gated: f64,
     /// See `initial`.
     pub gated_global: f64,
+    /// See `initial` (`NaN` in summaries written before the refiner had passes).
+    #[serde(default = "nan")]
+    pub passes: f64,
     /// See `initial`.
     pub black: f64,
     /// See `initial`.
@@ -147,6 +161,9 @@ pub struct CheckSummary {
     pub harmed_gated: f64,
     /// The same, gated per keyframe.
     pub harmed_gated_global: f64,
+    /// The same, the default path with its passes.
+    #[serde(default)]
+    pub harmed_passes: f64,
 }
 
 impl CheckSummary {
@@ -175,12 +192,14 @@ impl CheckSummary {
             consensus: mean(|c| c.consensus),
             gated: mean(|c| c.gated),
             gated_global: mean(|c| c.gated_global),
+            passes: mean(|c| c.passes),
             black: mean(|c| c.black),
             mirrored: mean(|c| c.mirrored),
             kept: mean(|c| c.kept),
             harmed: harmed(|c| c.refined),
             harmed_gated: harmed(|c| c.gated),
             harmed_gated_global: harmed(|c| c.gated_global),
+            harmed_passes: harmed(|c| c.passes),
         }
     }
 }
@@ -282,7 +301,18 @@ mod tests {
     }
 
     fn check(initial: f64, refined: f64, gated: f64) -> KeyframeCheck {
-        KeyframeCheck { initial, refined, consensus: 0.5 * (refined + gated), gated, gated_global: initial, black: refined, mirrored: refined, kept: 0.5, transplanted: f64::NAN }
+        KeyframeCheck {
+            initial,
+            refined,
+            consensus: 0.5 * (refined + gated),
+            gated,
+            gated_global: initial,
+            passes: 0.9 * gated,
+            black: refined,
+            mirrored: refined,
+            kept: 0.5,
+            transplanted: f64::NAN,
+        }
     }
 
     #[test]
@@ -293,6 +323,9 @@ mod tests {
         assert!((s.harmed - 1.0 / 3.0).abs() < 1e-12, "{s:?}");
         assert!((s.harmed_gated - 1.0 / 3.0).abs() < 1e-12, "{s:?}");
         assert_eq!(s.harmed_gated_global, 0.0);
+        // 0.9 x gated: 0.9, 1.98 and 0.81 against initial meshes of 1.0, 2.0 and 1.0: none 5 % worse.
+        assert_eq!(s.harmed_passes, 0.0);
+        assert!((s.passes - 0.9 * (1.0 + 2.2 + 0.9) / 3.0).abs() < 1e-12, "{s:?}");
         assert!((s.initial - 4.0 / 3.0).abs() < 1e-12);
         assert!((s.refined - (1.06 + 2.09 + 0.8) / 3.0).abs() < 1e-12);
         assert!((s.consensus - (2.06 + 4.29 + 1.7) / 6.0).abs() < 1e-12, "{s:?}");

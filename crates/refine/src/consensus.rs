@@ -220,17 +220,30 @@ pub fn combine(
     along_ray: bool,
     config: &ConsensusConfig,
 ) -> Result<Consensus> {
+    combine_mirrored(initial, refined, mirrored_back(mirrored_refined, initial, grid)?, grid, along_ray, config)
+}
+
+/// [`combine`] with the mirrored run already mirrored back onto the keyframe's grid (`mirrored`, as
+/// [`Consensus::mirrored`]): how a later refinement pass is judged by the first pass's mirrored run
+/// ([`crate::Refiner::with_passes`]).
+pub fn combine_mirrored(
+    initial: &TriMesh,
+    refined: &TriMesh,
+    mirrored: TriMesh,
+    grid: usize,
+    along_ray: bool,
+    config: &ConsensusConfig,
+) -> Result<Consensus> {
     config.validate()?;
     let nv = grid * grid;
-    if initial.vertices.len() != nv || refined.vertices.len() != nv || mirrored_refined.vertices.len() != nv {
+    if initial.vertices.len() != nv || refined.vertices.len() != nv || mirrored.vertices.len() != nv {
         return Err(RefineError::BadInput(format!(
             "mirror consensus: meshes of {}, {} and {} vertices for a {grid} x {grid} grid",
             initial.vertices.len(),
             refined.vertices.len(),
-            mirrored_refined.vertices.len()
+            mirrored.vertices.len()
         )));
     }
-    let mirrored = mirrored_back(mirrored_refined, initial, grid)?;
     let (mut disagreement, mut moved) = (0.0, 0.0);
     let mut weights = Vec::with_capacity(nv);
     let vertices: Vec<DVec3> = (0..nv)

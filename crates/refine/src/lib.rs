@@ -56,7 +56,7 @@ pub use consensus::{Consensus, ConsensusConfig, ConsensusMode, ConsensusReport};
 pub use error::{RefineError, Result};
 pub use gate::{GateConfig, GateMode, GateReport};
 pub use model::RefinerNet;
-pub use refiner::{DOF_PROBES, Gated, Refined, Refiner};
+pub use refiner::{DEFAULT_PASSES, DOF_PROBES, Gated, LaterPass, MAX_PASSES, Refined, Refiner};
 pub use tch;
 pub use tensors::{PreparedInput, RefineInput};
 

@@ -15,7 +15,7 @@ use crate::config::{ModelConfig, Offsets};
 use crate::consensus::{self, Consensus, ConsensusConfig, ConsensusMode, MirroredKeyframe};
 use crate::gate::{self, GateConfig, GateReport};
 use crate::model::RefinerNet;
-use crate::tensors::{self, Batch, PreparedInput, RefineInput};
+use crate::tensors::{self, Batch, ImagePlanes, PreparedInput, RefineInput};
 use crate::train;
 use crate::{RefineError, Result};
 
@@ -40,18 +40,55 @@ const CACHED_INITIALISERS: usize = 8;
 /// estimator: at most 2.5 % relative standard deviation for p >= 100).
 pub const DOF_PROBES: usize = 32;
 
+/// Refinement passes of [`Refiner::refine_gated`] with the mirror consensus unless
+/// [`Refiner::with_passes`] says otherwise: the refiner runs a second time from the first pass's gated
+/// mesh (docs/MODEL.md "Refining twice": 0.3-6.7 % lower l2 on every test split, at one more forward).
+/// With the consensus off the default is one pass: without the mirrored run to judge it, a second pass
+/// was 3-8 % worse on 256 px keyframes.
+pub const DEFAULT_PASSES: usize = 2;
+
+/// The most passes [`Refiner::with_passes`] takes (each one costs a forward).
+pub const MAX_PASSES: usize = 8;
+
 /// A keyframe refined (with the mirror consensus, [`crate::consensus`], unless it is off) and then gated
-/// against its sparse depths ([`crate::gate`]).
+/// against its sparse depths ([`crate::gate`]), once or over several passes ([`Refiner::with_passes`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Gated {
-    /// The refiner's own stages on the keyframe, before consensus and gate.
+    /// The first pass: the refiner's own stages on the keyframe's initial mesh, before consensus and gate.
     pub refined: Refined,
-    /// The mirror consensus (the mesh the gate judged); `None` with the consensus off.
+    /// The first pass's mirror consensus (the mesh the gate judged); `None` with the consensus off.
     pub consensus: Option<Consensus>,
-    /// The gated final mesh: the initial mesh plus the kept share of the (consensus) offsets.
+    /// The final mesh: the last pass's gated mesh (with one pass, the initial mesh plus the kept share of
+    /// the (consensus) offsets).
     pub mesh: TriMesh,
-    /// What the gate decided.
+    /// What the gate decided in the first pass (against the initial mesh).
     pub report: GateReport,
+    /// The passes after the first, in order (empty with one pass).
+    pub later: Vec<LaterPass>,
+}
+
+/// One pass after the first ([`Refiner::with_passes`]): the refiner run again from the previous pass's
+/// gated mesh, its offsets judged by the first pass's mirrored run and gated against the previous mesh.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LaterPass {
+    /// The refiner's own stages from the previous pass's mesh.
+    pub refined: Refined,
+    /// The consensus of those offsets with the first pass's mirrored run; `None` with the consensus off.
+    pub consensus: Option<Consensus>,
+    /// What the gate decided (against the previous pass's mesh).
+    pub report: GateReport,
+}
+
+impl Gated {
+    /// The gate's kept share of every pass, first to last.
+    pub fn kept_per_pass(&self) -> Vec<f64> {
+        std::iter::once(self.report.mean_weight()).chain(self.later.iter().map(|p| p.report.mean_weight())).collect()
+    }
+
+    /// Passes run.
+    pub fn passes(&self) -> usize {
+        1 + self.later.len()
+    }
 }
 
 /// A refiner model and its variables on one device, the mirror consensus and the gate its refinements pass
@@ -66,6 +103,8 @@ pub struct Refiner {
     consensus: ConsensusConfig,
     /// The arithmetic [`Refiner::freeze`] gives the backbone.
     precision: ComputePrecision,
+    /// Refinement passes of [`Refiner::refine_gated`]; `None`: [`Refiner::passes`]' default.
+    passes: Option<usize>,
     /// Initialisers per camera (their factorisations reused): the mirrored keyframes' and the refits that
     /// give the gate the initial fit's effective number of parameters.
     initialisers: Mutex<HashMap<train::CameraKey, Initializer>>,
@@ -88,6 +127,7 @@ impl Refiner {
             gate: GateConfig::default(),
             consensus: ConsensusConfig::default(),
             precision: ComputePrecision::default(),
+            passes: None,
             initialisers: Mutex::new(HashMap::new()),
         })
     }
@@ -171,6 +211,27 @@ impl Refiner {
         &self.consensus
     }
 
+    /// The same model refining in `passes` passes (1 to [`MAX_PASSES`]; unless set, [`DEFAULT_PASSES`]
+    /// with the mirror consensus and 1 with it off):
+    /// after the first, the refiner runs again from the previous pass's gated mesh (one more forward
+    /// each; the first pass's mirrored run is the consensus' second opinion in every pass, not rerun),
+    /// and each pass's offsets pass the gate against the mesh they started from. Why: the model, trained
+    /// for one pass, moves its vertices part of the way; a second pass re-renders the moved mesh, samples
+    /// the image where its vertices now project, and goes further (docs/MODEL.md "Refining twice").
+    pub fn with_passes(mut self, passes: usize) -> Result<Self> {
+        if !(1..=MAX_PASSES).contains(&passes) {
+            return Err(RefineError::BadInput(format!("refinement passes {passes}: must be 1 to {MAX_PASSES}")));
+        }
+        self.passes = Some(passes);
+        Ok(self)
+    }
+
+    /// Refinement passes of [`Refiner::refine_gated`]: as set ([`Refiner::with_passes`]), else
+    /// [`DEFAULT_PASSES`] with the mirror consensus and 1 with it off.
+    pub fn passes(&self) -> usize {
+        self.passes.unwrap_or(if self.consensus.mode == ConsensusMode::Off { 1 } else { DEFAULT_PASSES })
+    }
+
     /// The model's configuration.
     pub fn config(&self) -> &ModelConfig {
         self.net.config()
@@ -209,7 +270,8 @@ impl Refiner {
     /// Refines one keyframe, with the mirror consensus unless it is off ([`crate::consensus`]: the keyframe
     /// mirrored left-right is refined in the same batch and the offsets kept where the two runs agree),
     /// and gates the result against its sparse depths (`input.sparse`): the offsets are kept only where the
-    /// mesh agrees with them at least as well as the initial mesh does ([`crate::gate`]). The mirrored
+    /// mesh agrees with them at least as well as the initial mesh does ([`crate::gate`]); then refines the
+    /// gated mesh again, once per pass after the first ([`Refiner::passes`], [`Refiner::with_passes`]). The mirrored
     /// keyframe's initial mesh is fitted with the model's own initialiser
     /// ([`crate::config::Initialiser::config`]); [`Refiner::refine_gated_with`] takes the options the
     /// caller fitted `input.initial` with.
@@ -240,10 +302,67 @@ impl Refiner {
     pub fn refine_gated_fitted(&self, input: &RefineInput<'_>, init: &InitConfig, fit_dof: Option<f64>) -> Result<Gated> {
         let reduced = tensors::Reduced::of(self.config(), input)?;
         let input = &reduced.as_ref().map_or(*input, |r| r.input(input.initial));
-        let (refined, consensus) = self.refine_with_consensus(input, init)?;
+        let grid = self.config().grid;
+        // The planes that do not depend on the mesh (RGB, EDT, gradients), computed once for every pass.
+        let planes = ImagePlanes::of(self.config(), input)?;
+        let later_planes = (self.passes() > 1).then(|| planes.clone());
+        let (refined, consensus) = self.consensus_pass(input, init, planes)?;
         let judged = consensus::judged(&refined, consensus.as_ref());
-        let (mesh, report) = gate::gate_fitted(input.initial, judged, input.camera, self.config().grid, input.sparse, fit_dof, &self.gate)?;
-        Ok(Gated { refined, consensus, mesh, report })
+        let (first, report) = gate::gate_fitted(input.initial, judged, input.camera, grid, input.sparse, fit_dof, &self.gate)?;
+        // Without a usable sparse depth there is no consensus (nothing to fit the mirrored keyframe to)
+        // and nothing for the gate to judge by: a later pass would have no judge at all; one pass.
+        let judged_later = later_planes.filter(|_| consensus.is_some() || self.consensus.mode == ConsensusMode::Off);
+        let (mesh, later) = match judged_later {
+            Some(planes) => self.later_passes_with(input, consensus.as_ref(), first, fit_dof, &self.gate, &planes)?,
+            None => (first, Vec::new()),
+        };
+        Ok(Gated { refined, consensus, mesh, report, later })
+    }
+
+    /// The passes after the first ([`Refiner::passes`] - 1 of them) from `first`, the first pass's gated
+    /// mesh of `input` (reduced to the working size already, as [`Refiner::refine_gated_fitted`] does):
+    /// each refines the previous pass's mesh, takes the consensus with the first pass's mirrored run
+    /// (`consensus`; `None` with the consensus off) and passes `gate` against the mesh it started from.
+    /// Returns the last mesh and the passes.
+    pub fn later_passes(
+        &self,
+        input: &RefineInput<'_>,
+        consensus: Option<&Consensus>,
+        first: TriMesh,
+        fit_dof: Option<f64>,
+        gate: &GateConfig,
+    ) -> Result<(TriMesh, Vec<LaterPass>)> {
+        if self.passes() == 1 {
+            return Ok((first, Vec::new()));
+        }
+        self.later_passes_with(input, consensus, first, fit_dof, gate, &ImagePlanes::of(self.config(), input)?)
+    }
+
+    /// [`Refiner::later_passes`] with the keyframe's planes given (the first pass's).
+    fn later_passes_with(
+        &self,
+        input: &RefineInput<'_>,
+        consensus: Option<&Consensus>,
+        first: TriMesh,
+        fit_dof: Option<f64>,
+        gate: &GateConfig,
+        planes: &ImagePlanes,
+    ) -> Result<(TriMesh, Vec<LaterPass>)> {
+        let grid = self.config().grid;
+        let along_ray = self.config().offsets == Offsets::AlongRay;
+        let mut mesh = first;
+        let mut later = Vec::with_capacity(self.passes() - 1);
+        for _ in 1..self.passes() {
+            let again = self.refine_with_planes(&RefineInput { initial: &mesh, ..*input }, planes.clone())?;
+            let agreed = match consensus {
+                Some(c) => Some(consensus::combine_mirrored(&mesh, again.mesh(), c.mirrored.clone(), grid, along_ray, &self.consensus)?),
+                None => None,
+            };
+            let (next, report) = gate::gate_fitted(&mesh, consensus::judged(&again, agreed.as_ref()), input.camera, grid, input.sparse, fit_dof, gate)?;
+            later.push(LaterPass { refined: again, consensus: agreed, report });
+            mesh = next;
+        }
+        Ok((mesh, later))
     }
 
     /// The effective number of parameters of the initial mesh fitted with `init` to `input.sparse` (the
@@ -278,16 +397,21 @@ impl Refiner {
     pub fn refine_with_consensus(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<(Refined, Option<Consensus>)> {
         let reduced = tensors::Reduced::of(self.config(), input)?;
         let input = &reduced.as_ref().map_or(*input, |r| r.input(input.initial));
+        self.consensus_pass(input, init, ImagePlanes::of(self.config(), input)?)
+    }
+
+    /// [`Refiner::refine_with_consensus`] of a keyframe at most the working size, given its planes.
+    fn consensus_pass(&self, input: &RefineInput<'_>, init: &InitConfig, planes: ImagePlanes) -> Result<(Refined, Option<Consensus>)> {
         if self.consensus.mode == ConsensusMode::Off {
-            return Ok((self.refine(input)?, None));
+            return Ok((self.refine_with_planes(input, planes)?, None));
         }
         let grid = self.config().grid;
         let mirrored = match self.mirror(input, init) {
             Ok(m) => m,
-            Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine(input)?, None)),
+            Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine_with_planes(input, planes)?, None)),
             Err(e) => return Err(e),
         };
-        let (own, other) = tensors::prepare_with_mirror(self.config(), input, &mirrored.input())?;
+        let (own, other) = tensors::prepare_with_mirror_planes(self.config(), input, &mirrored.input(), planes)?;
         let mut both = self.refined_from(&[*input, mirrored.input()], &[&own, &other])?;
         let mirrored_refined = both.pop().expect("two inputs give two outputs");
         let refined = both.pop().expect("two inputs give two outputs");
@@ -299,6 +423,12 @@ impl Refiner {
     /// The keyframe mirrored left-right, its initial mesh fitted with `init` to the mirrored sparse depths.
     pub fn mirror(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<MirroredKeyframe> {
         MirroredKeyframe::new(input, |camera, sparse| self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh)))
+    }
+
+    /// One keyframe at most the working size refined, given its planes.
+    fn refine_with_planes(&self, input: &RefineInput<'_>, planes: ImagePlanes) -> Result<Refined> {
+        let prepared = tensors::prepare_with_planes(self.config(), input, planes)?;
+        Ok(self.refined_from(std::slice::from_ref(input), &[&prepared])?.pop().expect("one input gives one output"))
     }
 
     /// Refines keyframes in one batch (any mix of cameras; inference batch norms). Deterministic on CPU.

@@ -238,9 +238,27 @@ pub fn prepare_with_mirror(config: &ModelConfig, input: &RefineInput<'_>, mirror
     if input.camera.width.max(input.camera.height) > working_side(config) {
         return Ok((prepare(config, input)?, prepare(config, mirrored)?));
     }
-    let planes = image_planes(config, input)?;
+    prepare_with_mirror_planes(config, input, mirrored, image_planes(config, input)?)
+}
+
+/// [`prepare_with_mirror`] of a keyframe at most [`working_side`], given its planes
+/// ([`ImagePlanes::of`]).
+pub(crate) fn prepare_with_mirror_planes(
+    config: &ModelConfig,
+    input: &RefineInput<'_>,
+    mirrored: &RefineInput<'_>,
+    planes: ImagePlanes,
+) -> Result<(PreparedInput, PreparedInput)> {
     let flipped = planes.mirrored(config, input.camera.width, input.camera.height);
     Ok((prepare_from(config, input, planes)?, prepare_from(config, mirrored, flipped)?))
+}
+
+/// [`prepare`] of a keyframe at most [`working_side`], given its planes ([`ImagePlanes::of`], from the
+/// same keyframe with any initial mesh): what a later refinement pass prepares, its planes from the
+/// first pass's (the RGB, the EDT and the gradients do not depend on the mesh).
+pub(crate) fn prepare_with_planes(config: &ModelConfig, input: &RefineInput<'_>, planes: ImagePlanes) -> Result<PreparedInput> {
+    check_input(config, input)?;
+    prepare_from(config, input, planes)
 }
 
 /// The input's sizes against its camera and the model's grid.
@@ -268,7 +286,8 @@ fn check_input(config: &ModelConfig, input: &RefineInput<'_>) -> Result<()> {
 /// A keyframe's full-resolution backbone planes that do not depend on its initial mesh: RGB, the EDT
 /// of the sparse mask, the luminance gradients, with the rendered-depth plane left zero; `planes * H * W`,
 /// row-major. The residual channel is built at the backbone's resolution after the resampling.
-struct ImagePlanes {
+#[derive(Clone, Debug)]
+pub(crate) struct ImagePlanes {
     data: Vec<f32>,
     planes: usize,
 }
@@ -307,6 +326,16 @@ fn image_planes(config: &ModelConfig, input: &RefineInput<'_>) -> Result<ImagePl
 }
 
 impl ImagePlanes {
+    /// The planes of a keyframe at most [`working_side`] (checked).
+    pub(crate) fn of(config: &ModelConfig, input: &RefineInput<'_>) -> Result<Self> {
+        check_input(config, input)?;
+        let (w, h) = (input.camera.width, input.camera.height);
+        if w.max(h) > working_side(config) {
+            return Err(RefineError::BadInput(format!("a {w} x {h} keyframe's planes: reduce it to at most {} px first", working_side(config))));
+        }
+        image_planes(config, input)
+    }
+
     /// The planes of the keyframe mirrored left-right: every row of every plane reversed, the horizontal
     /// gradient negated (the Sobel x kernel is odd under the mirror, the y kernel even, the EDT of a
     /// mirrored mask the mirrored EDT).

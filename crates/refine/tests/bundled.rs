@@ -188,6 +188,65 @@ fn the_mirror_consensus_combines_the_keyframe_and_its_mirror_image_and_keeps_the
 }
 
 #[test]
+fn a_second_pass_refines_the_first_pass_mesh_and_lowers_l2_on_held_out_keyframes() {
+    // Two passes (the default with the consensus): the first is the one-pass refiner's result to the bit;
+    // the second refines that mesh again, its offsets combined with the first pass's mirrored run and
+    // gated against the first pass's mesh, and on these cross-domain fixtures it lowers the mean l2
+    // further.
+    tch::set_num_threads(2);
+    let two = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
+    assert_eq!(two.passes(), terramesh_refine::DEFAULT_PASSES);
+    assert_eq!(terramesh_refine::DEFAULT_PASSES, 2);
+    let one = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_passes(1).unwrap();
+    assert!(Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_passes(0).is_err());
+    assert!(Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_passes(terramesh_refine::MAX_PASSES + 1).is_err());
+    // With the consensus off the default is one pass; asked for, two.
+    let off = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_consensus(ConsensusConfig::off()).unwrap();
+    assert_eq!(off.passes(), 1);
+    assert_eq!(off.with_passes(2).unwrap().passes(), 2);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("test_data/keyframes");
+    let dataset = Dataset::open(&root, 100.0).unwrap();
+    let init_config = two.config().initialiser.config();
+    let grid = two.config().grid;
+    let along_ray = two.config().offsets == terramesh_refine::Offsets::AlongRay;
+    let (mut l_init, mut l_one, mut l_two, mut n) = (0.0, 0.0, 0.0, 0.0);
+    for seq in dataset.sequences("test").unwrap() {
+        for id in seq.frame_ids().unwrap() {
+            let s = seq.sample(&id, 1000, true).unwrap();
+            let c = s.camera;
+            let meas: Vec<DepthMeasurement> = s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+            let initial = Initializer::new(GridMesh::new(grid, c.width, c.height).unwrap(), c).unwrap().initialize(&meas, &init_config).unwrap().mesh;
+            let mask = s.sparse.mask();
+            let input = RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas };
+            let (a, b) = (one.refine_gated(&input).unwrap(), two.refine_gated(&input).unwrap());
+            assert!(a.later.is_empty() && b.later.len() == 1 && b.passes() == 2);
+            // The first pass is the one-pass result.
+            assert!(a.refined == b.refined && a.report == b.report && a.consensus == b.consensus);
+            // The second: the refiner on the first pass's mesh, judged by the first pass's mirrored run,
+            // gated against the first pass's mesh.
+            let second = &b.later[0];
+            let from = RefineInput { initial: &a.mesh, ..input };
+            assert_eq!(second.refined, two.refine(&from).unwrap());
+            let first_mirrored = a.consensus.as_ref().unwrap().mirrored.clone();
+            let agreed = consensus::combine_mirrored(&a.mesh, second.refined.mesh(), first_mirrored, grid, along_ray, two.consensus()).unwrap();
+            assert_eq!(second.consensus.as_ref(), Some(&agreed));
+            let (gated, report) = terramesh_refine::gate::gate_fitted(&a.mesh, &agreed.mesh, &c, grid, &meas, a.report.fit_dof, two.gate()).unwrap();
+            assert!(gated == b.mesh && report == second.report);
+            assert_eq!(b.kept_per_pass(), vec![a.report.mean_weight(), second.report.mean_weight()]);
+            let l2 = |m: &terramesh_mesh::TriMesh| terramesh_loss::l2(m, &c, &s.depth.depth_m).unwrap().value;
+            l_init += l2(&initial);
+            l_one += l2(&a.mesh);
+            l_two += l2(&b.mesh);
+            n += 1.0;
+        }
+    }
+    let (l_init, l_one, l_two) = (l_init / n, l_one / n, l_two / n);
+    eprintln!("{n} keyframes: initial {l_init:.3} m, one pass {l_one:.3} m, two passes {l_two:.3} m");
+    assert!(n >= 4.0);
+    assert!(l_two < l_one && l_one < l_init, "two passes {l_two:.3} m, one {l_one:.3} m, initial {l_init:.3} m");
+}
+
+#[test]
 fn a_keyframe_without_sparse_depths_is_refined_once_and_left_to_the_gate() {
     // The Python API refines an initial mesh from elsewhere: with no usable sparse depth there is nothing
     // to fit the mirrored keyframe's initial mesh to, so the refiner runs once (no consensus) and the gate,
@@ -207,7 +266,7 @@ fn a_keyframe_without_sparse_depths_is_refined_once_and_left_to_the_gate() {
     for sparse in [&[][..], &outside[..]] {
         let input = RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse };
         let gated = refiner.refine_gated(&input).unwrap();
-        assert!(gated.consensus.is_none());
+        assert!(gated.consensus.is_none() && gated.later.is_empty(), "one pass: a second would have no judge");
         assert_eq!(&gated.mesh, gated.refined.mesh());
     }
     // A depth on the image's left edge stays in the mirrored keyframe (on its right edge).

@@ -770,11 +770,14 @@ fn timings(ours: &SharedRefiner, secs: f64, notes: &mut Vec<String>) -> Result<V
         Ok(())
     })?));
     let mut map = Map::new(MapConfig { resolution_m: 0.2, keep_merged_mesh: false, ..MapConfig::default() })?;
-    let consensus = ours.lock().consensus().mode;
+    let (consensus, passes) = {
+        let r = ours.lock();
+        (r.consensus().mode, r.passes())
+    };
     push(stage(
         "keyframe_total",
         &format!(
-            "whole keyframe: robust init (with its effective number of parameters) + prepare + refine (consensus {consensus}, {} backbone) + gate + map update, CPU",
+            "whole keyframe: robust init (with its effective number of parameters) + prepare + refine (consensus {consensus}, {passes} pass(es), {} backbone) + gate + map update, CPU",
             ours.backbone_precision()
         ),
         // DESIGN.md's whole-keyframe budget (a drone takes a keyframe about every second).
@@ -964,7 +967,7 @@ fn report(r: &Results, columns: &[Column]) -> String {
         let _ = writeln!(o, "## Refiner checks: does it help, does it harm, does it look at the image\n");
         let _ = writeln!(
             o,
-            "Mean l2 (metres) over the split's keyframes with {} {} sparse depths; the shipped (or `--model`) refiner on the robust initial mesh. *Consensus*: the mirror consensus (`--consensus mirror`, the default of every command: the keyframe refined a second time mirrored left-right, offsets kept where the two runs agree; no gate). *Gated*: the do-no-harm gate on the consensus mesh (`--gate per-vertex`, the default of every command; *global*: one decision per keyframe). *Harmed*: the share of keyframes whose l2 is more than 5 % above the initial mesh's. *Black* / *mirrored*: the same keyframe refined (no gate) from an all-black image and from the image mirrored left-right (its content where the sparse depths say nothing of it): a model that uses the image is clearly worse with either. *Transplanted*: the previous keyframe's offsets applied to this one and gated, a refiner that does not see the image it is given; a gate that protects keeps its l2 near the initial mesh's (mean over the keyframes after the first, the initial mesh's over the same in brackets, and the share of them harmed).\n",
+            "Mean l2 (metres) over the split's keyframes with {} {} sparse depths; the shipped (or `--model`) refiner on the robust initial mesh. *Consensus*: the mirror consensus (`--consensus mirror`, the default of every command: the keyframe refined a second time mirrored left-right, offsets kept where the two runs agree; no gate). *Gated*: the do-no-harm gate on the consensus mesh (`--gate per-vertex`, the default of every command; *global*: one decision per keyframe). *Passes*: the default path, the gated mesh refined again from where it is (`--passes`, 2 by default; each later pass judged by the first pass's mirrored run and gated against the mesh it started from); what every command returns. *Harmed*: the share of keyframes whose l2 is more than 5 % above the initial mesh's. *Black* / *mirrored*: the same keyframe refined (no gate) from an all-black image and from the image mirrored left-right (its content where the sparse depths say nothing of it): a model that uses the image is clearly worse with either. *Transplanted*: the previous keyframe's offsets applied to this one and gated, a refiner that does not see the image it is given; a gate that protects keeps its l2 near the initial mesh's (mean over the keyframes after the first, the initial mesh's over the same in brackets, and the share of them harmed).\n",
             c.points,
             if c.noisy { "noisy" } else { "noiseless" }
         );
@@ -974,22 +977,24 @@ fn report(r: &Results, columns: &[Column]) -> String {
                 "`--drop-roofs`: in every keyframe scored, the sparse depths on one roof (a raised patch of nearly equal true depth) were removed first; keyframes without one are left out.\n"
             );
         }
-        let _ = writeln!(o, "| keyframes | n | initial | refined | consensus | gated | gated (global) | offsets kept | harmed: refined / gated / global | right image | black | mirrored | transplanted, gated (initial; harmed) |");
-        let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(o, "| keyframes | n | initial | refined | consensus | gated | gated (global) | passes | offsets kept | harmed: refined / gated / global / passes | right image | black | mirrored | transplanted, gated (initial; harmed) |");
+        let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
         for (label, s) in &c.rows {
             let _ = writeln!(
                 o,
-                "| {label} | {} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.0} % | {:.1} % / {:.1} % / {:.1} % | {:.3} | {:.3} | {:.3} | {} |",
+                "| {label} | {} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.0} % | {:.1} % / {:.1} % / {:.1} % / {:.1} % | {:.3} | {:.3} | {:.3} | {} |",
                 s.keyframes,
                 s.initial,
                 s.refined,
                 if s.consensus.is_finite() { format!("{:.3}", s.consensus) } else { "–".to_string() },
                 s.gated,
                 s.gated_global,
+                s.passes,
                 100.0 * s.kept,
                 100.0 * s.harmed,
                 100.0 * s.harmed_gated,
                 100.0 * s.harmed_gated_global,
+                100.0 * s.harmed_passes,
                 s.refined,
                 s.black,
                 s.mirrored,

@@ -201,6 +201,23 @@ pub struct ModelArgs {
     /// elsewhere and on CUDA; `f32` always; `bf16` always (slow where the CPU emulates it).
     #[arg(long, default_value = "auto", value_name = "P")]
     pub precision: terramesh_refine::ComputePrecision,
+    /// Refinement passes, 1 to 8: after the first, the refiner runs again from the previous pass's gated
+    /// mesh (one more forward each; the first pass's mirrored run judges every pass's offsets, and each
+    /// pass's offsets pass the gate against the mesh they started from) [default: 2 with the mirror
+    /// consensus, chosen with the bundled model on generated cross-domain keyframes at 256 and 512 px:
+    /// 0.3-6.7 % lower l2 than one pass on every test split; 1 with `--consensus off`, where a second pass
+    /// had no judge of its moves and lost at 256 px; docs/MODEL.md "Refining twice"].
+    #[arg(long, value_name = "N", value_parser = parse_passes)]
+    pub passes: Option<usize>,
+}
+
+/// `--passes`: 1 to `terramesh_refine::MAX_PASSES`.
+fn parse_passes(s: &str) -> std::result::Result<usize, String> {
+    let max = terramesh_refine::MAX_PASSES;
+    match s.parse::<usize>() {
+        Ok(n) if (1..=max).contains(&n) => Ok(n),
+        _ => Err(format!("must be a whole number from 1 to {max}")),
+    }
 }
 
 /// `--device` values.
@@ -240,6 +257,7 @@ impl ModelArgs {
             gate_tolerance: self.gate_tolerance,
             consensus: self.consensus,
             precision: self.precision,
+            passes: self.passes,
         }
     }
 

@@ -279,6 +279,19 @@ fn reconstruct_with_an_image_refines_with_the_bundled_model() {
     assert_eq!(o.status.code(), Some(2), "clap refuses an unknown value");
     assert!(String::from_utf8_lossy(&o.stderr).contains("auto, f32, bf16"), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(!bad.exists());
+    // The passes: two by default (the note says what the second kept), one another mesh; 0 is refused.
+    let stderr = String::from_utf8_lossy(&o32.stderr).to_string();
+    assert!(stderr.contains("1 more pass(es), gate kept"), "{stderr}");
+    let (o, once) = gated(&["--passes", "1"], "n-1.ply");
+    assert!(o.status.success() && !String::from_utf8_lossy(&o.stderr).contains("more pass"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ne!(read(&default), read(&once));
+    let (o, twice) = gated(&["--passes", "2"], "n-2.ply");
+    assert!(o.status.success());
+    assert_eq!(read(&default), read(&twice));
+    let (o, bad) = gated(&["--passes", "0"], "n-0.ply");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("from 1 to 8"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!bad.exists());
 }
 
 /// Every error names its cause once: no library message repeats the error it wraps, and the CLI's
@@ -351,7 +364,7 @@ fn bench_drop_roofs_scores_keyframes_that_lost_a_roof() {
     let (dropped, md) = run("dropped", &["--drop-roofs"]);
     assert_eq!((plain["dropped_roofs"].as_bool(), dropped["dropped_roofs"].as_bool()), (Some(false), Some(true)));
     assert!(md.contains("`--drop-roofs`"), "{md}");
-    assert!(md.contains("transplanted, gated (initial; harmed)") && md.contains("| refined | consensus | gated |"), "{md}");
+    assert!(md.contains("transplanted, gated (initial; harmed)") && md.contains("| refined | consensus | gated | gated (global) | passes |"), "{md}");
     let (p, d) = (all(&plain), all(&dropped));
     // The mirror consensus by default; `--consensus off` gates the refiner's own mesh (the same refined
     // column, no consensus column, another gated one).
@@ -361,6 +374,9 @@ fn bench_drop_roofs_scores_keyframes_that_lost_a_roof() {
     assert!(single_md.contains("| – |"), "{single_md}");
     assert_eq!(p["refined"], q["refined"]);
     assert_ne!(p["gated"], q["gated"]);
+    // The default path's column: two passes with the consensus, one (the gated column) without.
+    assert!(p["passes"].as_f64().is_some_and(|x| x > 0.0) && p["passes"] != p["gated"], "{p}");
+    assert_eq!(q["passes"], q["gated"]);
     // The transplant check: every keyframe after the first carries the previous one's offsets.
     assert_eq!(p["transplant_keyframes"].as_u64().unwrap() + 1, p["keyframes"].as_u64().unwrap(), "{p}");
     assert!(p["transplanted"].as_f64().unwrap() > 0.0 && p["transplant_initial"].as_f64().unwrap() > 0.0, "{p}");

@@ -70,7 +70,8 @@ class Refiner:
     None for the default 1), as every terramesh command's does, after the mirror consensus
     (consensus="mirror": each keyframe also refined mirrored left-right, offsets kept where the two runs
     agree, about twice the time; "off": one forward). precision: the backbone's arithmetic, "auto" (bfloat16
-    on a CPU with native bfloat16, else f32), "f32" or "bf16"."""
+    on a CPU with native bfloat16, else f32), "f32" or "bf16". passes: refinement passes, 1 to 8 (None: 2 with the consensus, 1 without);
+    after the first the refiner runs again from the previous pass's gated mesh, one more forward each."""
 
     def __init__(
         self,
@@ -80,10 +81,14 @@ class Refiner:
         gate_tolerance: float | None = None,
         consensus: Literal["mirror", "off"] = "mirror",
         precision: Literal["auto", "f32", "bf16"] = "auto",
+        passes: int | None = None,
     ) -> None: ...
     @property
     def grid(self) -> int:
         """Grid vertices per side of the meshes this model refines."""
+    @property
+    def passes(self) -> int:
+        """Refinement passes refine runs."""
     @property
     def backbone_precision(self) -> Literal["f32", "bf16"]:
         """The arithmetic the backbone runs in (what precision resolved to)."""
@@ -91,10 +96,12 @@ class Refiner:
         """rgb (H, W, 3) uint8, sparse (H, W) float64 metres or (N, 3) points (u, v, depth_m), V (grid**2, 3)
         float64 -> V (grid**2, 3) float64."""
     def refine_with_report(self, rgb: U8, sparse: F64, camera: Camera, v: F64) -> tuple[F64, dict[str, Any]]:
-        """refine's V and what decided it: {"ungated": V the gate judged, "gate": {mode, points, sigma,
-        cost_initial, cost_refined, allowance, fit_dof, global_weight, weights (grid**2,), mean_weight,
-        local_vertices, summary}, "consensus": None or {weights (grid**2,), mean_weight,
-        mean_disagreement_m, mean_move_m, summary}}; V = V0 + gate["weights"][:, None] * (ungated - V0)."""
+        """refine's V and what decided it, of the first pass: {"ungated": V the gate judged, "gate": {mode,
+        points, sigma, cost_initial, cost_refined, allowance, fit_dof, global_weight, weights (grid**2,),
+        mean_weight, local_vertices, summary}, "consensus": None or {weights (grid**2,), mean_weight,
+        mean_disagreement_m, mean_move_m, summary}, "passes": [{kept, weights, consensus_kept, ungated}] per
+        pass}; the first pass gives V0 + gate["weights"][:, None] * (ungated - V0) (V with passes=1), pass k
+        V_k = V_(k-1) + weights[:, None] * (ungated - V_(k-1)), the last one V."""
 
 class Map:
     """The global map: keyframe meshes fused into a tiled DSM with variance."""
