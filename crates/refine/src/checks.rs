@@ -89,11 +89,14 @@ pub fn check_keyframe_after(
     let gated = |mode| gate::gate_fitted(input.initial, judged, input.camera, grid, input.sparse, fit_dof, &GateConfig { mode, ..*gate_config });
     let (per_vertex, report) = gated(GateMode::PerVertex)?;
     let (global, _) = gated(GateMode::Global)?;
+    let gated_l2 = l2(&per_vertex, input, depth_m)?;
     let passes = if refiner.passes() > 1 {
-        let (last, _) = refiner.later_passes(input, consensus.as_ref(), per_vertex.clone(), fit_dof, &GateConfig { mode: GateMode::PerVertex, ..*gate_config })?;
+        let planes = crate::tensors::ImagePlanes::of(refiner.config(), input)?;
+        let later_gate = GateConfig { mode: GateMode::PerVertex, ..*gate_config };
+        let (last, _) = refiner.later_passes(input, consensus.as_ref(), per_vertex, fit_dof, &later_gate, &planes)?;
         l2(&last, input, depth_m)?
     } else {
-        f64::NAN
+        gated_l2
     };
     let black = vec![[0u8; 3]; input.rgb.len()];
     let mirrored = crate::consensus::MIRROR.image(input.rgb, input.camera.width, input.camera.height);
@@ -106,9 +109,9 @@ pub fn check_keyframe_after(
             Some(c) => l2(&c.mesh, input, depth_m)?,
             None => f64::NAN,
         },
-        gated: l2(&per_vertex, input, depth_m)?,
+        gated: gated_l2,
         gated_global: l2(&global, input, depth_m)?,
-        passes: if passes.is_nan() { l2(&per_vertex, input, depth_m)? } else { passes },
+        passes,
         black: l2(black_mesh.mesh(), input, depth_m)?,
         mirrored: l2(mirrored_mesh.mesh(), input, depth_m)?,
         kept: report.mean_weight(),

@@ -313,33 +313,18 @@ impl Refiner {
         // and nothing for the gate to judge by: a later pass would have no judge at all; one pass.
         let judged_later = later_planes.filter(|_| consensus.is_some() || self.consensus.mode == ConsensusMode::Off);
         let (mesh, later) = match judged_later {
-            Some(planes) => self.later_passes_with(input, consensus.as_ref(), first, fit_dof, &self.gate, &planes)?,
+            Some(planes) => self.later_passes(input, consensus.as_ref(), first, fit_dof, &self.gate, &planes)?,
             None => (first, Vec::new()),
         };
         Ok(Gated { refined, consensus, mesh, report, later })
     }
 
     /// The passes after the first ([`Refiner::passes`] - 1 of them) from `first`, the first pass's gated
-    /// mesh of `input` (reduced to the working size already, as [`Refiner::refine_gated_fitted`] does):
-    /// each refines the previous pass's mesh, takes the consensus with the first pass's mirrored run
-    /// (`consensus`; `None` with the consensus off) and passes `gate` against the mesh it started from.
-    /// Returns the last mesh and the passes.
-    pub fn later_passes(
-        &self,
-        input: &RefineInput<'_>,
-        consensus: Option<&Consensus>,
-        first: TriMesh,
-        fit_dof: Option<f64>,
-        gate: &GateConfig,
-    ) -> Result<(TriMesh, Vec<LaterPass>)> {
-        if self.passes() == 1 {
-            return Ok((first, Vec::new()));
-        }
-        self.later_passes_with(input, consensus, first, fit_dof, gate, &ImagePlanes::of(self.config(), input)?)
-    }
-
-    /// [`Refiner::later_passes`] with the keyframe's planes given (the first pass's).
-    fn later_passes_with(
+    /// mesh of `input` (reduced to the working size already, as [`Refiner::refine_gated_fitted`] does),
+    /// with the keyframe's planes (the first pass's): each refines the previous pass's mesh, takes the
+    /// consensus with the first pass's mirrored run (`consensus`; `None` with the consensus off) and
+    /// passes `gate` against the mesh it started from. Returns the last mesh and the passes.
+    pub(crate) fn later_passes(
         &self,
         input: &RefineInput<'_>,
         consensus: Option<&Consensus>,
