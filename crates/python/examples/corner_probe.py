@@ -94,7 +94,7 @@ def arguments(doc):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--points", type=int, default=1000)
     ap.add_argument("--colmap-points", type=int, help="the dataset's Pcds_N to read [default: --points]")
-    ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error")
+    ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error, and the dataset's noiseless points")
     ap.add_argument("--depth-scale", type=float, default=100.0)
     ap.add_argument("--passes", type=int, help="the refiner's passes [default: the library's, 2]")
     return ap
@@ -107,7 +107,8 @@ def main():
     rows = []
     for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
         for fid in seq.ids():
-            kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=True)
+            # With --exact the dataset's points are its noiseless ones too (the ground truth at COLMAP's pixels).
+            kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=not args.exact)
             rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
             sparse = corner_depths(rgb, depth, args.points, rng, args.exact)
             if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:

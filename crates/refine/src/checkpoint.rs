@@ -52,6 +52,10 @@ pub struct TrainingInfo {
     /// The augmentation its training keyframes were drawn with; absent in older records.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub augment: Option<crate::augment::AugmentConfig>,
+    /// The share of training keyframes that started from the model's own refinement
+    /// ([`crate::train::TrainConfig::unroll`]); absent in older records and in runs without unrolling.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unroll: Option<f64>,
     /// Loss weights [w2, w3, wV, wE].
     pub weights: [f64; 4],
     /// Sparse points per keyframe, and whether they were the noisy ones.

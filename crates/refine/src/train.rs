@@ -71,7 +71,18 @@ pub struct TrainConfig {
     /// drawn from `seed`. Its model config must equal `model`. A resumed run continues from its own state.
     #[serde(default)]
     pub init_from: Option<PathBuf>,
+    /// Unrolled refinement passes: the share (0-1) of each step's training keyframes that start from the
+    /// model's own refinement of their initial mesh (its current weights, no gradient), moved a random
+    /// part of the way ([`UNROLL_BLEND_MIN`] to all of it, as the gate keeps part of each pass), instead of
+    /// from the initial mesh: what a later inference pass ([`Refiner::with_passes`]) feeds it. 0 (absent in
+    /// older training states): every keyframe from its initial mesh, the paper's training.
+    #[serde(default)]
+    pub unroll: f64,
 }
+
+/// The least share of its own first-pass offsets an unrolled training keyframe ([`TrainConfig::unroll`])
+/// starts from; each keyframe draws its share uniformly from this to 1.
+pub const UNROLL_BLEND_MIN: f64 = 0.5;
 
 impl TrainConfig {
     /// The paper's schedule: 512 px, 200 epochs, batch 8 (for a GPU).
@@ -95,6 +106,7 @@ impl TrainConfig {
             relative_loss: true,
             augment: AugmentConfig::default(),
             init_from: None,
+            unroll: 0.0,
         }
     }
 
@@ -152,6 +164,9 @@ impl TrainConfig {
         }
         if !(self.lr.is_finite() && self.lr > 0.0 && self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
             return Err(RefineError::bad("lr / plateau_factor", self.lr, "lr > 0 and 0 < plateau_factor < 1"));
+        }
+        if !(0.0..=1.0).contains(&self.unroll) {
+            return Err(RefineError::bad("unroll", self.unroll, "a share from 0 to 1"));
         }
         Ok(())
     }
@@ -455,17 +470,78 @@ pub fn prepare_sample(
     initialisers: &mut HashMap<CameraKey, Initializer>,
 ) -> Result<TrainSample> {
     let initial = initial_mesh(model, sample, initialisers)?;
+    let target = PointCloud::from_depth(&sample.depth.depth_m, &sample.camera, &PseudoGtOptions::default())?;
+    prepare_from_mesh(model, sample, initial, Arc::new(target))
+}
+
+/// Prepares one dataset keyframe to be refined from `mesh` (its initial mesh, or a refinement of it)
+/// and scored against `target`.
+fn prepare_from_mesh(model: &ModelConfig, sample: &Sample, mesh: TriMesh, target: Arc<PointCloud>) -> Result<TrainSample> {
     let mask = sample.sparse.mask();
     let sparse: Vec<Measurement> = sample.sparse.points.iter().map(|p| Measurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
-    let input = RefineInput { camera: &sample.camera, rgb: &sample.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &sparse };
+    let input = RefineInput { camera: &sample.camera, rgb: &sample.rgb.pixels, initial: &mesh, sparse_mask: &mask, sparse: &sparse };
     let prepared = tensors::prepare(model, &input)?;
-    let target = PointCloud::from_depth(&sample.depth.depth_m, &sample.camera, &PseudoGtOptions::default())?;
     Ok(TrainSample {
         name: format!("{}/{}/{}", sample.split, sample.sequence, sample.frame_id),
         prepared,
-        truth: Truth { camera: sample.camera, gt_depth_m: sample.depth.depth_m.clone(), target: Arc::new(target), initial },
+        truth: Truth { camera: sample.camera, gt_depth_m: sample.depth.depth_m.clone(), target, initial: mesh },
         source: None,
     })
+}
+
+/// A number in [0, 1) from a seed (the top 53 bits of one more mixing round).
+fn unit(seed: u64) -> f64 {
+    let x = (seed ^ (seed >> 31)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((x ^ (x >> 32)) >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Unrolled passes ([`TrainConfig::unroll`]): the keyframes of a step drawn to start from the model's
+/// own refinement, refined by it (inference mode, current weights) and prepared again from a share of
+/// that refinement; the others `None`. A draw of the run's seed and the position only, so that a resumed
+/// run unrolls what the uninterrupted one did (from the same weights).
+fn unrolled_batch(
+    config: &TrainConfig,
+    refiner: &Refiner,
+    samples: &[&TrainSample],
+    sources: &[Arc<Sample>],
+    epoch: usize,
+    step: usize,
+) -> Result<Vec<Option<TrainSample>>> {
+    let drawn: Vec<Option<f64>> = (0..samples.len())
+        .map(|k| {
+            let seed = augment_seed(config.seed ^ 0x5EC0_4D9A_55E5_0001, epoch, step, k);
+            (unit(seed) < config.unroll).then(|| UNROLL_BLEND_MIN + (1.0 - UNROLL_BLEND_MIN) * unit(seed ^ 0x00FF_A5A5_1234_5678))
+        })
+        .collect();
+    let chosen: Vec<usize> = (0..samples.len()).filter(|&k| drawn[k].is_some()).collect();
+    let mut out: Vec<Option<TrainSample>> = (0..samples.len()).map(|_| None).collect();
+    if chosen.is_empty() {
+        return Ok(out);
+    }
+    let prepared: Vec<&PreparedInput> = chosen.iter().map(|&k| &samples[k].prepared).collect();
+    let refined = refiner.forward_prepared(&prepared)?;
+    let meshes: Vec<(usize, TriMesh)> = chosen
+        .iter()
+        .zip(refined)
+        .map(|(&k, stages)| {
+            let share = drawn[k].expect("chosen keyframes drew a share");
+            let start = &samples[k].truth.initial;
+            let last = stages.last().expect("at least one stage");
+            let moved = start.vertices.iter().zip(last).map(|(a, b)| *a + share * (*b - *a)).collect();
+            Ok((k, TriMesh::new(moved, start.faces.clone())?))
+        })
+        .collect::<Result<_>>()?;
+    // The samples hold tensors, which may not be shared across threads: hand the workers plain data.
+    let jobs: Vec<(usize, TriMesh, Arc<PointCloud>)> =
+        meshes.into_iter().map(|(k, mesh)| (k, mesh, samples[k].truth.target.clone())).collect();
+    let again: Vec<(usize, TrainSample)> = jobs
+        .into_par_iter()
+        .map(|(k, mesh, target)| Ok((k, prepare_from_mesh(&config.model, &sources[k], mesh, target)?)))
+        .collect::<Result<_>>()?;
+    for (k, sample) in again {
+        out[k] = Some(sample);
+    }
+    Ok(out)
 }
 
 /// The seed of the augmentation of the `k`-th keyframe of step `step` of epoch `epoch`: a function of the
@@ -505,10 +581,12 @@ fn augmented_batch(config: &TrainConfig, train_set: &[TrainSample], idx: &[usize
         .enumerate()
         .map(|(k, source)| {
             let sample = config.augment.apply(source, augment_seed(config.seed, epoch, step, k))?;
-            AUGMENT_INITIALISERS.with(|cell| {
+            let prepared = AUGMENT_INITIALISERS.with(|cell| {
                 let mut all = cell.borrow_mut();
                 prepare_sample(&config.model, &sample, all.entry(config.model.grid).or_default())
-            })
+            })?;
+            // The augmented keyframe is what an unrolled pass prepares again.
+            Ok(prepared.with_source(sample))
         })
         .collect()
 }
@@ -775,8 +853,29 @@ pub fn train(
             } else {
                 Vec::new()
             };
-            let samples: Vec<&TrainSample> =
+            let mut samples: Vec<&TrainSample> =
                 if config.augment.enabled { augmented.iter().collect() } else { idx.iter().map(|&i| &train_set[i]).collect() };
+            let unrolled: Vec<Option<TrainSample>> = if config.unroll > 0.0 {
+                let sources = samples
+                    .iter()
+                    .map(|s| {
+                        s.source.clone().ok_or_else(|| {
+                            RefineError::BadInput(format!(
+                                "{}: unrolled training needs each keyframe's dataset sample (load the split with keep_source)",
+                                s.name
+                            ))
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                unrolled_batch(config, &refiner, &samples, &sources, epoch, step)?
+            } else {
+                Vec::new()
+            };
+            for (slot, again) in samples.iter_mut().zip(&unrolled) {
+                if let Some(again) = again {
+                    *slot = again;
+                }
+            }
             let batch = Batch::stack(&samples.iter().map(|s| &s.prepared).collect::<Vec<_>>(), device)?;
             adam.zero_grad();
             let stages = refiner.net().forward(&batch, true)?;
@@ -826,6 +925,7 @@ pub fn train(
             git_modified: options.git_modified,
             lr: Some(config.lr),
             augment: config.augment.enabled.then_some(config.augment),
+            unroll: (config.unroll > 0.0).then_some(config.unroll),
             weights: config.weights,
             sparse_points: config.sparse_points,
             noisy: config.noisy,

@@ -233,3 +233,74 @@ fn fine_tuning_starts_from_the_checkpoint_it_is_given() {
     let lineage = resumed.training().and_then(|t| t.fine_tuned_from.as_deref()).expect("lineage recorded");
     assert_eq!(lineage.epochs, 2, "the lineage of the replaced file ({} epochs), not the parent's", lineage.epochs);
 }
+
+/// Unrolled passes (`unroll`): a model overfitted to one keyframe overshoots when it refines its own
+/// output again (its second pass worse than its first); fine-tuned with every step starting from its own
+/// refinement, its second pass improves on its first and beats the second pass of as many plain
+/// fine-tuning steps. The run records its share and resumes to the same weights.
+#[test]
+fn unrolled_training_learns_to_refine_its_own_output_and_resumes() {
+    tch::set_num_threads(2);
+    let model = small_model();
+    let s = common::sample(0, 8, 12, 22, 40);
+    let mut cache = std::collections::HashMap::new();
+    let samples: Vec<_> = (0..20)
+        .map(|_| terramesh_refine::train::prepare_sample(&model, &s, &mut cache).unwrap().with_source(s.clone()))
+        .collect();
+    let one = &samples[..1];
+    let mask = s.sparse.mask();
+    let sparse: Vec<_> =
+        s.sparse.points.iter().map(|p| terramesh_init::DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+    // Trains `cfg` and returns the run and the l2 of one pass and of two (the second refining the first's mesh).
+    let run = |cfg: &TrainConfig| -> (tempfile::TempDir, f64, f64) {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir(dir.path().to_path_buf());
+        assert!(train(cfg, &samples, one, &run, Device::Cpu, &RunOptions::default(), &Silent).unwrap().finished);
+        let refiner = terramesh_refine::Refiner::load(&run.last(), Device::Cpu).unwrap();
+        assert_eq!(refiner.training().unwrap().unroll, (cfg.unroll > 0.0).then_some(cfg.unroll));
+        let refine = |mesh: &terramesh_mesh::TriMesh| {
+            let input =
+                terramesh_refine::RefineInput { camera: &s.camera, rgb: &s.rgb.pixels, initial: mesh, sparse_mask: &mask, sparse: &sparse };
+            refiner.refine(&input).unwrap().mesh().clone()
+        };
+        let first = refine(&one[0].truth.initial);
+        let second = refine(&first);
+        (dir, score(one, &[first]).unwrap().l2, score(one, &[second]).unwrap().l2)
+    };
+    let initial = score(one, &[one[0].truth.initial.clone()]).unwrap().l2;
+    let base = TrainConfig { epochs: 2, batch_size: 1, lr: 3e-3, plateau_patience: 1000, state_every_steps: 1000, ..config() };
+    let (parent, parent_1, parent_2) = run(&base);
+    let tune = TrainConfig { epochs: 1, lr: 1e-3, init_from: Some(RunDir(parent.path().to_path_buf()).last()), ..base.clone() };
+    let (_, plain_1, plain_2) = run(&tune);
+    let unrolled = TrainConfig { unroll: 1.0, ..tune.clone() };
+    let (_, unrolled_1, unrolled_2) = run(&unrolled);
+    eprintln!(
+        "initial {initial:.3}; parent {parent_1:.3} / {parent_2:.3}; plain {plain_1:.3} / {plain_2:.3}; unrolled {unrolled_1:.3} / {unrolled_2:.3}"
+    );
+    assert!(parent_2 > parent_1, "the parent's second pass was to overshoot: {parent_1} -> {parent_2}");
+    assert!(unrolled_2 < plain_2, "two passes: unrolled {unrolled_2} against plain {plain_2}");
+    assert!(unrolled_2 < unrolled_1, "the unrolled model's second pass was to improve on its first: {unrolled_1} -> {unrolled_2}");
+    assert!(unrolled_2 < parent_2, "two passes: unrolled {unrolled_2} against the parent's {parent_2}");
+
+    // Killed after 3 steps and resumed: the uninterrupted run's weights (the unrolled keyframes are drawn
+    // from the position and refined with the restored weights).
+    let short = TrainConfig { state_every_steps: 1, unroll: 0.5, ..tune };
+    let few = &samples[..6];
+    let a = tempfile::tempdir().unwrap();
+    assert!(train(&short, few, one, &RunDir(a.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap().finished);
+    let b = tempfile::tempdir().unwrap();
+    let run = RunDir(b.path().to_path_buf());
+    let stop = RunOptions { stop_after_steps: Some(3), ..Default::default() };
+    assert!(!train(&short, few, one, &run, Device::Cpu, &stop, &Silent).unwrap().finished);
+    assert!(train(&short, few, one, &run, Device::Cpu, &RunOptions { resume: true, ..Default::default() }, &Silent).unwrap().finished);
+    let wa = std::fs::read(a.path().join("last.safetensors")).unwrap();
+    let wb = std::fs::read(b.path().join("last.safetensors")).unwrap();
+    assert!(wa == wb, "a resumed unrolled run differs from the uninterrupted one");
+    // Keyframes without their dataset sample cannot be prepared again: a clear error; a share outside
+    // 0-1 is refused.
+    let plain = train_samples(&model, 2);
+    let c = tempfile::tempdir().unwrap();
+    let err = train(&short, &plain, one, &RunDir(c.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
+    assert!(err.to_string().contains("keep_source"), "{err}");
+    assert!(TrainConfig { unroll: 1.5, ..base }.validate().is_err());
+}

@@ -135,6 +135,12 @@ pub struct TrainArgs {
     /// real SfM loses glass and untextured roofs) [default: 0.3].
     #[arg(long, value_name = "P")]
     structure_dropout: Option<f64>,
+    /// Unrolled refinement passes: the share (0-1) of each step's keyframes that the model first refines
+    /// itself (current weights, no gradient; half to all of its move kept) and then learns to refine
+    /// from, as the default two-pass inference feeds it its own gated mesh [default: 0, every keyframe
+    /// from its initial mesh].
+    #[arg(long, value_name = "SHARE")]
+    unroll: Option<f64>,
 }
 
 /// `on` / `off`.
@@ -284,6 +290,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if let Some(r) = &a.noise_range {
         (config.augment.sparse.noise_scale_min, config.augment.sparse.noise_scale_max) = range(r, "--noise-range")?;
     }
+    if let Some(u) = a.unroll {
+        config.unroll = u;
+    }
     config.init_from = a.init_from.as_ref().map(|m| {
         if m.as_os_str() == "bundled" { terramesh_refine::bundled_model() } else { m.clone() }
     });
@@ -330,7 +339,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         if config.augment.enabled { "on" } else { "off" },
         a.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(" + ")
     );
-    let train_set = load_split_with(&train_roots, "train", &config, config.max_train_frames, config.augment.enabled, &bars)?;
+    let train_set = load_split_with(&train_roots, "train", &config, config.max_train_frames, config.augment.enabled || config.unroll > 0.0, &bars)?;
     let val_set = load_split(&val_roots, &val_split, &config, config.max_val_frames, &bars)?;
     eprintln!("{} training and {} validation keyframes (checkpoints chosen on `{val_split}`)", train_set.len(), val_set.len());
     let run = RunDir(a.out.clone());
