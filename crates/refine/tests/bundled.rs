@@ -24,12 +24,13 @@ fn bundled_model_refines_held_out_keyframes_below_their_initial_l2() {
     }
     let info = refiner.training().expect("the bundled model records its training");
     assert!(info.noisy && info.sparse_points == 1000, "{info:?}");
-    // Its record says how it was trained (augmentation, rate); the records it was fine-tuned from, written
-    // before those fields existed, still read.
+    // Its record says how it was trained (augmentation, rate); the records it was fine-tuned from, down to
+    // those written before these fields existed, still read.
     let augment = info.augment.expect("the bundled model records its augmentation");
     assert!(augment.enabled && augment.photometric.sharpen_p > 0.0 && info.lr.is_some(), "{info:?}");
-    let parent = info.fine_tuned_from.as_deref().expect("the bundled model is a fine-tuning");
-    assert!(parent.augment.is_none() && parent.lr.is_none(), "{parent:?}");
+    assert!(info.fine_tuned_from.is_some(), "the bundled model is a fine-tuning");
+    let lineage: Vec<_> = std::iter::successors(info.fine_tuned_from.as_deref(), |t| t.fine_tuned_from.as_deref()).collect();
+    assert!(lineage.iter().any(|t| t.augment.is_none() && t.lr.is_none()), "an older record among {}", lineage.len());
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("test_data/keyframes");
     let dataset = Dataset::open(&root, 100.0).unwrap();
     let mut cache = HashMap::new();
