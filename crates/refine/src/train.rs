@@ -191,6 +191,17 @@ impl TrainSample {
     pub fn with_source(self, source: Sample) -> Self {
         Self { source: Some(Arc::new(source)), ..self }
     }
+
+    /// The dataset keyframe it was prepared from, which `training` (augmented, unrolled) prepares again;
+    /// an error naming keep_source when it was not kept.
+    fn dataset_source(&self, training: &str) -> Result<Arc<Sample>> {
+        self.source.clone().ok_or_else(|| {
+            RefineError::BadInput(format!(
+                "{}: {training} training needs each keyframe's dataset sample (load the split with keep_source)",
+                self.name
+            ))
+        })
+    }
 }
 
 /// The ground truth of one keyframe and its initial mesh.
@@ -503,10 +514,10 @@ fn unrolled_batch(
     config: &TrainConfig,
     refiner: &Refiner,
     samples: &[&TrainSample],
-    sources: &[Arc<Sample>],
     epoch: usize,
     step: usize,
 ) -> Result<Vec<Option<TrainSample>>> {
+    let sources = samples.iter().map(|s| s.dataset_source("unrolled")).collect::<Result<Vec<_>>>()?;
     let drawn: Vec<Option<f64>> = (0..samples.len())
         .map(|k| {
             let seed = augment_seed(config.seed ^ 0x5EC0_4D9A_55E5_0001, epoch, step, k);
@@ -565,17 +576,7 @@ thread_local! {
 /// Augmented copies of the training keyframes `idx`, prepared in parallel.
 fn augmented_batch(config: &TrainConfig, train_set: &[TrainSample], idx: &[usize], epoch: usize, step: usize) -> Result<Vec<TrainSample>> {
     // The dataset samples only: a prepared sample's tensors stay on this thread.
-    let sources: Vec<Arc<Sample>> = idx
-        .iter()
-        .map(|&i| {
-            train_set[i].source.clone().ok_or_else(|| {
-                RefineError::BadInput(format!(
-                    "{}: augmented training needs each keyframe's dataset sample (load the split with keep_source)",
-                    train_set[i].name
-                ))
-            })
-        })
-        .collect::<Result<_>>()?;
+    let sources: Vec<Arc<Sample>> = idx.iter().map(|&i| train_set[i].dataset_source("augmented")).collect::<Result<_>>()?;
     sources
         .par_iter()
         .enumerate()
@@ -856,18 +857,7 @@ pub fn train(
             let mut samples: Vec<&TrainSample> =
                 if config.augment.enabled { augmented.iter().collect() } else { idx.iter().map(|&i| &train_set[i]).collect() };
             let unrolled: Vec<Option<TrainSample>> = if config.unroll > 0.0 {
-                let sources = samples
-                    .iter()
-                    .map(|s| {
-                        s.source.clone().ok_or_else(|| {
-                            RefineError::BadInput(format!(
-                                "{}: unrolled training needs each keyframe's dataset sample (load the split with keep_source)",
-                                s.name
-                            ))
-                        })
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                unrolled_batch(config, &refiner, &samples, &sources, epoch, step)?
+                unrolled_batch(config, &refiner, &samples, epoch, step)?
             } else {
                 Vec::new()
             };
