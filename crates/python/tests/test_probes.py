@@ -96,3 +96,48 @@ def test_the_image_changes_move_the_statistics_the_way_they_are_named():
     # The tone curve keeps hue: channel ratios of a lit pixel stay.
     p, q = rgb[10, 10].astype(float), out["shadow"][10, 10].astype(float)
     assert q[1] / q[0] == pytest.approx(p[1] / p[0], abs=0.03)
+
+
+def test_a_corner_copy_of_a_dataset_holds_the_corner_depths_and_reads_back(data, tmp_path):
+    """corner_dataset.py: the same keyframes (linked), sparse depths at the image's strongest corners, exact
+    in Pcds_N_gt and with the probe's SfM-like errors in Pcds_N, the smaller sizes the strongest of the
+    larger; the same bytes from a second run with the seed, nothing rewritten when resumed."""
+    import subprocess
+
+    import terramesh as tm
+
+    script = Path(__file__).resolve().parents[1] / "examples" / "corner_dataset.py"
+    run = lambda dst: subprocess.run([sys.executable, str(script), str(data.root), str(dst), "--splits", "test", "--seed", "3"],
+                                     capture_output=True, text=True, check=True)
+    a, b = tmp_path / "a", tmp_path / "b"
+    run(a)
+    run(b)
+    seqs = tm.Dataset(str(a), data.scale).sequences("test")
+    assert len(seqs) == len(data.sequences)
+    rels = []
+    for seq, src in zip(seqs, data.sequences):
+        assert (a / "test" / src.name / "Images").resolve() == (src / "Images").resolve()
+        for fid in seq.ids():
+            exact = {n: seq.keyframe(fid, points=n, noisy=False) for n in (500, 1000)}
+            noisy = seq.keyframe(fid, points=500, noisy=True)
+            rgb, depth = exact[500]["rgb"], exact[500]["depth"]
+            want = [(r, c) for r, c in cp.corners(rgb, 500) if depth[r, c] > 0]
+            got = set(zip(*np.nonzero(exact[500]["sparse"])))
+            assert got == set(want) and len(want) > 20
+            assert got <= set(zip(*np.nonzero(exact[1000]["sparse"])))
+            rows, cols = np.array(want).T
+            assert np.allclose(exact[500]["sparse"][rows, cols], depth[rows, cols], atol=1.0 / data.scale)
+            assert set(zip(*np.nonzero(noisy["sparse"]))) == got
+            rels.append(noisy["sparse"][rows, cols] / depth[rows, cols] - 1.0)
+            for n in (500, 1000, 2000):
+                for kind in ("", "_gt"):
+                    rel = f"test/{src.name}/Pcds_{n}{kind}/{fid}.png"
+                    assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    rel = np.concatenate(rels)
+    # Between the bands' extremes (7-28 % outliers; inlier medians 0.21-1.5 %).
+    outliers = np.abs(rel) > 0.05
+    assert 0.05 < np.mean(outliers) < 0.35
+    assert 0.0015 < np.median(np.abs(rel[~outliers])) < 0.016
+    stamp = {p: p.stat().st_mtime_ns for p in a.rglob("*.png") if "Pcds_" in str(p)}
+    run(a)
+    assert {p: p.stat().st_mtime_ns for p in stamp} == stamp, "a complete copy is kept"

@@ -65,6 +65,20 @@ pub struct TrainingInfo {
     /// The checkpoint whose weights this training started from (fine-tuning), with its own record.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fine_tuned_from: Option<Box<TrainingInfo>>,
+    /// A weight-space average ([`average`]): every checkpoint averaged, with its share; empty for a
+    /// trained checkpoint (and absent from its JSON). The rest of an averaged record is its first
+    /// member's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub averaged: Vec<AveragedMember>,
+}
+
+/// One checkpoint of a weight-space average ([`TrainingInfo::averaged`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct AveragedMember {
+    /// Its share of the average (the shares sum to 1).
+    pub share: f64,
+    /// How it was trained, when its checkpoint recorded it.
+    pub training: Option<TrainingInfo>,
 }
 
 /// The JSON half of a checkpoint.
@@ -153,6 +167,73 @@ pub fn load_into(vs: &VarStore, mut file: BTreeMap<String, Tensor>, path: &Path)
         return Err(bad(format!("unexpected tensor `{extra}` (a checkpoint of another model?)")));
     }
     Ok(())
+}
+
+/// The weight-space average of checkpoints of one model: every tensor (weights and batch-norm
+/// statistics; the model holds no integer tensor) the `shares`-weighted mean of the members' (in f64,
+/// stored as f32). Fine-tunings of one parent,
+/// or a fine-tuning and its parent, lie in one basin of the loss, where the average is a model of its own
+/// (averaged weights, not averaged meshes: one forward). Every member must have the first one's model
+/// config, tensor names and shapes; the shares must be finite, non-negative and sum to more than 0
+/// (they are normalised). Returns the averaged tensors (sorted by name) and the metadata to save them
+/// with: the first member's, f32, its training record with [`TrainingInfo::averaged`] listing every member.
+pub fn average(members: &[&Path], shares: &[f64]) -> Result<(Vec<(String, Tensor)>, CheckpointMeta)> {
+    let bad = |what: String| RefineError::BadInput(format!("averaging checkpoints: {what}"));
+    if members.is_empty() || members.len() != shares.len() {
+        return Err(bad(format!("{} checkpoints and {} shares", members.len(), shares.len())));
+    }
+    if shares.iter().any(|s| !s.is_finite() || *s < 0.0) || shares.iter().sum::<f64>() <= 0.0 {
+        return Err(bad(format!("shares {shares:?} must be finite, non-negative and not all 0")));
+    }
+    let total: f64 = shares.iter().sum();
+    let shares: Vec<f64> = shares.iter().map(|s| s / total).collect();
+    let mut metas: Vec<CheckpointMeta> = Vec::with_capacity(members.len());
+    let mut sum: BTreeMap<String, Tensor> = BTreeMap::new();
+    let _guard = tch::no_grad_guard();
+    for (k, (&member, &share)) in members.iter().zip(&shares).enumerate() {
+        let (weights, json) = checkpoint_paths(member);
+        let meta = CheckpointMeta::read(&json)?;
+        let file = read_tensors(&weights)?;
+        if k == 0 {
+            for (name, t) in file {
+                if !t.is_floating_point() {
+                    return Err(bad(format!("`{name}` in {} is not a floating-point tensor", weights.display())));
+                }
+                sum.insert(name, t.to_kind(Kind::Double) * share);
+            }
+        } else {
+            if meta.model != metas[0].model {
+                return Err(bad(format!("{} is another model than {}", json.display(), members[0].display())));
+            }
+            if file.len() != sum.len() {
+                return Err(bad(format!("{} holds {} tensors, {} holds {}", weights.display(), file.len(), members[0].display(), sum.len())));
+            }
+            for (name, t) in file {
+                let acc = sum.get_mut(&name).ok_or_else(|| bad(format!("{} holds `{name}`, {} does not", weights.display(), members[0].display())))?;
+                if acc.size() != t.size() {
+                    return Err(bad(format!("`{name}` has shape {:?} in {} and {:?} in {}", t.size(), weights.display(), acc.size(), members[0].display())));
+                }
+                *acc += t.to_kind(Kind::Double) * share;
+            }
+        }
+        metas.push(meta);
+    }
+    let named = sum.into_iter().map(|(n, t)| (n, t.to_kind(Kind::Float).contiguous())).collect();
+    let mut meta = metas[0].clone();
+    meta.precision = Precision::F32;
+    let mut training = meta.training.clone().unwrap_or_default();
+    training.averaged = metas.into_iter().zip(shares).map(|(m, share)| AveragedMember { share, training: m.training }).collect();
+    meta.training = Some(training);
+    Ok((named, meta))
+}
+
+/// [`average`] written as the checkpoint `to` (both files, atomically, f32; `ship` makes it half precision).
+pub fn save_average(members: &[&Path], shares: &[f64], to: &Path) -> Result<CheckpointMeta> {
+    let (named, meta) = average(members, shares)?;
+    let (weights, json) = checkpoint_paths(to);
+    save_tensors(&named, &weights)?;
+    meta.write(&json)?;
+    Ok(meta)
 }
 
 impl CheckpointMeta {

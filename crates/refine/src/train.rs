@@ -920,6 +920,7 @@ pub fn train(
             sparse_points: config.sparse_points,
             noisy: config.noisy,
             fine_tuned_from: state.parent.clone().map(Box::new),
+            averaged: Vec::new(),
         };
         refiner.save(&run.last(), Precision::F32, Some(info.clone()))?;
         if best {

@@ -201,3 +201,67 @@ fn along_ray_offsets_keep_every_vertex_on_its_ray() {
     }
     assert!(moved > 1e-3, "the perturbed model moves vertices in depth");
 }
+
+/// Weight-space averaging (`checkpoint::average`): every float tensor the shares' weighted mean of the
+/// members' (an f16 member upcast), the record listing both members;
+/// a model averaged with itself is that model to the bit; other models and bad shares are refused.
+#[test]
+fn averaged_checkpoints_are_the_weighted_mean_of_their_members() {
+    use terramesh_refine::TrainingInfo;
+    use terramesh_refine::checkpoint::{average, read_tensors, save_average};
+    let model = small_model();
+    let dir = tempfile::tempdir().unwrap();
+    let perturbed = |seed: u64| {
+        let r = Refiner::new(model, Device::Cpu, seed).unwrap();
+        tch::no_grad(|| {
+            // Every variable, the batch-norm statistics too (running variances stay near 1).
+            for (_, mut t) in r.var_store().variables() {
+                if t.kind() == Kind::Float {
+                    let _ = t.f_add_(&(t.randn_like() * 0.01)).unwrap();
+                }
+            }
+        });
+        r
+    };
+    let (a, b) = (perturbed(11), perturbed(12));
+    let record = |seed| TrainingInfo { preset: "transfer".into(), seed, epochs: 3, ..Default::default() };
+    a.save(&dir.path().join("a"), Precision::F32, Some(record(11))).unwrap();
+    b.save(&dir.path().join("b"), Precision::F16, Some(record(12))).unwrap();
+    let (pa, pb, pc) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    let meta = save_average(&[&pa, &pb], &[1.0, 3.0], &pc).unwrap();
+    let info = meta.training.clone().unwrap();
+    assert_eq!((info.seed, info.averaged.len()), (11, 2), "the first member's record, both members listed");
+    assert_eq!(info.averaged.iter().map(|m| m.share).collect::<Vec<_>>(), vec![0.25, 0.75]);
+    assert_eq!(info.averaged[1].training.as_ref().map(|t| t.seed), Some(12));
+    let (ta, tb, tc) = (read_tensors(&pa.with_extension("safetensors")).unwrap(), read_tensors(&pb.with_extension("safetensors")).unwrap(), read_tensors(&pc.with_extension("safetensors")).unwrap());
+    assert_eq!(tc.len(), ta.len());
+    for (name, c) in &tc {
+        let (x, y) = (&ta[name], &tb[name]);
+        assert_eq!(c.kind(), Kind::Float, "{name}");
+        let want = x.to_kind(Kind::Double) * 0.25 + y.to_kind(Kind::Double) * 0.75;
+        let err = (c.to_kind(Kind::Double) - want).abs().max().double_value(&[]);
+        assert!(err < 1e-6, "{name}: {err}");
+        assert!((x.to_kind(Kind::Double) - y.to_kind(Kind::Double)).abs().max().double_value(&[]) > 1e-4, "{name}: the members differ");
+    }
+    // The average loads and refines between its members: not either one.
+    let samples = train_samples(&model, 1);
+    let refs = [&samples[0].prepared];
+    let forward = |r: Refiner| r.forward_prepared(&refs).unwrap();
+    let avg = forward(Refiner::load(&pc, Device::Cpu).unwrap());
+    let (fa, fb) = (forward(Refiner::load(&pa, Device::Cpu).unwrap()), forward(Refiner::load(&pb, Device::Cpu).unwrap()));
+    assert!(avg != fa && avg != fb);
+    // With itself, at any shares: the same model to the bit.
+    let pself = dir.path().join("self");
+    save_average(&[&pa, &pa], &[0.3, 0.7], &pself).unwrap();
+    assert_eq!(forward(Refiner::load(&pself, Device::Cpu).unwrap()), fa);
+    // Refused: another model, bad shares, a missing member.
+    let other = Refiner::new(terramesh_refine::ModelConfig { hidden: 32, ..model }, Device::Cpu, 0).unwrap();
+    other.save(&dir.path().join("other"), Precision::F32, None).unwrap();
+    let err = average(&[&pa, &dir.path().join("other")], &[1.0, 1.0]).unwrap_err().to_string();
+    assert!(err.contains("another model"), "{err}");
+    for shares in [vec![1.0, -1.0], vec![0.0, 0.0], vec![1.0, f64::NAN], vec![1.0]] {
+        let err = average(&[&pa, &pb], &shares).unwrap_err().to_string();
+        assert!(err.contains("averaging checkpoints"), "{shares:?}: {err}");
+    }
+    assert!(average(&[&pa, &dir.path().join("missing")], &[1.0, 1.0]).is_err());
+}
