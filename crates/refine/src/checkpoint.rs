@@ -171,12 +171,13 @@ pub fn load_into(vs: &VarStore, mut file: BTreeMap<String, Tensor>, path: &Path)
 
 /// The weight-space average of checkpoints of one model: every tensor (weights and batch-norm
 /// statistics; the model holds no integer tensor) the `shares`-weighted mean of the members' (in f64,
-/// stored as f32). Fine-tunings of one parent,
-/// or a fine-tuning and its parent, lie in one basin of the loss, where the average is a model of its own
-/// (averaged weights, not averaged meshes: one forward). Every member must have the first one's model
-/// config, tensor names and shapes; the shares must be finite, non-negative and sum to more than 0
-/// (they are normalised). Returns the averaged tensors (sorted by name) and the metadata to save them
-/// with: the first member's, f32, its training record with [`TrainingInfo::averaged`] listing every member.
+/// stored as f32). Fine-tunings of one parent, or a fine-tuning and its parent, lie in one basin of the
+/// loss, where the average is a model of its own (averaged weights, not averaged meshes: one forward).
+/// Every member must have the first one's model config, tensor names and shapes; the shares must be
+/// finite, non-negative and sum to more than 0 (they are normalised). Returns the averaged tensors
+/// (sorted by name) and the metadata to save them with: the first member's, f32, its training record
+/// (validation numbers included: they are the member's, not the average's) with
+/// [`TrainingInfo::averaged`] listing every member.
 pub fn average(members: &[&Path], shares: &[f64]) -> Result<(Vec<(String, Tensor)>, CheckpointMeta)> {
     let bad = |what: String| RefineError::BadInput(format!("averaging checkpoints: {what}"));
     if members.is_empty() || members.len() != shares.len() {
