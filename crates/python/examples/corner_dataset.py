@@ -2,7 +2,7 @@
 `corner_probe.py`) makes them, instead of COLMAP's points: for training the refiner on the sparse-depth
 pattern of the real photographs. Every keyframe of the chosen splits keeps its image, camera and ground
 truth (linked, not copied); its `Pcds_N` hold the N strongest Shi-Tomasi corners of the image (at least 5 px
-apart) with DESIGN.md's structured SfM-like errors at the ground-truth depth (`corner_probe.corner_depths`),
+apart) with DESIGN.md's structured SfM-like errors at the ground-truth depth (`corner_probe.corner_samples`),
 `Pcds_N_gt` the same corners without error, for N = 500, 1000 and 2000 (the 1000 and 500 the strongest of
 the 2000, as a real tracker keeps its best features). One seeded draw per keyframe (the seed, the sequence
 and the frame), so the copy is the same on every run; an existing complete copy of a keyframe is kept,
@@ -16,35 +16,14 @@ Prints one line per sequence and the share of corner depths more than 5 % off.
 import argparse
 import json
 import os
-import shutil
 import zlib
 
 import numpy as np
 from PIL import Image
 
-from corner_probe import BANDS, corners, edge_distance
+from corner_probe import corner_samples
 
 SIZES = (500, 1000, 2000)
-
-
-def depths_at(rgb, depth, n, rng):
-    """(rows, cols, exact, noisy) of the n strongest corners with a ground-truth depth, noisy as corner_probe's."""
-    to_edge = edge_distance(depth)
-    rows, cols, exact, noisy = [], [], [], []
-    for r, c in corners(rgb, n):
-        z = depth[r, c]
-        if z <= 0:
-            continue
-        _, outliers, median = next(b for b in BANDS if to_edge[r, c] < b[0])
-        if rng.random() < outliers:
-            rel = rng.uniform(0.05, 0.36) * (1.0 if rng.random() < 0.91 else -1.0)
-        else:
-            rel = rng.normal(0.0, median / 0.6745)
-        rows.append(r)
-        cols.append(c)
-        exact.append(z)
-        noisy.append(z * (1.0 + rel))
-    return np.array(rows, int), np.array(cols, int), np.array(exact), np.array(noisy)
 
 
 def write_png(path, shape, rows, cols, metres, scale):
@@ -97,7 +76,7 @@ def main():
                 rgb = np.array(Image.open(os.path.join(s, "Images", png)).convert("RGB"))
                 depth = np.array(Image.open(os.path.join(s, "Depths", png))).astype(np.float64) / scale
                 rng = np.random.default_rng([args.seed, zlib.crc32(f"{split}/{seq}/{png}".encode())])
-                rows, cols, exact, noisy = depths_at(rgb, depth, max(SIZES), rng)
+                rows, cols, exact, noisy = corner_samples(rgb, depth, max(SIZES), rng)
                 off += int(np.sum(np.abs(noisy / exact - 1.0) > 0.05))
                 total += len(rows)
                 for n in SIZES:

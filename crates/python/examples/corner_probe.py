@@ -67,10 +67,11 @@ def edge_distance(depth, limit=11):
     return dist
 
 
-def corner_depths(rgb, depth, n, rng, exact):
-    """Sparse depth image (H, W) float64 metres: the ground truth at n corners, with SfM-like errors unless exact."""
+def corner_samples(rgb, depth, n, rng, exact=False):
+    """(rows, cols, truth, measured) of the n strongest corners with a ground-truth depth: measured is the
+    truth with SfM-like errors by the corner's distance to a depth edge (BANDS), or the truth if exact."""
     to_edge = edge_distance(depth)
-    sparse = np.zeros_like(depth)
+    rows, cols, truth, measured = [], [], [], []
     for r, c in corners(rgb, n):
         z = depth[r, c]
         if z <= 0:
@@ -82,7 +83,18 @@ def corner_depths(rgb, depth, n, rng, exact):
             rel = rng.uniform(0.05, 0.36) * (1.0 if rng.random() < 0.91 else -1.0)
         else:
             rel = rng.normal(0.0, median / 0.6745)
-        sparse[r, c] = z * (1.0 + rel)
+        rows.append(r)
+        cols.append(c)
+        truth.append(z)
+        measured.append(z * (1.0 + rel))
+    return np.array(rows, int), np.array(cols, int), np.array(truth, float), np.array(measured, float)
+
+
+def corner_depths(rgb, depth, n, rng, exact):
+    """Sparse depth image (H, W) float64 metres: the ground truth at n corners, with SfM-like errors unless exact."""
+    rows, cols, _, measured = corner_samples(rgb, depth, n, rng, exact)
+    sparse = np.zeros_like(depth)
+    sparse[rows, cols] = measured
     return sparse
 
 
