@@ -14,7 +14,7 @@ change against the initial mesh, the share of the offsets the gate kept, the sha
 mirrored left-right (image use). Usage:
 
     python crates/python/examples/appearance_probe.py DATASET_ROOT [--split test-xd] [--seed 0]
-        [--points 1000] [--colmap-points N] [--exact] [--depth-scale 100] [--variants none,shadow,...]
+        [--points 1000] [--colmap-points N] [--exact] [--cluster K] [--depth-scale 100] [--variants none,shadow,...]
 
 Prints a table (markdown) and one JSON line.
 """
@@ -125,7 +125,7 @@ def main():
             rgb, depth, cam = kf["rgb"], kf["depth"], kf["camera"]
             # One seeded draw per keyframe: the same sparse depths for every variant.
             rng = np.random.default_rng([args.seed, len(rows)])
-            sparse = corner_depths(rgb, depth, args.points, rng, args.exact)
+            sparse = corner_depths(rgb, depth, args.points, rng, args.exact, args.cluster)
             if np.count_nonzero(sparse) < 50:
                 continue
             l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]

@@ -2,13 +2,14 @@
 `corner_probe.py`) makes them, instead of COLMAP's points: for training the refiner on the sparse-depth
 pattern of the real photographs. Every keyframe of the chosen splits keeps its image, camera and ground
 truth (linked, not copied); its `Pcds_N` hold the N strongest Shi-Tomasi corners of the image (at least 5 px
-apart) with DESIGN.md's structured SfM-like errors at the ground-truth depth (`corner_probe.corner_samples`),
-`Pcds_N_gt` the same corners without error, for N = 500, 1000 and 2000 (the 1000 and 500 the strongest of
-the 2000, as a real tracker keeps its best features). One seeded draw per keyframe (the seed, the sequence
-and the frame), so the copy is the same on every run; an existing complete copy of a keyframe is kept,
-so a stopped run resumes. Usage:
+apart) with DESIGN.md's structured SfM-like errors at the ground-truth depth
+(`corner_probe.corner_samples`), their outliers in patches (`--cluster`; 0 gives the probe's independent
+draws), `Pcds_N_gt` the same corners without error, for N = 500, 1000 and 2000 (the 1000 and 500 the
+strongest of the 2000, as a real tracker keeps its best features). One seeded draw per keyframe (the seed,
+the sequence and the frame), so the copy is the same on every run; an existing complete copy of a keyframe
+is kept, so a stopped run resumes. Usage:
 
-    python crates/python/examples/corner_dataset.py SRC DST [--splits train] [--seed 0]
+    python crates/python/examples/corner_dataset.py SRC DST [--splits train] [--seed 0] [--cluster 2.0]
 
 Prints one line per sequence and the share of corner depths more than 5 % off.
 """
@@ -24,6 +25,9 @@ from PIL import Image
 from corner_probe import corner_samples
 
 SIZES = (500, 1000, 2000)
+# Outliers cluster as real ones do: with it the nearest corner of an outlier is one ~56 % of the time at a
+# ~20 % outlier share (campus worlds at 512 px; 25 % with independent draws), DESIGN.md's real keyframe 55 %.
+CLUSTER = 2.0
 
 
 def write_png(path, shape, rows, cols, metres, scale):
@@ -46,6 +50,8 @@ def main():
     ap.add_argument("dst")
     ap.add_argument("--splits", default="train", help="comma-separated splits to copy [default: train]")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cluster", type=float, default=CLUSTER,
+                    help=f"strength of the outliers' clustering (corner_probe.cluster_field; 0: independent) [default: {CLUSTER}]")
     args = ap.parse_args()
     if os.path.abspath(args.src) == os.path.abspath(args.dst):
         raise SystemExit("corner_dataset: DST must differ from SRC")
@@ -53,7 +59,7 @@ def main():
         manifest = json.load(f)
     scale = float(manifest["config"]["camera"]["depth_scale"])
     os.makedirs(args.dst, exist_ok=True)
-    manifest["sparse_depths"] = {"kind": "image corners (corner_dataset.py)", "seed": args.seed, "source": os.path.abspath(args.src)}
+    manifest["sparse_depths"] = {"kind": "image corners (corner_dataset.py)", "seed": args.seed, "cluster": args.cluster, "source": os.path.abspath(args.src)}
     with open(os.path.join(args.dst, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=2)
     for split in args.splits.split(","):
@@ -76,7 +82,7 @@ def main():
                 rgb = np.array(Image.open(os.path.join(s, "Images", png)).convert("RGB"))
                 depth = np.array(Image.open(os.path.join(s, "Depths", png))).astype(np.float64) / scale
                 rng = np.random.default_rng([args.seed, zlib.crc32(f"{split}/{seq}/{png}".encode())])
-                rows, cols, exact, noisy = corner_samples(rgb, depth, max(SIZES), rng)
+                rows, cols, exact, noisy = corner_samples(rgb, depth, max(SIZES), rng, cluster=args.cluster)
                 off += int(np.sum(np.abs(noisy / exact - 1.0) > 0.05))
                 total += len(rows)
                 for n in SIZES:

@@ -8,7 +8,7 @@ path (robust initialiser, refiner with the mirror consensus and the gate, two pa
 refiner's first pass ungated and the same keyframes with the dataset's own noisy COLMAP points. Usage:
 
     python crates/python/examples/corner_probe.py DATASET_ROOT [--split test-xd] [--seed 0] [--exact]
-        [--points 1000] [--colmap-points N] [--depth-scale 100] [--passes N]
+        [--points 1000] [--colmap-points N] [--cluster K] [--depth-scale 100] [--passes N]
 
 Prints one line of mean l2 (metres) and one JSON line. Keyframes with no registered SfM pose (no COLMAP
 points to compare with) are left out.
@@ -67,16 +67,46 @@ def edge_distance(depth, limit=11):
     return dist
 
 
-def corner_samples(rgb, depth, n, rng, exact=False):
+def cluster_field(shape, rng, strength, cell=32):
+    """A smooth random modulation of the outlier rate (mean 1 over the image): exp(k z - k^2 / 2) of a unit
+    Gaussian field z, bilinear between independent draws every `cell` pixels, so that outliers come in
+    patches (DESIGN.md "Real data": the nearest neighbour of a real outlier is one 55 % of the time, at a
+    base rate of 17 %); strength k = 0 gives ones (i.i.d. outliers) and draws nothing."""
+    if strength <= 0:
+        return np.ones(shape)
+    h, w = shape
+    grid = rng.standard_normal((h // cell + 2, w // cell + 2))
+    y, x = np.arange(h) / cell, np.arange(w) / cell
+    y0, x0 = y.astype(int), x.astype(int)
+    fy, fx = (y - y0)[:, None], (x - x0)[None, :]
+    z = (grid[y0][:, x0] * (1 - fy) * (1 - fx) + grid[y0 + 1][:, x0] * fy * (1 - fx)
+         + grid[y0][:, x0 + 1] * (1 - fy) * fx + grid[y0 + 1][:, x0 + 1] * fy * fx)
+    z = (z - z.mean()) / max(z.std(), 1e-12)
+    m = np.exp(strength * z)
+    return m / m.mean()
+
+
+def corner_samples(rgb, depth, n, rng, exact=False, cluster=0.0):
     """(rows, cols, truth, measured) of the n strongest corners with a ground-truth depth: measured is the
-    truth with SfM-like errors by the corner's distance to a depth edge (BANDS), or the truth if exact."""
+    truth with SfM-like errors by the corner's distance to a depth edge (BANDS), or the truth if exact.
+    cluster > 0 modulates each band's outlier share by a smooth random field of that strength
+    (cluster_field), rescaled so that the keyframe's expected outlier share stays the bands' (no share
+    above 1), so outliers come in patches as real ones do; 0 draws them independently."""
     to_edge = edge_distance(depth)
+    picked = [(r, c) for r, c in corners(rgb, n) if depth[r, c] > 0]
+    bands = [next(b for b in BANDS if to_edge[r, c] < b[0]) for r, c in picked]
+    share = np.array([b[1] for b in bands])
+    if cluster > 0 and not exact and picked:
+        field = cluster_field(depth.shape, rng, cluster)
+        raw = share * np.array([field[r, c] for r, c in picked])
+        lo, hi = 0.0, 1.0 / max(raw.min(), 1e-12)
+        for _ in range(60):  # the scale that keeps the mean share: mean(min(1, s raw)) grows with s
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.minimum(1.0, mid * raw).mean() < share.mean() else (lo, mid)
+        share = np.minimum(1.0, lo * raw)
     rows, cols, truth, measured = [], [], [], []
-    for r, c in corners(rgb, n):
+    for (r, c), (_, _, median), outliers in zip(picked, bands, share):
         z = depth[r, c]
-        if z <= 0:
-            continue
-        _, outliers, median = next(b for b in BANDS if to_edge[r, c] < b[0])
         if exact:
             rel = 0.0
         elif rng.random() < outliers:
@@ -90,9 +120,23 @@ def corner_samples(rgb, depth, n, rng, exact=False):
     return np.array(rows, int), np.array(cols, int), np.array(truth, float), np.array(measured, float)
 
 
-def corner_depths(rgb, depth, n, rng, exact):
-    """Sparse depth image (H, W) float64 metres: the ground truth at n corners, with SfM-like errors unless exact."""
-    rows, cols, _, measured = corner_samples(rgb, depth, n, rng, exact)
+def outlier_clustering(rows, cols, truth, measured):
+    """(share of points more than 5 % off, share of those whose nearest other point is also one): DESIGN.md's
+    measure of how outliers cluster (real SfM: 17 % and 55 %)."""
+    off = np.abs(measured / truth - 1.0) > 0.05
+    if len(rows) < 2 or not off.any():
+        return float(off.mean()) if len(rows) else 0.0, 0.0
+    p = np.stack([rows, cols], 1).astype(float)
+    d = ((p[:, None, :] - p[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    nearest = d.argmin(1)
+    return float(off.mean()), float(off[nearest[off]].mean())
+
+
+def corner_depths(rgb, depth, n, rng, exact, cluster=0.0):
+    """Sparse depth image (H, W) float64 metres: the ground truth at n corners, with SfM-like errors unless
+    exact (their outliers clustered with cluster > 0: corner_samples)."""
+    rows, cols, _, measured = corner_samples(rgb, depth, n, rng, exact, cluster)
     sparse = np.zeros_like(depth)
     sparse[rows, cols] = measured
     return sparse
@@ -107,6 +151,8 @@ def arguments(doc):
     ap.add_argument("--points", type=int, default=1000)
     ap.add_argument("--colmap-points", type=int, help="the dataset's Pcds_N to read [default: --points]")
     ap.add_argument("--exact", action="store_true", help="the ground truth at the corners, no error, and the dataset's noiseless points")
+    ap.add_argument("--cluster", type=float, default=0.0,
+                    help="cluster the outliers in patches of this strength (cluster_field; corner_dataset.py's 2.0 matches the real 55 %%) [default: 0, independent]")
     ap.add_argument("--depth-scale", type=float, default=100.0)
     ap.add_argument("--passes", type=int, help="the refiner's passes [default: the library's, 2]")
     return ap
@@ -122,7 +168,7 @@ def main():
             # With --exact the dataset's points are its noiseless ones too (the ground truth at COLMAP's pixels).
             kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=not args.exact)
             rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
-            sparse = corner_depths(rgb, depth, args.points, rng, args.exact)
+            sparse = corner_depths(rgb, depth, args.points, rng, args.exact, args.cluster)
             if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:
                 continue
             l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]
@@ -138,7 +184,7 @@ def main():
     m = r.mean(0)
     pct = lambda a, b: 100.0 * (a / b - 1.0)
     summary = {
-        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "precision": gated.backbone_precision, "passes": gated.passes,
+        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "cluster": args.cluster, "precision": gated.backbone_precision, "passes": gated.passes,
         "init": m[0], "refined_gated": m[1], "refined_ungated": m[2], "sdtri": m[3],
         "harmed_gated": float(np.mean(r[:, 1] > 1.05 * r[:, 0])), "harmed_ungated": float(np.mean(r[:, 2] > 1.05 * r[:, 0])),
         "better_gated": int(np.sum(r[:, 1] < r[:, 0])), "kept": m[6], "colmap_init": m[4], "colmap_refined_gated": m[5],

@@ -50,12 +50,12 @@ def main():
             kf = seq.keyframe(fid, points=args.points, noisy=True)
             rgb, depth, cam = kf["rgb"], kf["depth"], kf["camera"]
             draw = rng.integers(1 << 30)
-            base = corner_depths(rgb, depth, args.points, np.random.default_rng(draw), args.exact)
+            base = corner_depths(rgb, depth, args.points, np.random.default_rng(draw), args.exact, args.cluster)
             for size in SIZES:
                 if size.startswith("crop"):
                     w, h = (512, 384) if "512x384" in size else (384, 512)
                     r, d, c = crop(rgb, depth, cam, w, h)
-                    sparse = corner_depths(r, d, args.points, np.random.default_rng(draw), args.exact)
+                    sparse = corner_depths(r, d, args.points, np.random.default_rng(draw), args.exact, args.cluster)
                 elif size.startswith("enlarged"):
                     k = int(size.split()[1][0])
                     r, d = enlarge(rgb, k), enlarge(depth, k)

@@ -49,6 +49,39 @@ def test_exact_corner_depths_are_the_truth_and_noisy_ones_have_the_bands_outlier
     assert 0.0015 < np.median(np.abs(rel[~outliers])) < 0.0028
 
 
+def test_clustered_outliers_keep_the_share_and_come_in_patches():
+    """cluster > 0: the same expected outlier share as independent draws, but the nearest corner of an
+    outlier is far more often an outlier too (DESIGN.md's real 55 % at 17 %); 0 draws as before."""
+    rgb = checkerboard(256, 256, 8)
+    depth = np.full((256, 256), 60.0)  # one band: 7 % outliers everywhere
+    stats = {k: [] for k in (0.0, 2.0)}
+    for seed in range(12):
+        for k in stats:
+            rows, cols, truth, measured = cp.corner_samples(rgb, depth, 1000, np.random.default_rng(seed), cluster=k)
+            stats[k].append(cp.outlier_clustering(rows, cols, truth, measured))
+    (share0, nn0), (share2, nn2) = (np.mean(stats[k], 0) for k in (0.0, 2.0))
+    assert 0.05 < share0 < 0.09 and 0.05 < share2 < 0.09
+    assert nn0 < 0.15 and nn2 > 2 * nn0 and nn2 > 0.2
+    a = cp.corner_samples(rgb, depth, 300, np.random.default_rng(5), cluster=0.0)
+    b = cp.corner_samples(rgb, depth, 300, np.random.default_rng(5))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    f = cp.cluster_field((64, 96), np.random.default_rng(1), 2.0)
+    assert f.shape == (64, 96) and np.all(f > 0) and f.mean() == pytest.approx(1.0)
+    z = np.log(f)  # the Gaussian field times the strength: unit spread times 2, smooth from pixel to pixel
+    assert z.std() == pytest.approx(2.0) and np.abs(np.diff(z, axis=1)).max() < 0.25 * z.std()
+    assert np.all(cp.cluster_field((8, 8), np.random.default_rng(1), 0.0) == 1.0)
+
+
+def test_outlier_clustering_counts_outliers_whose_nearest_point_is_one():
+    rows, cols = np.array([0, 0, 10, 30, 31]), np.array([0, 1, 10, 30, 30])
+    truth = np.full(5, 50.0)
+    # Points 0 and 1 are neighbours and both off; point 3 is off, its neighbour 4 is not.
+    measured = truth * np.array([1.2, 1.1, 1.0, 0.9, 1.01])
+    share, nn = cp.outlier_clustering(rows, cols, truth, measured)
+    assert share == pytest.approx(3 / 5) and nn == pytest.approx(2 / 3)
+    assert cp.outlier_clustering(rows, cols, truth, truth) == (0.0, 0.0)
+
+
 def test_edge_distance_counts_steps_to_a_depth_jump():
     depth = np.full((20, 20), 50.0)
     depth[:, 10:] = 60.0
