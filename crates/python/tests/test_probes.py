@@ -11,6 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import appearance_probe as ap  # noqa: E402
 import corner_probe as cp  # noqa: E402
+import turns_probe as tp  # noqa: E402
 
 
 def checkerboard(h=64, w=64, cell=8):
@@ -174,3 +175,55 @@ def test_a_corner_copy_of_a_dataset_holds_the_corner_depths_and_reads_back(data,
     stamp = {p: p.stat().st_mtime_ns for p in a.rglob("*.png") if "Pcds_" in str(p)}
     run(a)
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp, "a complete copy is kept"
+
+
+def test_a_quarter_turn_moves_image_camera_and_points_alike():
+    """turns_probe: the turned camera sees the turned point where the turned image has the turned pixel."""
+    import terramesh as tm
+
+    cam = tm.Camera(70.0, 90.0, 21.3, 17.9, 48, 32)  # fx != fy, off-centre, not square: conventions show
+    x, y, z = 3.0, -2.0, 40.0
+    u, v = cam.cx + cam.fx * x / z, cam.cy + cam.fy * y / z
+    t = tp.turn_camera(cam)
+    assert (t.width, t.height) == (32, 48)
+    assert t.cx + t.fx * (-y) / z == pytest.approx(cam.height - v) and t.cy + t.fy * x / z == pytest.approx(u)
+    img = np.zeros((32, 48), np.uint8)
+    i, j = int(v), int(u)  # the pixel holding (u, v): centre (j + 0.5, i + 0.5)
+    img[i, j] = 255
+    turned = tp.turn_image(img)
+    assert turned.shape == (48, 32)
+    # Its centre moves to (H - v, u) = (32 - i - 0.5, j + 0.5): column 31 - i, row j.
+    assert turned[j, 31 - i] == 255 and np.count_nonzero(turned) == 1
+    four = cam
+    for _ in range(4):
+        four = tp.turn_camera(four)
+    assert four == cam
+
+
+def test_turned_initial_meshes_come_back_onto_the_keyframes_grid():
+    """The initial mesh of each turned keyframe, turned back, lies on the keyframe's own initial mesh (a
+    sloping plane): the grid's vertices map to their twins, not to neighbours."""
+    import terramesh as tm
+
+    n, g = 64, 8
+    cam = tm.Camera(64.0, 64.0, 32.0, 32.0, n, n)
+    vv, uu = np.mgrid[0:n, 0:n] + 0.5
+    # Depth of the plane 0.02 x + 0.01 y + z = 50 along each pixel's ray (1.2-2.2 m across the image).
+    rays = np.stack([(uu - 32.0) / 64.0, (vv - 32.0) / 64.0, np.ones_like(uu)], -1)
+    depth = 50.0 / (rays @ np.array([0.02, 0.01, 1.0]))
+    sparse = np.zeros_like(depth)
+    sparse[1::3, 1::3] = depth[1::3, 1::3]
+    v0, _ = tm.initialize(sparse, cam, grid=g)
+    c, sp = cam, sparse
+    for q in range(1, 4):
+        c, sp = tp.turn_camera(c), tp.turn_image(sp)
+        w0, _ = tm.initialize(sp, c, grid=g)
+        back = tp.turned_back(w0, q, g)
+        assert np.abs(back[:, 2] / v0[:, 2] - 1.0).max() < 0.004, q
+        # Within the grid's 1 px of asymmetric margin (0.78 m at 50 m); a neighbour is 9 px (7 m) away.
+        assert np.abs(back[:, :2] - v0[:, :2]).max() < 1.2
+        wrong = np.asarray(w0)  # not turned back: vertices land on other vertices' rays
+        assert np.abs(wrong[:, 2] / v0[:, 2] - 1.0).max() > 0.01
+    z = np.full(g * g, 55.0)
+    moved = tp.along_rays(np.asarray(v0), z)
+    assert np.allclose(moved[:, 2], 55.0) and np.allclose(moved[:, 0] / moved[:, 2], np.asarray(v0)[:, 0] / np.asarray(v0)[:, 2])
