@@ -55,6 +55,9 @@ pub struct ModelSource {
     /// Refinement passes (`terramesh_refine::Refiner::with_passes`); `None`: the refiner's default (2
     /// with the mirror consensus, 1 with it off).
     pub passes: Option<usize>,
+    /// Turns each keyframe is refined at (`terramesh_refine::Refiner::with_turns`: 1, 2 or 4); `None`:
+    /// 1.
+    pub turns: Option<usize>,
 }
 
 impl ModelSource {
@@ -93,6 +96,10 @@ impl ModelSource {
             .and_then(|r| r.with_consensus(self.consensus_config()))
             .and_then(|r| match self.passes {
                 Some(p) => r.with_passes(p),
+                None => Ok(r),
+            })
+            .and_then(|r| match self.turns {
+                Some(t) => r.with_turns(t),
                 None => Ok(r),
             })
             .map(|r| r.with_precision(self.precision))

@@ -7,8 +7,8 @@ frame and onto its grid, and each vertex of the keyframe's initial mesh is moved
 or the median (of four: the mean of the middle two) of the four depths. Beside: the initial mesh, the
 four initial meshes averaged the same way (what averaging alone gives), the default path (turn 0) and the
 half turn (turns 0 and 180). Sparse depths at image corners (corner_probe.py's) and the dataset's COLMAP
-points; square keyframes only (a turned grid lies on the keyframe's grid only when the image is square).
-It costs four times the default path. Usage:
+points. The median is what the library's `Refiner(turns=4)` / `--turns 4` returns, to the last bit
+(tests/test_bindings.py). It costs four times the default path. Usage:
 
     python crates/python/examples/turns_probe.py DATASET_ROOT [--split test-xd] [--seed 0] [--points 1000]
         [--colmap-points N] [--exact] [--cluster K] [--depth-scale 100] [--passes N]
@@ -74,7 +74,7 @@ def main():
             kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=not args.exact)
             rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
             sparse = corner_depths(rgb, depth, args.points, rng, args.exact, args.cluster)
-            if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3 or cam.width != cam.height:
+            if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:
                 continue
             row = []
             for sp in (sparse, colmap):

@@ -292,7 +292,8 @@ fn l3(py: Python<'_>, v: PyReadonlyArray2<'_, f64>, f: PyReadonlyArray2<'_, u32>
 /// `terramesh reconstruct --gate`; `consensus`: "mirror" (each keyframe also refined mirrored left-right,
 /// offsets kept where the two runs agree; about twice the time) or "off", as `--consensus`; `precision`:
 /// "auto" (the backbone in bfloat16 on a CPU with native bfloat16, else f32), "f32" or "bf16", as
-/// `--precision`.
+/// `--precision`; `passes` as `--passes`; `turns`: 1, 2 or 4, as `--turns` (each keyframe also refined
+/// turned, the median depth per vertex; that many times the time).
 #[pyclass(name = "Refiner", module = "terramesh._native", frozen)]
 struct PyRefiner {
     inner: SharedRefiner,
@@ -301,7 +302,7 @@ struct PyRefiner {
 #[pymethods]
 impl PyRefiner {
     #[new]
-    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror", precision="auto", passes=None))]
+    #[pyo3(signature = (path=None, device="auto", gate="per-vertex", gate_tolerance=None, consensus="mirror", precision="auto", passes=None, turns=None))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments, one each
     fn new(
         py: Python<'_>,
@@ -312,12 +313,13 @@ impl PyRefiner {
         consensus: &str,
         precision: &str,
         passes: Option<usize>,
+        turns: Option<usize>,
     ) -> PyResult<Self> {
         let device = parse("device", Some(device), &[("auto", DeviceChoice::Auto), ("cpu", DeviceChoice::Cpu), ("cuda", DeviceChoice::Cuda)])?.expect("given");
         let gate = gate.parse::<terramesh_refine::GateMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
         let consensus = consensus.parse::<terramesh_refine::ConsensusMode>().map_err(|e| PyValueError::new_err(e.to_string()))?;
         let precision = precision.parse::<terramesh_refine::ComputePrecision>().map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let source = ModelSource { path, device, gate, gate_tolerance, consensus, precision, passes };
+        let source = ModelSource { path, device, gate, gate_tolerance, consensus, precision, passes, turns };
         Ok(Self { inner: py.detach(move || source.load()).map_err(err)? })
     }
 
@@ -332,6 +334,12 @@ impl PyRefiner {
     #[getter]
     fn passes(&self) -> usize {
         self.inner.lock().passes()
+    }
+
+    /// Turns `refine` refines each keyframe at (`turns` of the constructor: 1, 2 or 4; default 1).
+    #[getter]
+    fn turns(&self) -> usize {
+        self.inner.lock().turns()
     }
 
     /// The arithmetic the backbone runs in: "f32" or "bf16" (what `precision` resolved to).

@@ -177,6 +177,39 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
         tm.Refiner(device="cpu", passes=0)
 
 
+def test_turns_are_the_clis_and_the_median_of_the_turned_keyframes(data, tmp_path):
+    """Refiner(turns=4) is `--turns 4` and what turns_probe.py computes by hand from four Refiner() runs on
+    the turned keyframe (its own initial mesh each, turned back, the median depth per vertex along the
+    initial mesh's rays); turns=2 the half turn's mean; 1 the default; 3 is refused."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import turns_probe as tp
+
+    seq, fid, kf = frame(data)
+    rgb, sparse, cam = kf["rgb"], kf["sparse"], kf["camera"]
+    base = tm.Refiner(device="cpu")
+    g = base.grid
+    v0, _ = tm.initialize(sparse, cam, grid=g)
+    z0, z = tp.turned_depths(base, rgb, sparse, cam, g)
+    four = tm.Refiner(device="cpu", turns=4)
+    assert four.turns == 4 and base.turns == 1
+    v4 = four.refine(rgb, sparse, cam, v0)
+    assert np.allclose(v4, tp.along_rays(v0, np.median(z, 0)), rtol=0, atol=1e-9)
+    assert not np.allclose(v4, base.refine(rgb, sparse, cam, v0))
+    v2 = tm.Refiner(device="cpu", turns=2).refine(rgb, sparse, cam, v0)
+    assert np.allclose(v2, tp.along_rays(v0, z[[0, 2]].mean(0)), rtol=0, atol=1e-9)
+    assert np.array_equal(tm.Refiner(device="cpu", turns=1).refine(rgb, sparse, cam, v0), base.refine(rgb, sparse, cam, v0))
+    out = tmp_path / "turns.obj"
+    cams = Path(seq.path) / "Cams" / f"{fid}.txt"
+    args = ["reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu"]
+    cli(*args, "--turns", 4, "--out", out)
+    assert np.array_equal(v4, read_obj(out)[0])
+    assert "1, 2 or 4" in cli(*args, "--turns", 3, "--out", tmp_path / "bad.obj", ok=False).stderr
+    with pytest.raises(tm.TerraMeshError, match="turns"):
+        tm.Refiner(device="cpu", turns=3)
+
+
 def test_the_refiners_report_says_what_decided_its_mesh(data, tmp_path):
     seq, fid, kf = frame(data)
     refiner = tm.Refiner(device="cpu")

@@ -46,6 +46,7 @@ mod refiner;
 pub mod resnet;
 pub mod tensors;
 pub mod train;
+pub mod turns;
 
 pub use adam::Adam;
 pub use augment::AugmentConfig;

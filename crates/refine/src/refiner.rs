@@ -17,6 +17,7 @@ use crate::gate::{self, GateConfig, GateReport};
 use crate::model::RefinerNet;
 use crate::tensors::{self, Batch, ImagePlanes, PreparedInput, RefineInput};
 use crate::train;
+use crate::turns;
 use crate::{RefineError, Result};
 
 /// Every stage's mesh of one refined keyframe (camera frame, the initial mesh's faces).
@@ -105,6 +106,8 @@ pub struct Refiner {
     precision: ComputePrecision,
     /// Refinement passes of [`Refiner::refine_gated`]; `None`: [`Refiner::passes`]' default.
     passes: Option<usize>,
+    /// Turns of [`Refiner::refine_gated`] ([`Refiner::with_turns`]): 1, 2 or 4.
+    turns: usize,
     /// Initialisers per camera (their factorisations reused): the mirrored keyframes' and the refits that
     /// give the gate the initial fit's effective number of parameters.
     initialisers: Mutex<HashMap<train::CameraKey, Initializer>>,
@@ -128,6 +131,7 @@ impl Refiner {
             consensus: ConsensusConfig::default(),
             precision: ComputePrecision::default(),
             passes: None,
+            turns: 1,
             initialisers: Mutex::new(HashMap::new()),
         })
     }
@@ -226,6 +230,26 @@ impl Refiner {
         Ok(self)
     }
 
+    /// Refines every keyframe of [`Refiner::refine_gated`] `turns` times (1, the default: as it is; 2:
+    /// also turned by 180 degrees; 4: by each quarter turn), each turn through the whole path (its own
+    /// initial mesh fitted to the turned sparse depths, the mirror consensus, the gate, the passes), and
+    /// moves each vertex of the initial mesh along its ray to the median of the turns' depths
+    /// ([`crate::turns`]). Costs `turns` times one refinement; with 4, 3.0-6.4 % lower l2 on every split
+    /// measured (docs/MODEL.md "Turns at test time"). Needs a model that moves vertices along their rays.
+    pub fn with_turns(mut self, turns: usize) -> Result<Self> {
+        turns::symmetries(turns)?;
+        if turns > 1 && self.config().offsets != Offsets::AlongRay {
+            return Err(RefineError::BadInput(format!("turns {turns}: the model must move vertices along their rays (offsets along-ray)")));
+        }
+        self.turns = turns;
+        Ok(self)
+    }
+
+    /// Turns of [`Refiner::refine_gated`] ([`Refiner::with_turns`]).
+    pub fn turns(&self) -> usize {
+        self.turns
+    }
+
     /// Refinement passes of [`Refiner::refine_gated`]: as set ([`Refiner::with_passes`]), else
     /// [`DEFAULT_PASSES`] with the mirror consensus and 1 with it off.
     pub fn passes(&self) -> usize {
@@ -299,9 +323,38 @@ impl Refiner {
     /// A keyframe larger than [`tensors::working_side`] is reduced first ([`tensors::Reduced`]) for the
     /// refiner and the gate alike: the gate judges the sparse depths at the resolution it was chosen at
     /// (256 and 512 px frames), and its two renders cost what a 512 px keyframe's do.
+    ///
+    /// With [`Refiner::with_turns`] above 1 the turns are refined the same way and combined
+    /// ([`crate::turns`]); the returned record is the keyframe's own turn's, its mesh the combination.
     pub fn refine_gated_fitted(&self, input: &RefineInput<'_>, init: &InitConfig, fit_dof: Option<f64>) -> Result<Gated> {
         let reduced = tensors::Reduced::of(self.config(), input)?;
         let input = &reduced.as_ref().map_or(*input, |r| r.input(input.initial));
+        let own = self.refine_gated_once(input, init, fit_dof)?;
+        if self.turns == 1 {
+            return Ok(own);
+        }
+        let grid = self.config().grid;
+        let mut depths = vec![own.mesh.vertices.iter().map(|v| v.z).collect::<Vec<f64>>()];
+        for symmetry in turns::symmetries(self.turns)?.into_iter().skip(1) {
+            let fit = |camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement]| {
+                self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
+            };
+            let turned = match turns::TurnedKeyframe::new(input, symmetry, fit) {
+                Ok(t) => t,
+                // Nothing to fit the turned keyframe's initial mesh to: the keyframe as it is.
+                Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok(own),
+                Err(e) => return Err(e),
+            };
+            let t = turned.input();
+            let dof = if self.gate.needs_fit_dof() { self.fit_dof(&t, init)? } else { None };
+            depths.push(turns::depths_back(&self.refine_gated_once(&t, init, dof)?.mesh, symmetry, grid)?);
+        }
+        let mesh = turns::combine(input.initial, &depths)?;
+        Ok(Gated { mesh, ..own })
+    }
+
+    /// [`Refiner::refine_gated_fitted`] of one turn: a keyframe at most the working size.
+    fn refine_gated_once(&self, input: &RefineInput<'_>, init: &InitConfig, fit_dof: Option<f64>) -> Result<Gated> {
         let grid = self.config().grid;
         // The planes that do not depend on the mesh (RGB, EDT, gradients), computed once for every pass.
         let planes = ImagePlanes::of(self.config(), input)?;

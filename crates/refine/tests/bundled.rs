@@ -331,3 +331,76 @@ fn a_photograph_larger_than_the_working_size_is_refined_as_its_reduction() {
     assert!(a.report.weights == b.report.weights && a.mesh == b.mesh, "meshes {} m apart", gap(&a.mesh, &b.mesh));
     assert!(a.report.mean_weight() > 0.0 && gap(&a.mesh, &initial) > 0.01, "{}", a.report.summary());
 }
+
+#[test]
+fn turns_take_the_median_of_the_turned_keyframes_are_the_same_from_a_turned_keyframe_and_lower_l2() {
+    // Four turns: each vertex at the median depth of the keyframe refined as it is and turned by each
+    // quarter (each turn the whole default path). The same keyframe given turned by a quarter has the same
+    // four turns, so its result, turned back, is the same depths (a 4:3 crop too); and on these
+    // cross-domain fixtures four turns have a lower mean l2 than one.
+    use terramesh_refine::augment::Symmetry;
+    use terramesh_refine::turns;
+    tch::set_num_threads(2);
+    let one = Refiner::load(&bundled_model(), Device::Cpu).unwrap();
+    let four = Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_turns(4).unwrap();
+    assert_eq!((one.turns(), four.turns()), (1, 4));
+    assert!(Refiner::load(&bundled_model(), Device::Cpu).unwrap().with_turns(3).is_err());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("test_data/keyframes");
+    let dataset = Dataset::open(&root, 100.0).unwrap();
+    let init_config = one.config().initialiser.config();
+    let grid = one.config().grid;
+    let quarter = Symmetry { mirror: false, quarter_turns: 1 };
+    let fit = |s: &terramesh_data::Sample| {
+        let c = s.camera;
+        let meas: Vec<DepthMeasurement> = s.sparse.points.iter().map(|p| DepthMeasurement::new(p.uv().x, p.uv().y, p.depth_m)).collect();
+        let initial = Initializer::new(GridMesh::new(grid, c.width, c.height).unwrap(), c).unwrap().initialize(&meas, &init_config).unwrap().mesh;
+        (meas, initial, s.sparse.mask())
+    };
+    let (mut l_one, mut l_four, mut n) = (0.0, 0.0, 0.0);
+    for seq in dataset.sequences("test").unwrap() {
+        for id in seq.frame_ids().unwrap() {
+            let s = seq.sample(&id, 1000, true).unwrap();
+            let c = s.camera;
+            let (meas, initial, mask) = fit(&s);
+            let input = RefineInput { camera: &c, rgb: &s.rgb.pixels, initial: &initial, sparse_mask: &mask, sparse: &meas };
+            let (a, b) = (one.refine_gated(&input).unwrap(), four.refine_gated(&input).unwrap());
+            // The record is the keyframe's own turn's; every vertex stays on its initial ray.
+            assert!(a.refined == b.refined && a.report == b.report);
+            for (v, v0) in b.mesh.vertices.iter().zip(&initial.vertices) {
+                assert!((v.x / v.z - v0.x / v0.z).abs() < 1e-9 && (v.y / v.z - v0.y / v0.z).abs() < 1e-9);
+            }
+            if n == 0.0 {
+                // The keyframe and its top three quarters (a 4:3 frame, where a quarter turn swaps the sides).
+                let h = c.height * 3 / 4;
+                let mut crop = s.clone();
+                crop.camera = terramesh_mesh::Camera::new(c.fx, c.fy, c.cx, c.cy, c.width, h).unwrap();
+                crop.rgb.pixels.truncate((c.width * h) as usize);
+                crop.rgb.height = h;
+                crop.depth.depth_m.truncate((c.width * h) as usize);
+                crop.depth.height = h;
+                crop.sparse.points.retain(|p| p.row < h);
+                crop.sparse.height = h;
+                for k in [s.clone(), crop] {
+                    let (km, ki, kk) = fit(&k);
+                    let kin = RefineInput { camera: &k.camera, rgb: &k.rgb.pixels, initial: &ki, sparse_mask: &kk, sparse: &km };
+                    let want = four.refine_gated(&kin).unwrap().mesh;
+                    let t = quarter.sample(&k).unwrap();
+                    let (tm, ti, tk) = fit(&t);
+                    let tin = RefineInput { camera: &t.camera, rgb: &t.rgb.pixels, initial: &ti, sparse_mask: &tk, sparse: &tm };
+                    let back = turns::depths_back(&four.refine_gated(&tin).unwrap().mesh, quarter, grid).unwrap();
+                    let worst = back.iter().zip(&want.vertices).map(|(z, v)| (z - v.z).abs()).fold(0.0, f64::max);
+                    assert!(worst < 1e-6, "{} x {}: turned back {worst} m from the keyframe's", k.camera.width, k.camera.height);
+                    assert!(want.vertices.iter().zip(&ki.vertices).any(|(v, v0)| (v.z - v0.z).abs() > 0.1));
+                }
+            }
+            let l2 = |m: &terramesh_mesh::TriMesh| terramesh_loss::l2(m, &c, &s.depth.depth_m).unwrap().value;
+            l_one += l2(&a.mesh);
+            l_four += l2(&b.mesh);
+            n += 1.0;
+        }
+    }
+    let (l_one, l_four) = (l_one / n, l_four / n);
+    eprintln!("{n} keyframes: one turn {l_one:.3} m, four turns {l_four:.3} m");
+    assert!(n >= 4.0);
+    assert!(l_four < l_one, "four turns {l_four:.3} m, one {l_one:.3} m");
+}

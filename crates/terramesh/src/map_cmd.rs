@@ -234,7 +234,7 @@ fn run_on_ray(a: &MapArgs, address: &str) -> Result<()> {
         "sequences": a.seq, "out": a.out, "address": address, "method": method, "resolution": a.resolution,
         "depth_scale": a.depth_scale, "points": a.points, "clean": a.clean, "grid": init.grid, "epsg": a.epsg,
         "cog": a.ingest.cog, "model": a.model.model, "gate": a.model.gate.name(), "gate_tolerance": a.model.gate_tolerance, "consensus": a.model.consensus.name(),
-        "passes": a.model.passes,
+        "passes": a.model.passes, "turns": a.model.turns,
     });
     let python = std::env::var_os("TERRAMESH_PYTHON").unwrap_or_else(|| "python3".into());
     let script = "import json, sys\nfrom terramesh import distributed\no = json.loads(sys.argv[1])\n\

@@ -209,6 +209,21 @@ pub struct ModelArgs {
     /// had no judge of its moves and lost at 256 px; docs/MODEL.md "Refining twice"].
     #[arg(long, value_name = "N", value_parser = parse_passes)]
     pub passes: Option<usize>,
+    /// Refine each keyframe as it is and turned: 1 (as it is), 2 (also turned by 180 degrees) or 4 (by
+    /// each quarter turn), each turn through the whole path (its own initial mesh, consensus, gate,
+    /// passes), each vertex moved along its ray to the median of the turns' depths. Costs N times one
+    /// refinement; 4 gave 3.0-6.4 % lower l2 on every generated split measured (docs/MODEL.md "Turns at
+    /// test time"): for mapping not bound to the per-keyframe time budget [default: 1]
+    #[arg(long, value_name = "N", value_parser = parse_turns)]
+    pub turns: Option<usize>,
+}
+
+/// `--turns`: 1, 2 or 4.
+fn parse_turns(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if terramesh_refine::turns::TURNS.contains(&n) => Ok(n),
+        _ => Err("must be 1, 2 or 4".into()),
+    }
 }
 
 /// `--passes`: 1 to `terramesh_refine::MAX_PASSES`.
@@ -258,6 +273,7 @@ impl ModelArgs {
             consensus: self.consensus,
             precision: self.precision,
             passes: self.passes,
+            turns: self.turns,
         }
     }
 

@@ -71,7 +71,9 @@ class Refiner:
     (consensus="mirror": each keyframe also refined mirrored left-right, offsets kept where the two runs
     agree, about twice the time; "off": one forward). precision: the backbone's arithmetic, "auto" (bfloat16
     on a CPU with native bfloat16, else f32), "f32" or "bf16". passes: refinement passes, 1 to 8 (None: 2 with the consensus, 1 without);
-    after the first the refiner runs again from the previous pass's gated mesh, one more forward each."""
+    after the first the refiner runs again from the previous pass's gated mesh, one more forward each.
+    turns: 1 (default), 2 or 4: each keyframe also refined turned by 180 degrees or by each quarter turn,
+    each vertex moved along its ray to the median of the turns' depths (turns times the time)."""
 
     def __init__(
         self,
@@ -82,6 +84,7 @@ class Refiner:
         consensus: Literal["mirror", "off"] = "mirror",
         precision: Literal["auto", "f32", "bf16"] = "auto",
         passes: int | None = None,
+        turns: int | None = None,
     ) -> None: ...
     @property
     def grid(self) -> int:
@@ -89,6 +92,9 @@ class Refiner:
     @property
     def passes(self) -> int:
         """Refinement passes refine runs."""
+    @property
+    def turns(self) -> int:
+        """Turns refine refines each keyframe at (1, 2 or 4)."""
     @property
     def backbone_precision(self) -> Literal["f32", "bf16"]:
         """The arithmetic the backbone runs in (what precision resolved to)."""

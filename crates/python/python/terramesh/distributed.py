@@ -109,9 +109,9 @@ def _mapper(opts: dict[str, Any]) -> _native.KeyframeMapper:
     refiner = None
     if opts["method"] == "refine":
         # One load per worker process and refiner setting, not per task.
-        key = (opts.get("model"), opts.get("gate", "per-vertex"), opts.get("gate_tolerance"), opts.get("consensus", "mirror"), opts.get("passes"))
+        key = (opts.get("model"), opts.get("gate", "per-vertex"), opts.get("gate_tolerance"), opts.get("consensus", "mirror"), opts.get("passes"), opts.get("turns"))
         if key not in _REFINERS:
-            _REFINERS[key] = _native.Refiner(key[0], device="cpu", gate=key[1], gate_tolerance=key[2], consensus=key[3], passes=key[4])
+            _REFINERS[key] = _native.Refiner(key[0], device="cpu", gate=key[1], gate_tolerance=key[2], consensus=key[3], passes=key[4], turns=key[5])
         refiner = _REFINERS[key]
     return _native.KeyframeMapper(
         opts["method"], resolution=opts["resolution"], fusion="robust", grid=opts["grid"], epsg=opts["epsg"], keep_merged_mesh=False, refiner=refiner
@@ -266,6 +266,7 @@ def map_sequences(
     gate_tolerance: float | None = None,
     consensus: str = "mirror",
     passes: int | None = None,
+    turns: int | None = None,
     address: str | None = None,
     partials: str | None = None,
     block_tiles: int = 4,
@@ -279,7 +280,7 @@ def map_sequences(
     """Maps `sequences` (folders in the TerrainMesh layout, in delivery order) into one robust map on Ray.
 
     The options mean what ``terramesh map``'s flags of the same names mean (``clean``: the noiseless
-    sparse depths; ``model``, ``gate``, ``gate_tolerance``, ``consensus``, ``passes``: the refiner's, as for ``Refiner``, used with
+    sparse depths; ``model``, ``gate``, ``gate_tolerance``, ``consensus``, ``passes``, ``turns``: the refiner's, as for ``Refiner``, used with
     ``method="refine"``, which runs on the workers' CPUs). ``address``: the Ray cluster (None: the one this process is connected to, or a new
     local one). ``partials``: where partials live (default ``out/.partials``; any fsspec URL). ``mosaic``:
     "cog" (one DSM, byte-identical to ``terramesh map``; the default up to ``small_tiles`` tiles) or "vrt".
@@ -313,6 +314,8 @@ def map_sequences(
         raise ValueError(f"consensus must be one of off, mirror, got {consensus!r}")
     if passes is not None and not (isinstance(passes, int) and 1 <= passes <= 8):
         raise ValueError(f"passes must be an integer from 1 to 8, got {passes!r}")
+    if turns is not None and turns not in (1, 2, 4):
+        raise ValueError(f"turns must be 1, 2 or 4, got {turns!r}")
     if method == "refine" and model is None:
         model = os.environ.get("TERRAMESH_MODEL")
     partials = partials or str(out / ".partials")
@@ -325,7 +328,7 @@ def map_sequences(
         scale = depth_scale if depth_scale is not None else _depth_scale(seq)
         for kid in _native.Sequence(seq, scale).ids():
             jobs.append((str(seq), kid, len(jobs), scale))
-    opts = {"method": method, "resolution": resolution, "grid": grid, "epsg": epsg, "model": model, "gate": gate.lower(), "gate_tolerance": gate_tolerance, "consensus": consensus.lower(), "passes": passes, "points": points, "noisy": not clean, "block_tiles": block_tiles}
+    opts = {"method": method, "resolution": resolution, "grid": grid, "epsg": epsg, "model": model, "gate": gate.lower(), "gate_tolerance": gate_tolerance, "consensus": consensus.lower(), "passes": passes, "turns": turns, "points": points, "noisy": not clean, "block_tiles": block_tiles}
     opts["stamps"] = {str(seq): _stamp(str(seq)) for seq in seqs}
     if resolution is None:
         probe = _native.KeyframeMapper(method, grid=grid) if method != "refine" else _native.KeyframeMapper("init", grid=grid)
