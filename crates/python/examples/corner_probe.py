@@ -158,28 +158,35 @@ def arguments(doc):
     return ap
 
 
-def main():
-    args = arguments(__doc__).parse_args()
-    rng = np.random.default_rng(args.seed)
-    gated = tm.Refiner(device="cpu", passes=args.passes)
-    rows = []
+def corner_keyframes(args, rng):
+    """(rgb, depth, camera, COLMAP's sparse depths, corner depths) of every keyframe of args.split, the
+    corner depths drawn from rng in keyframe order; keyframes with under 50 corners with a depth or no
+    registered SfM pose (under 3 COLMAP points) left out."""
     for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
         for fid in seq.ids():
             # With --exact the dataset's points are its noiseless ones too (the ground truth at COLMAP's pixels).
             kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=not args.exact)
             rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
             sparse = corner_depths(rgb, depth, args.points, rng, args.exact, args.cluster)
-            if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:
-                continue
-            l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]
-            v0, f = tm.initialize(sparse, cam, grid=gated.grid)
-            vs, fs = tm.sd_tri(sparse, cam)
-            w0, _ = tm.initialize(colmap, cam, grid=gated.grid)
-            v, report = gated.refine_with_report(rgb, sparse, cam, v0)
-            rows.append([
-                l2(v0, f), l2(v, f), l2(report["ungated"], f), l2(vs, fs),
-                l2(w0, f), l2(gated.refine(rgb, colmap, cam, w0), f), report["gate"]["mean_weight"],
-            ])
+            if np.count_nonzero(sparse) >= 50 and np.count_nonzero(colmap) >= 3:
+                yield rgb, depth, cam, colmap, sparse
+
+
+def main():
+    args = arguments(__doc__).parse_args()
+    rng = np.random.default_rng(args.seed)
+    gated = tm.Refiner(device="cpu", passes=args.passes)
+    rows = []
+    for rgb, depth, cam, colmap, sparse in corner_keyframes(args, rng):
+        l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]
+        v0, f = tm.initialize(sparse, cam, grid=gated.grid)
+        vs, fs = tm.sd_tri(sparse, cam)
+        w0, _ = tm.initialize(colmap, cam, grid=gated.grid)
+        v, report = gated.refine_with_report(rgb, sparse, cam, v0)
+        rows.append([
+            l2(v0, f), l2(v, f), l2(report["ungated"], f), l2(vs, fs),
+            l2(w0, f), l2(gated.refine(rgb, colmap, cam, w0), f), report["gate"]["mean_weight"],
+        ])
     r = np.array(rows)
     m = r.mean(0)
     pct = lambda a, b: 100.0 * (a / b - 1.0)

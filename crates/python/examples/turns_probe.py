@@ -21,7 +21,7 @@ import json
 import numpy as np
 import terramesh as tm
 
-from corner_probe import arguments, corner_depths
+from corner_probe import arguments, corner_keyframes
 
 
 def turn_camera(cam):
@@ -69,20 +69,14 @@ def main():
     refiner = tm.Refiner(device="cpu", passes=args.passes)
     g = refiner.grid
     rows = []
-    for seq in tm.Dataset(args.data, args.depth_scale).sequences(args.split):
-        for fid in seq.ids():
-            kf = seq.keyframe(fid, points=args.colmap_points or args.points, noisy=not args.exact)
-            rgb, depth, cam, colmap = kf["rgb"], kf["depth"], kf["camera"], kf["sparse"]
-            sparse = corner_depths(rgb, depth, args.points, rng, args.exact, args.cluster)
-            if np.count_nonzero(sparse) < 50 or np.count_nonzero(colmap) < 3:
-                continue
-            row = []
-            for sp in (sparse, colmap):
-                v0, f = tm.initialize(sp, cam, grid=g)
-                z0, z = turned_depths(refiner, rgb, sp, cam, g)
-                l2 = lambda zz: tm.l2(along_rays(v0, zz), f, cam, depth)[0]
-                row += [tm.l2(v0, f, cam, depth)[0], l2(z0.mean(0)), l2(z[0]), l2(z[[0, 2]].mean(0)), l2(z.mean(0)), l2(np.median(z, 0))]
-            rows.append(row)
+    for rgb, depth, cam, colmap, sparse in corner_keyframes(args, rng):
+        row = []
+        for sp in (sparse, colmap):
+            v0, f = tm.initialize(sp, cam, grid=g)
+            z0, z = turned_depths(refiner, rgb, sp, cam, g)
+            l2 = lambda zz: tm.l2(along_rays(v0, zz), f, cam, depth)[0]
+            row += [tm.l2(v0, f, cam, depth)[0], l2(z0.mean(0)), l2(z[0]), l2(z[[0, 2]].mean(0)), l2(z.mean(0)), l2(np.median(z, 0))]
+        rows.append(row)
     r = np.array(rows)
     m = r.mean(0)
     names = ["init", "init_turns", "default", "half_turn", "turns_mean", "turns_median"]

@@ -61,6 +61,24 @@ impl Symmetry {
         (r, c)
     }
 
+    /// Where a sub-pixel position (u, v) of a `width x height` image goes: the mirror takes u to W - u, a
+    /// clockwise quarter turn (u, v) to (H - v, u) in an image H wide and W high. A position on the
+    /// image's edge that would land on the open edge (u' = the new width) moves just inside it, so that
+    /// every sparse depth in the image stays in it; one outside stays outside.
+    pub fn position(self, u: f64, v: f64, width: u32, height: u32) -> (f64, f64) {
+        let inside = |x: f64, side: f64| if x == side { side.next_down() } else { x };
+        let (mut u, mut v) = (u, v);
+        let (mut w, mut h) = (width as f64, height as f64);
+        if self.mirror {
+            u = inside(w - u, w);
+        }
+        for _ in 0..self.quarter_turns % 4 {
+            (u, v) = (inside(h - v, h), u);
+            (w, h) = (h, w);
+        }
+        (u, v)
+    }
+
     /// The intrinsics after the symmetry.
     pub fn camera(self, camera: &Camera) -> Result<Camera> {
         let mut k = *camera;

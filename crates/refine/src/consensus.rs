@@ -141,52 +141,80 @@ pub struct Consensus {
     pub report: ConsensusReport,
 }
 
-/// One keyframe mirrored left-right, owned: what a [`crate::RefineInput`] borrows.
+/// One keyframe under a pixel-grid symmetry (the consensus' mirror, [`crate::turns`]' turns), owned: what
+/// a [`crate::RefineInput`] borrows.
 #[derive(Clone, Debug)]
-pub struct MirroredKeyframe {
-    /// The intrinsics after the mirror (cx' = W - cx).
+pub struct SymmetricKeyframe {
+    /// The symmetry.
+    pub symmetry: Symmetry,
+    /// The intrinsics after the symmetry (the mirror: cx' = W - cx).
     pub camera: Camera,
     /// The image, row-major.
     pub rgb: Vec<[u8; 3]>,
     /// The sparse-depth mask, row-major.
     pub sparse_mask: Vec<bool>,
-    /// The sparse depths at u' = W - u.
+    /// The sparse depths at their moved positions ([`Symmetry::position`]; the mirror: u' = W - u).
     pub sparse: Vec<DepthMeasurement>,
-    /// The initial mesh fitted to the mirrored sparse depths on the mirrored camera's grid.
+    /// The initial mesh fitted to the moved sparse depths on the moved camera's grid.
     pub initial: TriMesh,
 }
 
-impl MirroredKeyframe {
+/// The keyframe mirrored left-right for the consensus.
+pub type MirroredKeyframe = SymmetricKeyframe;
+
+impl SymmetricKeyframe {
     /// Mirrors a keyframe's inputs; `fit` gives the initial mesh of the mirrored camera and sparse depths
     /// (the initialiser `input.initial` came from, with the same options). A fitted mesh, not the
     /// keyframe's initial surface resampled: the grid's quads split along the other diagonal once
     /// mirrored, so the resampled surface carries creases a fit on that grid would not have, and the
     /// refiner, reading the sparse depths' residuals, spends its moves on them (a second opinion 11 %
-    /// worse in l2 on xd 512 val-xd, 0.881 m against the fitted mesh's 0.810 m).
+    /// worse in l2 on xd 512 val-xd, 0.881 m against the fitted mesh's 0.810 m). The sparse depths keep
+    /// their order.
     pub fn new(
         input: &crate::RefineInput<'_>,
+        fit: impl FnOnce(&Camera, &[DepthMeasurement]) -> Result<TriMesh>,
+    ) -> Result<Self> {
+        Self::under(input, MIRROR, false, fit)
+    }
+
+    /// A keyframe's inputs under `symmetry`, its initial mesh from `fit` (as [`SymmetricKeyframe::new`]);
+    /// with `row_major` the sparse depths in the moved image's row-major order, as that image's own
+    /// sparse-depth image lists them (the gate's estimate of the fit's effective parameters draws its
+    /// probes in this order), else in the keyframe's.
+    pub fn under(
+        input: &crate::RefineInput<'_>,
+        symmetry: Symmetry,
+        row_major: bool,
         fit: impl FnOnce(&Camera, &[DepthMeasurement]) -> Result<TriMesh>,
     ) -> Result<Self> {
         let c = input.camera;
         let (w, h) = (c.width, c.height);
         let pixels = w as usize * h as usize;
         if input.rgb.len() != pixels || input.sparse_mask.len() != pixels {
+            let what = if symmetry.mirror { "mirror consensus" } else { "turns" };
             return Err(RefineError::BadInput(format!(
-                "mirror consensus: {} RGB pixels and {} mask pixels for a {w} x {h} camera",
+                "{what}: {} RGB pixels and {} mask pixels for a {w} x {h} camera",
                 input.rgb.len(),
                 input.sparse_mask.len()
             )));
         }
-        let camera = MIRROR.camera(c)?;
-        // u' = W - u maps [0, W) onto (0, W]: a depth on the image's left edge (u = 0) moves just inside
-        // the right one, so that the mirrored keyframe keeps every depth the keyframe has.
-        let mirror_u = |u: f64| if u == 0.0 { (w as f64).next_down() } else { w as f64 - u };
-        let sparse: Vec<DepthMeasurement> = input.sparse.iter().map(|m| DepthMeasurement::new(mirror_u(m.u), m.v, m.depth_m)).collect();
+        let camera = symmetry.camera(c)?;
+        let mut sparse: Vec<DepthMeasurement> = input
+            .sparse
+            .iter()
+            .map(|m| {
+                let (u, v) = symmetry.position(m.u, m.v, w, h);
+                DepthMeasurement::new(u, v, m.depth_m)
+            })
+            .collect();
+        if row_major {
+            sparse.sort_by(|a, b| a.v.total_cmp(&b.v).then(a.u.total_cmp(&b.u)));
+        }
         let initial = fit(&camera, &sparse)?;
-        Ok(Self { camera, rgb: MIRROR.image(input.rgb, w, h), sparse_mask: MIRROR.image(input.sparse_mask, w, h), sparse, initial })
+        Ok(Self { symmetry, camera, rgb: symmetry.image(input.rgb, w, h), sparse_mask: symmetry.image(input.sparse_mask, w, h), sparse, initial })
     }
 
-    /// The mirrored keyframe as a refiner input.
+    /// The keyframe as a refiner input.
     pub fn input(&self) -> crate::RefineInput<'_> {
         crate::RefineInput { camera: &self.camera, rgb: &self.rgb, initial: &self.initial, sparse_mask: &self.sparse_mask, sparse: &self.sparse }
     }

@@ -339,7 +339,7 @@ impl Refiner {
             let fit = |camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement]| {
                 self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
             };
-            let turned = match turns::TurnedKeyframe::new(input, symmetry, fit) {
+            let turned = match turns::turned(input, symmetry, fit) {
                 Ok(t) => t,
                 // Nothing to fit the turned keyframe's initial mesh to: the keyframe as it is.
                 Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok(own),

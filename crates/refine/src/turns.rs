@@ -15,6 +15,7 @@ use terramesh_init::DepthMeasurement;
 use terramesh_mesh::{Camera, TriMesh};
 
 use crate::augment::Symmetry;
+use crate::consensus::SymmetricKeyframe;
 use crate::{RefineError, Result};
 
 /// The turns [`crate::Refiner::with_turns`] takes: 1 (the keyframe as it is), 2 (and its half turn),
@@ -32,79 +33,18 @@ pub fn symmetries(turns: usize) -> Result<Vec<Symmetry>> {
     Ok(quarters.iter().map(|&q| Symmetry { mirror: false, quarter_turns: q }).collect())
 }
 
-/// Where a sub-pixel position (u, v) of a `width x height` image goes under the turns of `s` (no
-/// mirror): a clockwise quarter turn takes (u, v) to (H - v, u) in an image H wide and W high. A position
-/// on the open edge (u' = the new width) moves just inside it, so that every sparse depth stays in the
-/// image.
-pub fn position(s: Symmetry, u: f64, v: f64, width: u32, height: u32) -> (f64, f64) {
-    let (mut u, mut v) = (u, v);
-    let (mut w, mut h) = (width as f64, height as f64);
-    for _ in 0..s.quarter_turns % 4 {
-        let turned = h - v;
-        (u, v) = (if turned >= h { h.next_down() } else { turned }, u);
-        (w, h) = (h, w);
+/// A keyframe turned by `symmetry` (quarter turns, no mirror), its sparse depths in the turned image's
+/// row-major order, its initial mesh from `fit` (the initialiser `input.initial` came from, with its
+/// options).
+pub fn turned(
+    input: &crate::RefineInput<'_>,
+    symmetry: Symmetry,
+    fit: impl FnOnce(&Camera, &[DepthMeasurement]) -> Result<TriMesh>,
+) -> Result<SymmetricKeyframe> {
+    if symmetry.mirror {
+        return Err(RefineError::BadInput("turns: a turn has no mirror (the mirror consensus is the mirror)".into()));
     }
-    (u, v)
-}
-
-/// One keyframe turned, owned: what a [`crate::RefineInput`] borrows.
-#[derive(Clone, Debug)]
-pub struct TurnedKeyframe {
-    /// The turn.
-    pub symmetry: Symmetry,
-    /// The intrinsics after the turn.
-    pub camera: Camera,
-    /// The image, row-major.
-    pub rgb: Vec<[u8; 3]>,
-    /// The sparse-depth mask, row-major.
-    pub sparse_mask: Vec<bool>,
-    /// The sparse depths at their turned positions, in the turned image's row-major order.
-    pub sparse: Vec<DepthMeasurement>,
-    /// The initial mesh fitted to the turned sparse depths on the turned camera's grid.
-    pub initial: TriMesh,
-}
-
-impl TurnedKeyframe {
-    /// Turns a keyframe's inputs by `symmetry` (quarter turns, no mirror); `fit` gives the initial mesh of
-    /// the turned camera and sparse depths (the initialiser `input.initial` came from, with its options).
-    pub fn new(
-        input: &crate::RefineInput<'_>,
-        symmetry: Symmetry,
-        fit: impl FnOnce(&Camera, &[DepthMeasurement]) -> Result<TriMesh>,
-    ) -> Result<Self> {
-        if symmetry.mirror {
-            return Err(RefineError::BadInput("turns: a turn has no mirror (the mirror consensus is the mirror)".into()));
-        }
-        let c = input.camera;
-        let (w, h) = (c.width, c.height);
-        let pixels = w as usize * h as usize;
-        if input.rgb.len() != pixels || input.sparse_mask.len() != pixels {
-            return Err(RefineError::BadInput(format!(
-                "turns: {} RGB pixels and {} mask pixels for a {w} x {h} camera",
-                input.rgb.len(),
-                input.sparse_mask.len()
-            )));
-        }
-        let camera = symmetry.camera(c)?;
-        let mut sparse: Vec<DepthMeasurement> = input
-            .sparse
-            .iter()
-            .map(|m| {
-                let (u, v) = position(symmetry, m.u, m.v, w, h);
-                DepthMeasurement::new(u, v, m.depth_m)
-            })
-            .collect();
-        // In the turned image's row-major order, as the turned keyframe's own sparse-depth image lists
-        // them (the gate's estimate of the fit's effective parameters draws its probes in this order).
-        sparse.sort_by(|a, b| a.v.total_cmp(&b.v).then(a.u.total_cmp(&b.u)));
-        let initial = fit(&camera, &sparse)?;
-        Ok(Self { symmetry, camera, rgb: symmetry.image(input.rgb, w, h), sparse_mask: symmetry.image(input.sparse_mask, w, h), sparse, initial })
-    }
-
-    /// The turned keyframe as a refiner input.
-    pub fn input(&self) -> crate::RefineInput<'_> {
-        crate::RefineInput { camera: &self.camera, rgb: &self.rgb, initial: &self.initial, sparse_mask: &self.sparse_mask, sparse: &self.sparse }
-    }
+    SymmetricKeyframe::under(input, symmetry, true, fit)
 }
 
 /// The depths of a mesh over the turned keyframe's `grid x grid` grid, in the order of the keyframe's
@@ -159,7 +99,7 @@ mod tests {
             let s = Symmetry { mirror: false, quarter_turns: q };
             let t = s.camera(&c).unwrap();
             let tp = s.point(p);
-            let (tu, tv) = position(s, u, v, c.width, c.height);
+            let (tu, tv) = s.position(u, v, c.width, c.height);
             assert!((tu - (t.cx + t.fx * tp.x / tp.z)).abs() < 1e-9 && (tv - (t.cy + t.fy * tp.y / tp.z)).abs() < 1e-9, "turn {q}");
             // The pixel holding (u, v) goes where the turned position lies.
             let (r, col) = s.pixel(v as u32, u as u32, c.width, c.height);
@@ -167,8 +107,14 @@ mod tests {
         }
         // The left edge (u = 0 after a turn would be the new width) stays inside the turned image.
         let s = Symmetry { mirror: false, quarter_turns: 1 };
-        let (tu, _) = position(s, 5.0, 0.0, 48, 32);
+        let (tu, _) = s.position(5.0, 0.0, 48, 32);
         assert!(tu < 32.0 && tu > 31.99);
+        // The mirror: u' = W - u, the left edge just inside the right one.
+        assert_eq!(crate::consensus::MIRROR.position(5.5, 7.0, 48, 32), (42.5, 7.0));
+        assert!(crate::consensus::MIRROR.position(0.0, 7.0, 48, 32).0 < 48.0);
+        // One outside the image stays outside (the fit then leaves it out).
+        assert_eq!(crate::consensus::MIRROR.position(-5.0, 7.0, 48, 32), (53.0, 7.0));
+        assert_eq!(s.position(5.0, -2.0, 48, 32), (34.0, 5.0));
     }
 
     #[test]
