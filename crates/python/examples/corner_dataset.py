@@ -30,13 +30,18 @@ SIZES = (500, 1000, 2000)
 CLUSTER = 2.0
 
 
+def save_png(path, img):
+    """An image written atomically (a stopped run leaves no partial file under `path`)."""
+    tmp = f"{path}.{os.getpid()}.tmp.png"
+    Image.fromarray(img).save(tmp)
+    os.replace(tmp, path)
+
+
 def write_png(path, shape, rows, cols, metres, scale):
     """A sparse depth PNG in the dataset layout (16-bit, value = metres x scale, 0 = no depth), atomically."""
     img = np.zeros(shape, np.uint16)
     img[rows, cols] = np.clip(np.rint(metres * scale), 1, 65535).astype(np.uint16)
-    tmp = f"{path}.{os.getpid()}.tmp.png"
-    Image.fromarray(img).save(tmp)
-    os.replace(tmp, path)
+    save_png(path, img)
 
 
 def link(src, dst):

@@ -155,6 +155,8 @@ def arguments(doc):
                     help="cluster the outliers in patches of this strength (cluster_field; corner_dataset.py's 2.0 matches the real 55 %%) [default: 0, independent]")
     ap.add_argument("--depth-scale", type=float, default=100.0)
     ap.add_argument("--passes", type=int, help="the refiner's passes [default: the library's, 2]")
+    ap.add_argument("--consensus", choices=("mirror", "half-turn", "off"), default="mirror",
+                    help="the refiner's consensus (off: one forward a pass and one pass unless --passes) [default: mirror]")
     return ap
 
 
@@ -175,7 +177,7 @@ def corner_keyframes(args, rng):
 def main():
     args = arguments(__doc__).parse_args()
     rng = np.random.default_rng(args.seed)
-    gated = tm.Refiner(device="cpu", passes=args.passes)
+    gated = tm.Refiner(device="cpu", passes=args.passes, consensus=args.consensus)
     rows = []
     for rgb, depth, cam, colmap, sparse in corner_keyframes(args, rng):
         l2 = lambda v, f: tm.l2(v, f, cam, depth)[0]
@@ -191,7 +193,7 @@ def main():
     m = r.mean(0)
     pct = lambda a, b: 100.0 * (a / b - 1.0)
     summary = {
-        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "cluster": args.cluster, "precision": gated.backbone_precision, "passes": gated.passes,
+        "keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "cluster": args.cluster, "precision": gated.backbone_precision, "passes": gated.passes, "consensus": args.consensus,
         "init": m[0], "refined_gated": m[1], "refined_ungated": m[2], "sdtri": m[3],
         "harmed_gated": float(np.mean(r[:, 1] > 1.05 * r[:, 0])), "harmed_ungated": float(np.mean(r[:, 2] > 1.05 * r[:, 0])),
         "better_gated": int(np.sum(r[:, 1] < r[:, 0])), "kept": m[6], "colmap_init": m[4], "colmap_refined_gated": m[5],

@@ -11,7 +11,7 @@ points. The median is what the library's `Refiner(turns=4)` / `--turns 4` return
 (tests/test_bindings.py). It costs four times the default path. Usage:
 
     python crates/python/examples/turns_probe.py DATASET_ROOT [--split test-xd] [--seed 0] [--points 1000]
-        [--colmap-points N] [--exact] [--cluster K] [--depth-scale 100] [--passes N]
+        [--colmap-points N] [--exact] [--cluster K] [--depth-scale 100] [--passes N] [--consensus MODE]
 
 Prints one line of mean l2 (metres) and one JSON line.
 """
@@ -66,7 +66,7 @@ def turned_depths(refiner, rgb, sparse, cam, grid):
 def main():
     args = arguments(__doc__).parse_args()
     rng = np.random.default_rng(args.seed)
-    refiner = tm.Refiner(device="cpu", passes=args.passes)
+    refiner = tm.Refiner(device="cpu", passes=args.passes, consensus=args.consensus)
     g = refiner.grid
     rows = []
     for rgb, depth, cam, colmap, sparse in corner_keyframes(args, rng):
@@ -80,10 +80,14 @@ def main():
     r = np.array(rows)
     m = r.mean(0)
     names = ["init", "init_turns", "default", "half_turn", "turns_mean", "turns_median"]
-    summary = {"keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "cluster": args.cluster}
+    summary = {"keyframes": len(r), "split": args.split, "seed": args.seed, "exact": args.exact, "cluster": args.cluster,
+               "consensus": args.consensus, "passes": refiner.passes}
     summary.update({k: m[i] for i, k in enumerate(names)})
     summary.update({"colmap_" + k: m[6 + i] for i, k in enumerate(names)})
     summary["better_median"] = int(np.sum(r[:, 5] < r[:, 2]))
+    # Keyframes the four turns' median leaves more than 5 % worse than their initial mesh (issue 19's harm).
+    summary["harmed_median"] = float(np.mean(r[:, 5] > 1.05 * r[:, 0]))
+    summary["colmap_harmed_median"] = float(np.mean(r[:, 11] > 1.05 * r[:, 6]))
     pct = lambda a, b: 100.0 * (a / b - 1.0)
     print(f"{len(r)} keyframes, corner depths: init {m[0]:.3f} (four turns {m[1]:.3f}), default {m[2]:.3f}, half turn {m[3]:.3f} "
           f"({pct(m[3], m[2]):+.1f} %), four turns mean {m[4]:.3f} ({pct(m[4], m[2]):+.1f} %), median {m[5]:.3f} ({pct(m[5], m[2]):+.1f} %; "

@@ -290,7 +290,8 @@ fn l3(py: Python<'_>, v: PyReadonlyArray2<'_, f64>, f: PyReadonlyArray2<'_, u32>
 /// their stem); default: $TERRAMESH_MODEL, else the model bundled with TerraMesh. `device`: "auto"
 /// (CUDA when available), "cpu" or "cuda". `gate`, `gate_tolerance`: the do-no-harm gate, as
 /// `terramesh reconstruct --gate`; `consensus`: "mirror" (each keyframe also refined mirrored left-right,
-/// offsets kept where the two runs agree; about twice the time) or "off", as `--consensus`; `precision`:
+/// offsets kept where the two runs agree; about twice the time), "half-turn" (the second run turned by 180
+/// degrees instead) or "off", as `--consensus`; `precision`:
 /// "auto" (the backbone in bfloat16 on a CPU with native bfloat16, else f32), "f32" or "bf16", as
 /// `--precision`; `passes` as `--passes`; `turns`: 1, 2 or 4, as `--turns` (each keyframe also refined
 /// turned, the median depth per vertex; that many times the time).

@@ -147,7 +147,28 @@ def test_the_refiner_equals_the_cli(data, tmp_path):
     cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--consensus", "off", "--out", single)
     v3 = tm.Refiner(device="cpu", consensus="off").refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
     assert np.array_equal(v3, read_obj(single)[0]) and not np.array_equal(v3, v1)
-    assert set(tm._native.CONSENSUS_MODES) >= {"off", "mirror"}
+    assert set(tm._native.CONSENSUS_MODES) >= {"off", "mirror", "half-turn"}
+    # The half-turn consensus is the CLI's, another mesh than the mirror's, and before the gate the
+    # mirror's rule applied to the keyframe's own run and its half turn's (image, sparse depths and camera
+    # turned by 180 degrees, its own initial mesh), turned back: z0 + w (za + zb - 2 z0) / 2 per vertex.
+    turned_obj = tmp_path / "half-turn.obj"
+    cli("reconstruct", "--sparse", sparse_png(seq, fid), "--depth-scale", data.scale, "--camera", cams, "--method", "refine", "--image", Path(seq.path) / "Images" / f"{fid}.png", "--device", "cpu", "--consensus", "half-turn", "--out", turned_obj)
+    v4 = tm.Refiner(device="cpu", consensus="half-turn").refine(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    assert np.array_equal(v4, read_obj(turned_obj)[0]) and not np.array_equal(v4, v1) and not np.array_equal(v4, v3)
+    opts = dict(device="cpu", gate="off", passes=1, precision="f32")
+    vh, rep = tm.Refiner(consensus="half-turn", **opts).refine_with_report(kf["rgb"], kf["sparse"], kf["camera"], v0)
+    one = tm.Refiner(consensus="off", **opts)
+    c = kf["camera"]
+    c2 = tm.Camera(c.fx, c.fy, c.width - c.cx, c.height - c.cy, c.width, c.height)
+    rgb2, sparse2 = np.ascontiguousarray(np.rot90(kf["rgb"], 2)), np.ascontiguousarray(np.rot90(kf["sparse"], 2))
+    w0, _ = tm.initialize(sparse2, c2, grid=one.grid)
+    za = one.refine(kf["rgb"], kf["sparse"], c, v0)[:, 2]
+    zb = one.refine(rgb2, sparse2, c2, w0)[:, 2][::-1]  # vertex (r, c) <- (g - 1 - r, g - 1 - c)
+    w = rep["consensus"]["weights"]
+    assert 0 < np.mean(w) < 1
+    err = np.abs(vh[:, 2] - (v0[:, 2] + w * (za + zb - 2 * v0[:, 2]) / 2)).max()
+    # (5e-7 m here, against moves of 1-1.6 m: the two runs' batch against single forwards)
+    assert err < 1e-5 and np.abs(za - zb).mean() > 0.01
     with pytest.raises(ValueError, match="consensus"):
         tm.Refiner(device="cpu", consensus="twice")
     # The precision is the CLI's --precision: f32 is a different mesh from bf16 (within a small share of

@@ -177,6 +177,47 @@ def test_a_corner_copy_of_a_dataset_holds_the_corner_depths_and_reads_back(data,
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp, "a complete copy is kept"
 
 
+def test_a_distilled_copy_holds_the_teachers_rendered_depths(data, tmp_path):
+    """distil_dataset.py: the same keyframes (linked) with Depths replaced by the depth the teacher's mesh
+    renders (Refiner(turns=2) from the keyframe's own sparse depths), 0 where the ground truth is;
+    --blend 0 gives the ground truth back; a stopped copy resumes without rewriting what it has."""
+    import subprocess
+
+    import terramesh as tm
+
+    script = Path(__file__).resolve().parents[1] / "examples" / "distil_dataset.py"
+    run = lambda dst, *extra: subprocess.run([sys.executable, str(script), str(data.root), str(dst), "--splits", "test",
+                                              "--turns", "2", "--points", "300", "--exact", *extra], capture_output=True, text=True, check=True)
+    a, g = tmp_path / "a", tmp_path / "g"
+    out = run(a).stdout
+    assert out.count("teacher") == len(data.sequences), out
+    run(g, "--blend", "0")
+    refiner = tm.Refiner(device="cpu", turns=2)
+    seqs = tm.Dataset(str(a), data.scale).sequences("test")
+    truths = tm.Dataset(str(g), data.scale).sequences("test")
+    assert len(seqs) == len(data.sequences)
+    moved = []
+    for seq, truth, src in zip(seqs, truths, data.sequences):
+        assert (a / "test" / src.name / "Images").resolve() == (src / "Images").resolve()
+        assert (a / "test" / src.name / "Pcds_300_gt").resolve() == (src / "Pcds_300_gt").resolve()
+        for fid in seq.ids():
+            kf, orig = (q.keyframe(fid, points=300, noisy=False) for q in (seq, tm.Sequence(str(src), data.scale)))
+            assert np.array_equal(kf["sparse"], orig["sparse"]) and np.array_equal(kf["rgb"], orig["rgb"])
+            v0, f = tm.initialize(orig["sparse"], orig["camera"], grid=refiner.grid)
+            v = refiner.refine(orig["rgb"], orig["sparse"], orig["camera"], v0)
+            want = np.where(orig["depth"] > 0, tm.render_depth(v, f, orig["camera"]), 0.0)
+            assert np.array_equal(kf["depth"] > 0, orig["depth"] > 0)
+            assert np.abs(kf["depth"] - want).max() <= 0.5 / data.scale + 1e-9
+            assert np.array_equal(truth.keyframe(fid, points=300, noisy=False)["depth"], orig["depth"])
+            valid = orig["depth"] > 0
+            moved.append(np.mean(np.abs(kf["depth"][valid] - orig["depth"][valid])))
+    # The teacher's depths are a mesh's, not the ground truth's.
+    assert np.mean(moved) > 0.05
+    stamp = {p: p.stat().st_mtime_ns for p in a.rglob("Depths/*.png")}
+    assert "kept" in run(a).stdout
+    assert {p: p.stat().st_mtime_ns for p in stamp} == stamp, "a complete copy is kept"
+
+
 def test_a_quarter_turn_moves_image_camera_and_points_alike():
     """turns_probe: the turned camera sees the turned point where the turned image has the turned pixel."""
     import terramesh as tm

@@ -56,6 +56,15 @@ pub struct TrainingInfo {
     /// ([`crate::train::TrainConfig::unroll`]); absent in older records and in runs without unrolling.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub unroll: Option<f64>,
+    /// Whether it trained with the backbone's batch norms frozen
+    /// ([`crate::train::TrainConfig::freeze_batch_norm`]); absent in older records and in runs that
+    /// trained them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frozen_batch_norm: Option<bool>,
+    /// Keyframes its batch-norm running statistics were re-estimated on after training
+    /// ([`crate::train::recalibrate_batch_norm`]); absent when they are the training's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recalibrated_batch_norm: Option<usize>,
     /// Loss weights [w2, w3, wV, wE].
     pub weights: [f64; 4],
     /// Sparse points per keyframe, and whether they were the noisy ones.

@@ -22,6 +22,10 @@
 //! the time of refine + gate on a 2-core CPU (`cargo bench -p terramesh-refine --bench refine -- gated_`,
 //! 512 px keyframe: 138.5 ms against 64.5 ms on an Intel Xeon in f32; 44.5 ms against 23.2 ms on an AMD
 //! EPYC with the backbone in bfloat16, [`crate::compute`]). [`ConsensusConfig::off`] is the single forward.
+//!
+//! [`ConsensusMode::HalfTurn`] takes the keyframe turned by 180 degrees as the second run instead of its
+//! mirror image, combined by the same rule: level with the mirror on the choice splits (docs/MODEL.md,
+//! stop 42), an option.
 
 use serde::{Deserialize, Serialize};
 use terramesh_init::DepthMeasurement;
@@ -34,6 +38,9 @@ use crate::{RefineError, Result};
 /// The left-right mirror.
 pub const MIRROR: Symmetry = Symmetry { mirror: true, quarter_turns: 0 };
 
+/// The half turn (180 degrees), the other partner a consensus may take ([`ConsensusMode::HalfTurn`]).
+pub const HALF_TURN: Symmetry = Symmetry { mirror: false, quarter_turns: 2 };
+
 /// Whether the refiner also runs on the mirrored keyframe.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -43,23 +50,39 @@ pub enum ConsensusMode {
     /// Two forwards (the keyframe and its mirror image); offsets averaged and weighted by agreement.
     #[default]
     Mirror,
+    /// Two forwards (the keyframe and the keyframe turned by 180 degrees), combined as the mirror's.
+    HalfTurn,
 }
 
 impl ConsensusMode {
     /// Every name a mode parses from (lower case), with the mode.
-    pub const NAMES: [(&'static str, ConsensusMode); 3] =
-        [("off", ConsensusMode::Off), ("none", ConsensusMode::Off), ("mirror", ConsensusMode::Mirror)];
+    pub const NAMES: [(&'static str, ConsensusMode); 4] = [
+        ("off", ConsensusMode::Off),
+        ("none", ConsensusMode::Off),
+        ("mirror", ConsensusMode::Mirror),
+        ("half-turn", ConsensusMode::HalfTurn),
+    ];
 
-    /// The CLI name (`off`, `mirror`).
+    /// The CLI name (`off`, `mirror`, `half-turn`).
     pub fn name(self) -> &'static str {
         match self {
             ConsensusMode::Off => "off",
             ConsensusMode::Mirror => "mirror",
+            ConsensusMode::HalfTurn => "half-turn",
+        }
+    }
+
+    /// The second run's symmetry; `None` when off.
+    pub fn symmetry(self) -> Option<Symmetry> {
+        match self {
+            ConsensusMode::Off => None,
+            ConsensusMode::Mirror => Some(MIRROR),
+            ConsensusMode::HalfTurn => Some(HALF_TURN),
         }
     }
 }
 
-named_mode!(ConsensusMode, "consensus", "one of off, mirror");
+named_mode!(ConsensusMode, "consensus", "one of off, mirror, half-turn");
 
 /// The consensus' parameters (module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -224,10 +247,25 @@ impl SymmetricKeyframe {
 /// takes the mirrored grid's vertex (r, grid - 1 - c), mirrored back (it projects to within the grid's 1 px
 /// of asymmetric margin of its twin); faces from `like`.
 pub fn mirrored_back(mirrored: &TriMesh, like: &TriMesh, grid: usize) -> Result<TriMesh> {
-    if mirrored.vertices.len() != grid * grid {
-        return Err(RefineError::BadInput(format!("mirror consensus: a mesh of {} vertices for a {grid} x {grid} grid", mirrored.vertices.len())));
+    symmetric_back(mirrored, like, grid, MIRROR)
+}
+
+/// [`mirrored_back`] for the partner of either consensus (the mirror or the half turn, each its own
+/// inverse): vertex (r, c) takes the partner grid's vertex at `symmetry.pixel(r, c)`, its point moved back.
+pub fn symmetric_back(partner: &TriMesh, like: &TriMesh, grid: usize, symmetry: Symmetry) -> Result<TriMesh> {
+    if partner.vertices.len() != grid * grid {
+        return Err(RefineError::BadInput(format!("consensus: a mesh of {} vertices for a {grid} x {grid} grid", partner.vertices.len())));
     }
-    let v = (0..grid * grid).map(|i| MIRROR.point(mirrored.vertices[(i / grid) * grid + (grid - 1 - i % grid)])).collect();
+    if symmetry != MIRROR && symmetry != HALF_TURN {
+        return Err(RefineError::BadInput(format!("consensus: {symmetry:?} is neither the mirror nor the half turn")));
+    }
+    let g = grid as u32;
+    let v = (0..grid * grid)
+        .map(|i| {
+            let (r, c) = symmetry.pixel((i / grid) as u32, (i % grid) as u32, g, g);
+            symmetry.point(partner.vertices[(r * g + c) as usize])
+        })
+        .collect();
     Ok(TriMesh::new(v, like.faces.clone())?)
 }
 
@@ -365,5 +403,28 @@ mod tests {
         let big = lifted(&c, |_, _| 60.0);
         assert!(combine(&big, &big, &small, N, true, &ConsensusConfig::default()).is_err());
         assert!(mirrored_back(&small, &big, N).is_err());
+        assert_eq!("half-turn".parse::<ConsensusMode>().unwrap(), ConsensusMode::HalfTurn);
+        assert_eq!(ConsensusMode::HalfTurn.name(), "half-turn");
+        assert_eq!((ConsensusMode::Off.symmetry(), ConsensusMode::Mirror.symmetry()), (None, Some(MIRROR)));
+    }
+
+    #[test]
+    fn the_partner_comes_back_to_its_twin_vertices() {
+        // A 3 x 3 mesh whose vertex (r, c) sits at (r, c, 10 r + c + 1): the mirror's twin of (r, c) is
+        // (r, 2 - c) with x negated, the half turn's (2 - r, 2 - c) with x and y negated.
+        let grid = 3;
+        let p = |r: usize, c: usize| DVec3::new(r as f64, c as f64, (10 * r + c) as f64 + 1.0);
+        let partner = TriMesh::new((0..9).map(|i| p(i / 3, i % 3)).collect(), vec![[0u32, 1, 3]]).unwrap();
+        let mirrored = symmetric_back(&partner, &partner, grid, MIRROR).unwrap();
+        let turned = symmetric_back(&partner, &partner, grid, HALF_TURN).unwrap();
+        for i in 0..9 {
+            let (r, c) = (i / 3, i % 3);
+            let m = p(r, 2 - c);
+            assert_eq!(mirrored.vertices[i], DVec3::new(-m.x, m.y, m.z), "mirror, vertex {i}");
+            let t = p(2 - r, 2 - c);
+            assert_eq!(turned.vertices[i], DVec3::new(-t.x, -t.y, t.z), "half turn, vertex {i}");
+        }
+        assert_eq!(mirrored, mirrored_back(&partner, &partner, grid).unwrap());
+        assert!(symmetric_back(&partner, &partner, grid, Symmetry { mirror: false, quarter_turns: 1 }).is_err());
     }
 }

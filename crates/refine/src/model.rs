@@ -278,8 +278,17 @@ impl RefinerNet {
     }
 
     /// Every stage's vertices, normalised (metres / the keyframe's scale): `stages` tensors of shape
-    /// `[batch, vertices, 3]`. `train` selects batch statistics in the backbone's batch norms.
+    /// `[batch, vertices, 3]`. `train` runs the trainable backbone with batch statistics in its batch
+    /// norms (updating their running statistics); otherwise the frozen form when there is one.
     pub fn forward(&self, batch: &Batch, train: bool) -> Result<Vec<Tensor>> {
+        self.forward_with_batch_norm(batch, train, train)
+    }
+
+    /// [`RefinerNet::forward`], choosing the batch norms' statistics apart: with `train` and not
+    /// `batch_statistics`, the trainable backbone normalises by the running statistics (and leaves them
+    /// as they are) while every weight, the norms' scales and shifts included, still gets its gradient:
+    /// training with frozen batch norms ([`crate::train::TrainConfig::freeze_batch_norm`]).
+    pub fn forward_with_batch_norm(&self, batch: &Batch, train: bool, batch_statistics: bool) -> Result<Vec<Tensor>> {
         let size = batch.vertices_norm.size();
         if size.len() != 3 || size[1] != self.config.vertices() as i64 || size[2] != 3 {
             return Err(crate::RefineError::BadInput(format!(
@@ -304,7 +313,7 @@ impl RefinerNet {
         let images = batch.images.to_kind(Kind::Float);
         let image = match self.frozen.as_ref().filter(|_| !train) {
             Some(f) => ImageFeatures::Projected(f, f.projected(&images)),
-            None => ImageFeatures::Maps(self.backbone.forward(&images, train)),
+            None => ImageFeatures::Maps(self.backbone.forward(&images, train && batch_statistics)),
         };
         let mut vertices = batch.vertices_norm.shallow_clone();
         let mut previous: Option<Tensor> = None;

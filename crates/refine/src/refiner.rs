@@ -444,17 +444,27 @@ impl Refiner {
             return Ok((self.refine_with_planes(input, planes)?, None));
         }
         let grid = self.config().grid;
-        let mirrored = match self.mirror(input, init) {
+        let symmetry = self.consensus.mode.symmetry().expect("a consensus that is not off has a partner");
+        let fit = |camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement]| {
+            self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
+        };
+        let partner = match MirroredKeyframe::under(input, symmetry, false, fit) {
             Ok(m) => m,
             Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine_with_planes(input, planes)?, None)),
             Err(e) => return Err(e),
         };
-        let (own, other) = tensors::prepare_with_mirror_planes(self.config(), input, &mirrored.input(), planes)?;
-        let mut both = self.refined_from(&[*input, mirrored.input()], &[&own, &other])?;
-        let mirrored_refined = both.pop().expect("two inputs give two outputs");
+        let (own, other) = if symmetry == consensus::MIRROR {
+            tensors::prepare_with_mirror_planes(self.config(), input, &partner.input(), planes)?
+        } else {
+            let other = tensors::prepare_with_planes(self.config(), &partner.input(), ImagePlanes::of(self.config(), &partner.input())?)?;
+            (tensors::prepare_with_planes(self.config(), input, planes)?, other)
+        };
+        let mut both = self.refined_from(&[*input, partner.input()], &[&own, &other])?;
+        let partner_refined = both.pop().expect("two inputs give two outputs");
         let refined = both.pop().expect("two inputs give two outputs");
         let along_ray = self.config().offsets == Offsets::AlongRay;
-        let consensus = consensus::combine(input.initial, refined.mesh(), mirrored_refined.mesh(), grid, along_ray, &self.consensus)?;
+        let back = consensus::symmetric_back(partner_refined.mesh(), input.initial, grid, symmetry)?;
+        let consensus = consensus::combine_mirrored(input.initial, refined.mesh(), back, grid, along_ray, &self.consensus)?;
         Ok((refined, Some(consensus)))
     }
 

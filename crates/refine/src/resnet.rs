@@ -99,6 +99,10 @@ impl ModuleT for ResNet18 {
 /// The batch norms' epsilon (tch's default, which every batch norm here uses).
 const BN_EPS: f64 = 1e-5;
 
+/// The batch norms' momentum (tch's default, which every batch norm here uses): a training-mode forward
+/// sets each running statistic to `(1 - m) x running + m x the batch's`.
+pub(crate) const BN_MOMENTUM: f64 = 0.1;
+
 /// A tensor of the same shape and values with channels-last strides (NHWC in memory), the layout
 /// oneDNN's CPU convolutions run fastest on; libtorch keeps it through convolutions and pointwise ops.
 fn channels_last(t: &Tensor) -> Tensor {
@@ -201,6 +205,21 @@ impl FrozenResNet18 {
 mod tests {
     use super::*;
     use tch::Device;
+
+    #[test]
+    fn a_training_forward_moves_the_running_statistics_by_the_momentum() {
+        // What `train::recalibrate_batch_norm` relies on: from zero, one training-mode forward leaves
+        // BN_MOMENTUM x the batch's mean.
+        let _guard = tch::no_grad_guard();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let bn = nn::batch_norm2d(vs.root() / "bn", 2, Default::default());
+        let x = Tensor::from_slice(&[1.0f32, 3.0, 5.0, 7.0, -2.0, 0.0, 2.0, 4.0]).view([2, 2, 1, 2]);
+        let _ = bn.running_mean.shallow_clone().zero_();
+        let _ = x.apply_t(&bn, true);
+        // Channel 0 holds 1, 3, -2, 0 (mean 0.5); channel 1 holds 5, 7, 2, 4 (mean 4.5).
+        let got: Vec<f32> = Vec::try_from(&bn.running_mean).unwrap();
+        assert!((got[0] as f64 - BN_MOMENTUM * 0.5).abs() < 1e-6 && (got[1] as f64 - BN_MOMENTUM * 4.5).abs() < 1e-6, "{got:?}");
+    }
 
     #[test]
     fn the_frozen_backbone_gives_the_inference_mode_maps() {

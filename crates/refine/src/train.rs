@@ -78,6 +78,13 @@ pub struct TrainConfig {
     /// older training states): every keyframe from its initial mesh, the paper's training.
     #[serde(default)]
     pub unroll: f64,
+    /// Train with the backbone's batch norms frozen: their running statistics normalise every training
+    /// batch (as at inference) and are not updated; their scales and shifts still learn. Fine-tuning
+    /// batches of 8 keyframes otherwise normalise by their own noisy statistics, which inference never
+    /// sees, and move the running ones towards the fine-tuning data. False (absent in older training
+    /// states): batch statistics, the paper's training.
+    #[serde(default)]
+    pub freeze_batch_norm: bool,
 }
 
 /// The least share of its own first-pass offsets an unrolled training keyframe ([`TrainConfig::unroll`])
@@ -107,6 +114,7 @@ impl TrainConfig {
             augment: AugmentConfig::default(),
             init_from: None,
             unroll: 0.0,
+            freeze_batch_norm: false,
         }
     }
 
@@ -592,6 +600,62 @@ fn augmented_batch(config: &TrainConfig, train_set: &[TrainSample], idx: &[usize
         .collect()
 }
 
+/// Re-estimates the backbone's batch-norm running statistics as the mean of the batch statistics of
+/// `batches` training batches (`config.batch_size` keyframes each, drawn in a shuffled order from
+/// `config.seed` and augmented as `config` augments), changing no weight, then refreezes the model for
+/// inference. A weight-space average ([`crate::checkpoint::average`]) needs it: its running statistics are
+/// the average of its members' and not those of its own averaged convolutions (what SWA calls the batch
+/// norm update). Returns the keyframes seen.
+pub fn recalibrate_batch_norm(refiner: &mut Refiner, config: &TrainConfig, train_set: &[TrainSample], batches: usize) -> Result<usize> {
+    if train_set.is_empty() || batches == 0 {
+        return Err(RefineError::BadInput("batch-norm recalibration needs at least one training keyframe and one batch".into()));
+    }
+    let stats: Vec<Tensor> = refiner
+        .var_store()
+        .variables()
+        .into_iter()
+        .filter(|(name, _)| name.ends_with(".running_mean") || name.ends_with(".running_var"))
+        .map(|(_, t)| t)
+        .collect();
+    if stats.is_empty() {
+        return Err(RefineError::BadInput("the model has no batch norms to recalibrate".into()));
+    }
+    let _guard = tch::no_grad_guard();
+    let mut sums: Vec<Tensor> = stats.iter().map(Tensor::zeros_like).collect();
+    let mut order: Vec<usize> = Vec::new();
+    let mut seen = 0;
+    for step in 0..batches {
+        let mut idx = Vec::with_capacity(config.batch_size);
+        while idx.len() < config.batch_size.min(train_set.len()) {
+            if order.is_empty() {
+                // A new pass over the keyframes in a new order.
+                order = (0..train_set.len()).collect();
+                order.shuffle(&mut ChaCha8Rng::seed_from_u64(config.seed ^ 0xB47C_4E0B_0000_0000 ^ step as u64));
+                order.reverse();
+            }
+            idx.push(order.pop().expect("refilled"));
+        }
+        let augmented = if config.augment.enabled { augmented_batch(config, train_set, &idx, usize::MAX, step)? } else { Vec::new() };
+        let samples: Vec<&PreparedInput> =
+            if config.augment.enabled { augmented.iter().map(|s| &s.prepared).collect() } else { idx.iter().map(|&i| &train_set[i].prepared).collect() };
+        let batch = Batch::stack(&samples, refiner.device())?;
+        // From zero, one training-mode forward leaves momentum x the batch's statistics.
+        for t in &stats {
+            let _ = t.shallow_clone().zero_();
+        }
+        refiner.net().forward_with_batch_norm(&batch, true, true)?;
+        for (sum, t) in sums.iter_mut().zip(&stats) {
+            *sum += t / crate::resnet::BN_MOMENTUM;
+        }
+        seen += samples.len();
+    }
+    for (t, sum) in stats.iter().zip(&sums) {
+        t.shallow_clone().copy_(&(sum / batches as f64));
+    }
+    refiner.freeze();
+    Ok(seen)
+}
+
 /// The shared topology every keyframe's loss needs.
 struct Topology {
     laplacian: CsrMatrix,
@@ -868,7 +932,7 @@ pub fn train(
             }
             let batch = Batch::stack(&samples.iter().map(|s| &s.prepared).collect::<Vec<_>>(), device)?;
             adam.zero_grad();
-            let stages = refiner.net().forward(&batch, true)?;
+            let stages = refiner.net().forward_with_batch_norm(&batch, true, !config.freeze_batch_norm)?;
             let l3_seed = config.seed.wrapping_mul(1_000_003) ^ ((epoch * 100_000 + step) as u64);
             let (surrogate, total, terms) =
                 batch_loss(&samples, &stages, weights, config.l3_samples, l3_seed, &topology, config.relative_loss)?;
@@ -916,6 +980,8 @@ pub fn train(
             lr: Some(config.lr),
             augment: config.augment.enabled.then_some(config.augment),
             unroll: (config.unroll > 0.0).then_some(config.unroll),
+            frozen_batch_norm: config.freeze_batch_norm.then_some(true),
+            recalibrated_batch_norm: None,
             weights: config.weights,
             sparse_points: config.sparse_points,
             noisy: config.noisy,

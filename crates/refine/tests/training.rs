@@ -4,7 +4,7 @@
 mod common;
 
 use tch::Device;
-use terramesh_refine::train::{RunDir, RunOptions, Silent, TrainConfig, refine_samples, score, train};
+use terramesh_refine::train::{RunDir, RunOptions, Silent, TrainConfig, recalibrate_batch_norm, refine_samples, score, train};
 
 use common::{small_model, train_samples};
 
@@ -303,4 +303,131 @@ fn unrolled_training_learns_to_refine_its_own_output_and_resumes() {
     let err = train(&short, &plain, one, &RunDir(c.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap_err();
     assert!(err.to_string().contains("keep_source"), "{err}");
     assert!(TrainConfig { unroll: 1.5, ..base }.validate().is_err());
+}
+
+/// Frozen batch norms (`freeze_batch_norm`): fine-tuned so, every running mean and variance of the
+/// backbone is its parent's, while the convolutions and the norms' scales learn and the refined l2 of the
+/// keyframe it trains on drops below the parent's; with batch statistics (the default) the running ones
+/// move. The run records it.
+#[test]
+fn frozen_batch_norms_keep_their_statistics_and_still_learn() {
+    tch::set_num_threads(2);
+    let model = small_model();
+    let s = common::sample(0, 8, 12, 22, 40);
+    let mut cache = std::collections::HashMap::new();
+    let samples: Vec<_> = (0..10).map(|_| terramesh_refine::train::prepare_sample(&model, &s, &mut cache).unwrap()).collect();
+    let one = &samples[..1];
+    let vars = |dir: &std::path::Path| -> std::collections::BTreeMap<String, tch::Tensor> {
+        let r = terramesh_refine::Refiner::load(&RunDir(dir.to_path_buf()).last(), Device::Cpu).unwrap();
+        r.var_store().variables().into_iter().collect()
+    };
+    let base = TrainConfig { epochs: 1, batch_size: 2, lr: 3e-3, plateau_patience: 1000, state_every_steps: 1000, ..config() };
+    let parent = tempfile::tempdir().unwrap();
+    let p = train(&base, &samples, one, &RunDir(parent.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    let parent_l2 = p.records[0].val.l2;
+    let before = vars(parent.path());
+    let stats: Vec<&String> = before.keys().filter(|k| k.ends_with("running_mean") || k.ends_with("running_var")).collect();
+    assert!(stats.len() >= 40, "{} running statistics", stats.len());
+    let tune = TrainConfig { epochs: 2, lr: 1e-3, init_from: Some(RunDir(parent.path().to_path_buf()).last()), ..base };
+    let run = |frozen: bool| {
+        let dir = tempfile::tempdir().unwrap();
+        let c = TrainConfig { freeze_batch_norm: frozen, ..tune.clone() };
+        let out = train(&c, &samples, one, &RunDir(dir.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+        let r = terramesh_refine::Refiner::load(&RunDir(dir.path().to_path_buf()).last(), Device::Cpu).unwrap();
+        assert_eq!(r.training().unwrap().frozen_batch_norm, frozen.then_some(true));
+        (out.records.last().unwrap().val.l2, vars(dir.path()))
+    };
+    let moved = |a: &tch::Tensor, b: &tch::Tensor| (a - b).abs().max().double_value(&[]);
+    let (frozen_l2, after) = run(true);
+    for k in &stats {
+        assert_eq!(moved(&before[*k], &after[*k]), 0.0, "{k} moved with frozen batch norms");
+    }
+    for k in ["backbone.conv1.weight", "backbone.bn1.weight", "backbone.layer4.1.bn2.bias"] {
+        assert!(moved(&before[k], &after[k]) > 1e-6, "{k} did not learn");
+    }
+    let (plain_l2, after) = run(false);
+    eprintln!("initial {:.3}; parent {parent_l2:.3}; fine-tuned: frozen {frozen_l2:.3}, batch statistics {plain_l2:.3}", p.records[0].val_initial.l2);
+    assert!(frozen_l2 < parent_l2 - 1e-3, "frozen batch norms: l2 {parent_l2} -> {frozen_l2}");
+    let drift: f64 = stats.iter().map(|k| moved(&before[*k], &after[*k])).fold(0.0, f64::max);
+    assert!(drift > 1e-4, "batch statistics left the running ones where they were ({drift})");
+}
+
+/// Batch-norm recalibration (`recalibrate_batch_norm`): the first batch norm's running mean from one
+/// batch of every keyframe is the per-channel mean of the first convolution's output over them, worked
+/// out here; recalibrated on one batch, a model whose statistics were scrambled to nonsense refines that
+/// batch with its running statistics as it does with the batch's own (every layer's statistics are the
+/// batch's); the same on a second run with the seed, and no weight but the statistics changes.
+#[test]
+fn recalibrated_batch_norms_are_the_mean_batch_statistics_and_repair_scrambled_ones() {
+    tch::set_num_threads(2);
+    let model = small_model();
+    let train_set = train_samples(&model, 6);
+    let val_set = train_samples(&model, 2);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig { epochs: 2, lr: 3e-3, ..config() };
+    train(&cfg, &train_set, &val_set, &RunDir(dir.path().to_path_buf()), Device::Cpu, &RunOptions::default(), &Silent).unwrap();
+    let load = || terramesh_refine::Refiner::load(&RunDir(dir.path().to_path_buf()).last(), Device::Cpu).unwrap();
+    let vars = |r: &terramesh_refine::Refiner| -> std::collections::BTreeMap<String, tch::Tensor> {
+        r.var_store().variables().into_iter().map(|(k, v)| (k, v.copy())).collect()
+    };
+    let is_stat = |k: &str| k.ends_with("running_mean") || k.ends_with("running_var");
+    let trained_vars = vars(&load());
+    let whole = TrainConfig { batch_size: train_set.len(), ..cfg.clone() };
+    let prepared: Vec<_> = train_set.iter().map(|s| &s.prepared).collect();
+    let batch = terramesh_refine::tensors::Batch::stack(&prepared, Device::Cpu).unwrap();
+
+    // One batch holding every keyframe: bn1's running mean is the mean of conv1's output.
+    let mut one = load();
+    assert_eq!(recalibrate_batch_norm(&mut one, &whole, &train_set, 1).unwrap(), train_set.len());
+    let images = batch.images.to_kind(tch::Kind::Float);
+    let w = &trained_vars["backbone.conv1.weight"];
+    let want = images.conv2d(w, None::<tch::Tensor>, [2, 2], [3, 3], [1, 1], 1).mean_dim([0i64, 2, 3].as_slice(), false, tch::Kind::Float);
+    let got = &vars(&one)["backbone.bn1.running_mean"];
+    let err = (got - &want).abs().max().double_value(&[]);
+    assert!(err < 1e-4 * (1.0 + want.abs().max().double_value(&[])), "bn1 running mean off by {err}");
+
+    // Scrambled statistics, recalibrated on that one batch: the running-statistics forward of the batch
+    // is its batch-statistics forward (up to the unbiased variance's n / (n - 1)).
+    let scrambled = || {
+        let mut r = load();
+        for (k, t) in r.var_store().variables() {
+            if k.ends_with("running_mean") {
+                let _ = t.shallow_clone().fill_(3.0);
+            } else if k.ends_with("running_var") {
+                let _ = t.shallow_clone().fill_(25.0);
+            }
+        }
+        r.freeze();
+        r
+    };
+    let _guard = tch::no_grad_guard();
+    let last = |r: &terramesh_refine::Refiner, batch_statistics: bool| {
+        r.net().forward_with_batch_norm(&batch, true, batch_statistics).unwrap().pop().unwrap()
+    };
+    let broken = scrambled();
+    let own = last(&broken, true);
+    let off = |a: &tch::Tensor| (a - &own).abs().max().double_value(&[]);
+    let before = off(&last(&broken, false));
+    let mut fixed = scrambled();
+    assert_eq!(recalibrate_batch_norm(&mut fixed, &whole, &train_set, 1).unwrap(), train_set.len());
+    let after = off(&last(&fixed, false));
+    eprintln!("running against batch statistics, last stage: scrambled {before:.2e}, recalibrated {after:.2e}");
+    assert!(before > 1e-3, "scrambling did not matter: {before}");
+    // The last layers' few positions per channel leave the unbiased variance a few % above the biased one.
+    assert!(after < 0.1 * before, "recalibrated {after}, scrambled {before}");
+    let fixed_vars = vars(&fixed);
+    for (k, t) in &trained_vars {
+        if !is_stat(k) {
+            assert_eq!((t - &fixed_vars[k]).abs().max().double_value(&[]), 0.0, "{k} is a weight and changed");
+        }
+    }
+    // Several batches of 2 in a seeded order: the same statistics on a second run.
+    let (mut a, mut b) = (scrambled(), scrambled());
+    assert_eq!(recalibrate_batch_norm(&mut a, &cfg, &train_set, 5).unwrap(), 10);
+    recalibrate_batch_norm(&mut b, &cfg, &train_set, 5).unwrap();
+    let va = vars(&a);
+    for (k, t) in vars(&b) {
+        assert_eq!((&t - &va[&k]).abs().max().double_value(&[]), 0.0, "{k} differs on a second run");
+    }
+    assert!(recalibrate_batch_norm(&mut b, &cfg, &train_set, 0).is_err());
 }

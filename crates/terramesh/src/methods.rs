@@ -190,7 +190,9 @@ pub struct ModelArgs {
     /// Mirror consensus before the gate: `mirror` refines each keyframe a second time mirrored
     /// left-right (in the same batch) and keeps each vertex's averaged offset where the two runs agree,
     /// less of it where they disagree by more than half the move, none from the whole move (a judge of a
-    /// move's direction, which the sparse depths cannot give; about twice the refiner's time); `off` runs
+    /// move's direction, which the sparse depths cannot give; about twice the refiner's time); `half-turn`
+    /// takes the keyframe turned by 180 degrees as the second run instead (measured level with the
+    /// mirror, docs/MODEL.md); `off` runs
     /// the refiner once (`bench`: every refiner column alike; `off` with `--gate off` gives the paper's
     /// Table I; docs/MODEL.md).
     #[arg(long, default_value = "mirror", value_name = "MODE")]

@@ -141,6 +141,11 @@ pub struct TrainArgs {
     /// from its initial mesh].
     #[arg(long, value_name = "SHARE")]
     unroll: Option<f64>,
+    /// Train with the backbone's batch norms frozen: their running statistics normalise every batch, as
+    /// at inference, and stay as they are (their scales and shifts still learn); for fine-tuning, where
+    /// batches of 8 keyframes give noisy statistics inference never sees [default: off, batch statistics].
+    #[arg(long)]
+    freeze_batch_norm: bool,
 }
 
 /// `on` / `off`.
@@ -292,6 +297,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     if let Some(u) = a.unroll {
         config.unroll = u;
+    }
+    if a.freeze_batch_norm {
+        config.freeze_batch_norm = true;
     }
     config.init_from = a.init_from.as_ref().map(|m| {
         if m.as_os_str() == "bundled" { terramesh_refine::bundled_model() } else { m.clone() }

@@ -69,7 +69,7 @@ class Refiner:
     do-no-harm gate (gate="per-vertex", "global" or "off"; gate_tolerance: its tolerance in noise units,
     None for the default 1), as every terramesh command's does, after the mirror consensus
     (consensus="mirror": each keyframe also refined mirrored left-right, offsets kept where the two runs
-    agree, about twice the time; "off": one forward). precision: the backbone's arithmetic, "auto" (bfloat16
+    agree, about twice the time; "half-turn": the second run turned by 180 degrees instead; "off": one forward). precision: the backbone's arithmetic, "auto" (bfloat16
     on a CPU with native bfloat16, else f32), "f32" or "bf16". passes: refinement passes, 1 to 8 (None: 2 with the consensus, 1 without);
     after the first the refiner runs again from the previous pass's gated mesh, one more forward each.
     turns: 1 (default), 2 or 4: each keyframe also refined turned by 180 degrees or by each quarter turn,
@@ -81,7 +81,7 @@ class Refiner:
         device: Literal["auto", "cpu", "cuda"] = "auto",
         gate: Literal["per-vertex", "global", "off"] = "per-vertex",
         gate_tolerance: float | None = None,
-        consensus: Literal["mirror", "off"] = "mirror",
+        consensus: Literal["mirror", "half-turn", "off"] = "mirror",
         precision: Literal["auto", "f32", "bf16"] = "auto",
         passes: int | None = None,
         turns: int | None = None,
