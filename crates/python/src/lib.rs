@@ -330,7 +330,7 @@ impl PyRefiner {
         self.inner.config().grid
     }
 
-    /// Refinement passes `refine` runs (`passes` of the constructor; default 2 with the mirror consensus,
+    /// Refinement passes `refine` runs (`passes` of the constructor; default 2 with a consensus (mirror or half turn),
     /// 1 with it off).
     #[getter]
     fn passes(&self) -> usize {

@@ -156,7 +156,8 @@ impl ConsensusReport {
 /// A keyframe's mirror consensus.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Consensus {
-    /// The mirrored run's final mesh mirrored back onto the keyframe's grid ([`mirrored_back`]).
+    /// The mirrored run's final mesh mirrored back onto the keyframe's grid ([`mirrored_back`]; with
+    /// [`ConsensusMode::HalfTurn`] the half-turned run's turned back, [`symmetric_back`]).
     pub mirrored: TriMesh,
     /// The consensus mesh (what the gate judges).
     pub mesh: TriMesh,

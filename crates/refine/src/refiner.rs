@@ -448,7 +448,7 @@ impl Refiner {
         let fit = |camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement]| {
             self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
         };
-        let partner = match MirroredKeyframe::under(input, symmetry, false, fit) {
+        let partner = match consensus::SymmetricKeyframe::under(input, symmetry, false, fit) {
             Ok(m) => m,
             Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine_with_planes(input, planes)?, None)),
             Err(e) => return Err(e),

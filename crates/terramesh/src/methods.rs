@@ -187,7 +187,7 @@ pub struct ModelArgs {
     /// with the bundled model on generated cross-domain keyframes at 256 and 512 px; docs/MODEL.md].
     #[arg(long, value_name = "T")]
     pub gate_tolerance: Option<f64>,
-    /// Mirror consensus before the gate: `mirror` refines each keyframe a second time mirrored
+    /// Consensus before the gate: `mirror` refines each keyframe a second time mirrored
     /// left-right (in the same batch) and keeps each vertex's averaged offset where the two runs agree,
     /// less of it where they disagree by more than half the move, none from the whole move (a judge of a
     /// move's direction, which the sparse depths cannot give; about twice the refiner's time); `half-turn`
@@ -204,9 +204,9 @@ pub struct ModelArgs {
     #[arg(long, default_value = "auto", value_name = "P")]
     pub precision: terramesh_refine::ComputePrecision,
     /// Refinement passes, 1 to 8: after the first, the refiner runs again from the previous pass's gated
-    /// mesh (one more forward each; the first pass's mirrored run judges every pass's offsets, and each
-    /// pass's offsets pass the gate against the mesh they started from) [default: 2 with the mirror
-    /// consensus, chosen with the bundled model on generated cross-domain keyframes at 256 and 512 px:
+    /// mesh (one more forward each; the first pass's mirrored (or half-turned) run judges every pass's
+    /// offsets, and each pass's offsets pass the gate against the mesh they started from) [default: 2 with
+    /// a consensus, chosen with the bundled model on generated cross-domain keyframes at 256 and 512 px:
     /// 0.3-6.7 % lower l2 than one pass on every test split; 1 with `--consensus off`, where a second pass
     /// had no judge of its moves and lost at 256 px; docs/MODEL.md "Refining twice"].
     #[arg(long, value_name = "N", value_parser = parse_passes)]
