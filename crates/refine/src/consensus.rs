@@ -275,19 +275,21 @@ pub fn judged<'a>(refined: &'a crate::Refined, consensus: Option<&'a Consensus>)
     consensus.map(|c| &c.mesh).unwrap_or_else(|| refined.mesh())
 }
 
-/// Combines the keyframe's refined mesh with the mirrored run's (`mirrored_refined`, over the mirrored
-/// grid) into the consensus mesh (module docs), with the mirrored run mirrored back and what was decided.
+/// Combines the keyframe's refined mesh with the second run's (`partner_refined`, over the grid of the
+/// keyframe under `symmetry`: the mirror or the half turn) into the consensus mesh (module docs), with the
+/// second run brought back ([`symmetric_back`]) and what was decided.
 /// `along_ray`: the model moves vertices along their rays (the consensus then keeps every vertex on its
 /// ray).
 pub fn combine(
     initial: &TriMesh,
     refined: &TriMesh,
-    mirrored_refined: &TriMesh,
+    partner_refined: &TriMesh,
     grid: usize,
+    symmetry: Symmetry,
     along_ray: bool,
     config: &ConsensusConfig,
 ) -> Result<Consensus> {
-    combine_mirrored(initial, refined, mirrored_back(mirrored_refined, initial, grid)?, grid, along_ray, config)
+    combine_mirrored(initial, refined, symmetric_back(partner_refined, initial, grid, symmetry)?, grid, along_ray, config)
 }
 
 /// [`combine`] with the mirrored run already mirrored back onto the keyframe's grid (`mirrored`, as
@@ -360,7 +362,7 @@ mod tests {
         let refined = lifted(&c, |u, _| if u < 40.0 { 58.0 } else { 60.0 });
         let mirrored_agree = lifted(&m, |u, _| if u > 56.0 { 58.0 } else { 60.0 });
         let cfg = ConsensusConfig::default();
-        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_agree, N, true, &cfg).unwrap();
+        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_agree, N, MIRROR, true, &cfg).unwrap();
         let g = GridMesh::new(N, c.width, c.height).unwrap();
         for i in 0..N * N {
             let u = g.vertex_uv(i).x;
@@ -372,7 +374,7 @@ mod tests {
         }
         // The mirrored run lowers the left half instead: every moved vertex disagrees by more than 2 t.
         let mirrored_other = lifted(&m, |u, _| if u > 56.0 { 62.0 } else { 60.0 });
-        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_other, N, true, &cfg).unwrap();
+        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_other, N, MIRROR, true, &cfg).unwrap();
         for i in 0..N * N {
             if g.vertex_uv(i).x < 38.0 {
                 assert_eq!(report.weights[i], 0.0);
@@ -383,7 +385,7 @@ mod tests {
         // Half the size in the mirrored run: rel = 1 / 1.5 = 0.67, between t and 2 t: a partial weight
         // of the averaged 1.5 m lift, along each vertex's ray.
         let mirrored_half = lifted(&m, |u, _| if u > 56.0 { 59.0 } else { 60.0 });
-        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_half, N, true, &cfg).unwrap();
+        let Consensus { mesh, report, .. } = combine(&initial, &refined, &mirrored_half, N, MIRROR, true, &cfg).unwrap();
         let i = 5 * N + 1;
         let w = 2.0 - (1.0 / 1.5) / 0.5;
         assert!((report.weights[i] - w).abs() < 1e-9, "{}", report.weights[i]);
@@ -402,7 +404,7 @@ mod tests {
         let c = camera();
         let small = GridMesh::new(4, c.width, c.height).unwrap().flat(&c, 60.0).unwrap();
         let big = lifted(&c, |_, _| 60.0);
-        assert!(combine(&big, &big, &small, N, true, &ConsensusConfig::default()).is_err());
+        assert!(combine(&big, &big, &small, N, MIRROR, true, &ConsensusConfig::default()).is_err());
         assert!(mirrored_back(&small, &big, N).is_err());
         assert_eq!("half-turn".parse::<ConsensusMode>().unwrap(), ConsensusMode::HalfTurn);
         assert_eq!(ConsensusMode::HalfTurn.name(), "half-turn");

@@ -12,7 +12,7 @@ use terramesh_mesh::TriMesh;
 use crate::checkpoint::{self, CheckpointMeta, Precision, TrainingInfo};
 use crate::compute::ComputePrecision;
 use crate::config::{ModelConfig, Offsets};
-use crate::consensus::{self, Consensus, ConsensusConfig, ConsensusMode, MirroredKeyframe};
+use crate::consensus::{self, Consensus, ConsensusConfig, ConsensusMode, MirroredKeyframe, SymmetricKeyframe};
 use crate::gate::{self, GateConfig, GateReport};
 use crate::model::RefinerNet;
 use crate::tensors::{self, Batch, ImagePlanes, PreparedInput, RefineInput};
@@ -336,10 +336,7 @@ impl Refiner {
         let grid = self.config().grid;
         let mut depths = vec![own.mesh.vertices.iter().map(|v| v.z).collect::<Vec<f64>>()];
         for symmetry in turns::symmetries(self.turns)?.into_iter().skip(1) {
-            let fit = |camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement]| {
-                self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
-            };
-            let turned = match turns::turned(input, symmetry, fit) {
+            let turned = match turns::turned(input, symmetry, |camera, sparse| self.fitted(camera, sparse, init)) {
                 Ok(t) => t,
                 // Nothing to fit the turned keyframe's initial mesh to: the keyframe as it is.
                 Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok(own),
@@ -445,10 +442,7 @@ impl Refiner {
         }
         let grid = self.config().grid;
         let symmetry = self.consensus.mode.symmetry().expect("a consensus that is not off has a partner");
-        let fit = |camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement]| {
-            self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
-        };
-        let partner = match consensus::SymmetricKeyframe::under(input, symmetry, false, fit) {
+        let partner = match self.keyframe_under(input, init, symmetry) {
             Ok(m) => m,
             Err(RefineError::Init(terramesh_init::InitError::NoValidMeasurement { .. })) => return Ok((self.refine_with_planes(input, planes)?, None)),
             Err(e) => return Err(e),
@@ -463,14 +457,24 @@ impl Refiner {
         let partner_refined = both.pop().expect("two inputs give two outputs");
         let refined = both.pop().expect("two inputs give two outputs");
         let along_ray = self.config().offsets == Offsets::AlongRay;
-        let back = consensus::symmetric_back(partner_refined.mesh(), input.initial, grid, symmetry)?;
-        let consensus = consensus::combine_mirrored(input.initial, refined.mesh(), back, grid, along_ray, &self.consensus)?;
+        let consensus = consensus::combine(input.initial, refined.mesh(), partner_refined.mesh(), grid, symmetry, along_ray, &self.consensus)?;
         Ok((refined, Some(consensus)))
     }
 
     /// The keyframe mirrored left-right, its initial mesh fitted with `init` to the mirrored sparse depths.
     pub fn mirror(&self, input: &RefineInput<'_>, init: &InitConfig) -> Result<MirroredKeyframe> {
-        MirroredKeyframe::new(input, |camera, sparse| self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh)))
+        self.keyframe_under(input, init, consensus::MIRROR)
+    }
+
+    /// The keyframe under a consensus partner's `symmetry` (its sparse depths in the keyframe's order),
+    /// its initial mesh fitted with `init` to the moved sparse depths.
+    fn keyframe_under(&self, input: &RefineInput<'_>, init: &InitConfig, symmetry: crate::augment::Symmetry) -> Result<SymmetricKeyframe> {
+        SymmetricKeyframe::under(input, symmetry, false, |camera, sparse| self.fitted(camera, sparse, init))
+    }
+
+    /// The initial mesh of `camera`'s grid fitted with `init` to `sparse` (the cached initialiser).
+    fn fitted(&self, camera: &terramesh_mesh::Camera, sparse: &[terramesh_init::DepthMeasurement], init: &InitConfig) -> Result<TriMesh> {
+        self.with_initialiser(camera, |i| Ok(i.initialize(sparse, init)?.mesh))
     }
 
     /// One keyframe at most the working size refined, given its planes.

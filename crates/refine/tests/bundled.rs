@@ -159,7 +159,7 @@ fn the_mirror_consensus_combines_the_keyframe_and_its_mirror_image_and_keeps_the
             assert_eq!(mirrored.camera.cx, c.width as f64 - c.cx);
             let own = refiner.refine(&input).unwrap();
             let other = refiner.refine(&mirrored.input()).unwrap();
-            let consensus::Consensus { mesh, report, .. } = consensus::combine(&initial, own.mesh(), other.mesh(), grid, along_ray, refiner.consensus()).unwrap();
+            let consensus::Consensus { mesh, report, .. } = consensus::combine(&initial, own.mesh(), other.mesh(), grid, consensus::MIRROR, along_ray, refiner.consensus()).unwrap();
             let gap = mesh.vertices.iter().zip(&consensus.mesh.vertices).map(|(a, b)| (*a - *b).length()).fold(0.0, f64::max);
             assert!(gap < 1e-3, "{}/{id}: consensus {gap} m from the single runs'", seq.name());
             assert!((report.mean_weight() - consensus.report.mean_weight()).abs() < 1e-3);
